@@ -1,0 +1,32 @@
+# Two commands from a fresh clone: `make demo` (the main job on the sample scene) and `make test`.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.setup-stamp
+SCENE ?= still_life
+DEMO_DIR ?= sample_data/$(SCENE)
+DEMO_WS ?= work/demo
+
+.PHONY: setup demo test lint clean bench
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/mvs sample $(SCENE) $(DEMO_DIR)
+	$(BIN)/mvs run $(DEMO_DIR)/images $(DEMO_WS)
+
+test: setup
+	$(BIN)/python -m pytest -q -ra
+
+lint: setup
+	$(BIN)/ruff check mvs_cli tests
+	$(BIN)/ruff format --check mvs_cli tests
+
+clean:
+	rm -rf $(VENV) work *.egg-info

@@ -1,0 +1,3 @@
+# The default preset: the dataclass defaults in mvs_cli/config.py apply; overrides only.
+features: {}
+match: {}

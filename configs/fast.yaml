@@ -1,0 +1,6 @@
+# Quick previews: smaller images and fewer tie points. Overrides only.
+features:
+  max_image_size_px: 1024
+  max_num_features: 4096
+match:
+  max_num_matches: 8192

@@ -1,0 +1,296 @@
+"""Typed, frozen configuration of every stage, and its loading from presets, YAML and flags.
+
+Precedence, lowest first: the dataclass defaults below, a preset from ``configs/`` (``fast``,
+``default``, ``high``), a ``--config FILE``, then command-line options. YAML files hold only
+overrides, grouped by stage section::
+
+    features:
+      max_image_size_px: 1600
+    match:
+      strategy: sequential
+
+An unknown section or key, or a value of the wrong type, is a :class:`ConfigError` naming the key
+and the file it came from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mvs_cli.errors import ConfigError
+
+PRESETS_DIR = Path(__file__).resolve().parent.parent / "configs"
+PRESET_NAMES = ("fast", "default", "high")
+
+
+def _f(default: Any, doc: str) -> Any:
+    """A dataclass field with a one-line doc (shown by ``mvs config``), unit included."""
+    if isinstance(default, (list, dict)):
+        raise TypeError("mutable defaults are not allowed")
+    return field(default=default, metadata={"doc": doc})
+
+
+class Extractor(enum.StrEnum):
+    PYCOLMAP = "pycolmap"
+    OPENCV = "opencv"
+
+
+class CameraMode(enum.StrEnum):
+    AUTO = "auto"  # one camera per (image size, EXIF make/model/focal length)
+    SINGLE = "single"  # one camera for every image (all must have one size)
+    PER_IMAGE = "per_image"  # one camera per image
+
+
+class MatchStrategy(enum.StrEnum):
+    EXHAUSTIVE = "exhaustive"
+    SEQUENTIAL = "sequential"
+    RETRIEVAL = "retrieval"
+
+
+CAMERA_MODELS = (
+    "SIMPLE_PINHOLE",
+    "PINHOLE",
+    "SIMPLE_RADIAL",
+    "RADIAL",
+    "OPENCV",
+    "OPENCV_FISHEYE",
+    "FULL_OPENCV",
+    "SIMPLE_RADIAL_FISHEYE",
+    "RADIAL_FISHEYE",
+    "THIN_PRISM_FISHEYE",
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeaturesConfig:
+    """Tie points: SIFT keypoints and descriptors, plus the camera intrinsics prior."""
+
+    extractor: Extractor = _f(Extractor.PYCOLMAP, "SIFT implementation: pycolmap or opencv")
+    max_image_size_px: int = _f(2000, "largest image side used for extraction, px (downscaled)")
+    max_num_features: int = _f(8192, "most keypoints kept per image, count")
+    root_sift: bool = _f(True, "RootSIFT descriptors (L1 normalise, square root) instead of L2")
+    peak_threshold: float = _f(0.02 / 3, "SIFT DoG peak threshold, intensity in [0, 1] / octave")
+    camera_model: str = _f("SIMPLE_RADIAL", "COLMAP camera model of the cameras created")
+    camera_params: tuple[float, ...] | None = _f(
+        None, "known intrinsics in the model's order, px of the original images (kept fixed)"
+    )
+    camera_mode: CameraMode = _f(CameraMode.AUTO, "auto (share by size+EXIF), single, per_image")
+    default_focal_factor: float = _f(1.2, "focal length without EXIF, in units of the largest side")
+    sensor_width_mm: float | None = _f(
+        None, "sensor width for EXIF FocalLength without a 35 mm equivalent, mm"
+    )
+    max_image_pixels: int = _f(400_000_000, "larger images are skipped as unreadable, pixels")
+    num_threads: int = _f(-1, "extraction threads, -1 = all cores")
+
+
+@dataclass(frozen=True, kw_only=True)
+class MatchConfig:
+    """Descriptor matching and geometric verification (two-view geometries)."""
+
+    strategy: MatchStrategy = _f(MatchStrategy.EXHAUSTIVE, "exhaustive, sequential or retrieval")
+    max_ratio: float = _f(0.8, "Lowe's ratio test threshold, best / second-best distance")
+    max_distance: float = _f(0.7, "largest descriptor distance of a match, angle in rad")
+    cross_check: bool = _f(True, "keep only mutual nearest neighbours")
+    max_num_matches: int = _f(32768, "most matches per image pair, count")
+    guided_matching: bool = _f(False, "rematch guided by the verified epipolar geometry")
+    sequential_overlap: int = _f(10, "sequential: match each image with this many next ones")
+    sequential_quadratic_overlap: bool = _f(True, "sequential: also match images 2^k further on")
+    sequential_loop_detection: bool = _f(False, "sequential: add retrieval-based loop closures")
+    retrieval_num_images: int = _f(30, "retrieval: nearest images matched per image, count")
+    retrieval_num_words: int = _f(4096, "retrieval: visual words of the vocabulary built, count")
+    retrieval_max_train_descriptors: int = _f(
+        300_000, "retrieval: descriptors sampled to build the vocabulary, count"
+    )
+    min_num_inliers: int = _f(15, "verified pairs need at least this many inliers, count")
+    max_error_px: float = _f(4.0, "RANSAC inlier threshold of the two-view geometry, px")
+    ransac_confidence: float = _f(0.999, "RANSAC confidence, probability")
+    max_ransac_trials: int = _f(10000, "most RANSAC iterations per pair, count")
+    seed: int = _f(0, "random seed of RANSAC and vocabulary building (deterministic runs)")
+    num_threads: int = _f(-1, "matching threads, -1 = all cores")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PipelineConfig:
+    """Every stage's configuration, one section per stage."""
+
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+
+
+SECTIONS: dict[str, type] = typing.get_type_hints(PipelineConfig)
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Check and convert ``value`` to the type ``hint``; raise ConfigError naming ``where``."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(value, args[0], where)
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.replace(" ", "").split(",") if v]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list of numbers, got {value!r}")
+        (item,) = {a for a in typing.get_args(hint) if a is not Ellipsis}
+        return tuple(_coerce(v, item, where) for v in value)
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        try:
+            return hint(value)
+        except ValueError:
+            choices = ", ".join(m.value for m in hint)
+            raise ConfigError(f"{where}: {value!r} is not one of {choices}") from None
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config type {hint!r} at {where}")
+
+
+def _apply(cfg: PipelineConfig, overrides: dict[str, Any], source: str) -> PipelineConfig:
+    if not isinstance(overrides, dict):
+        raise ConfigError(f"{source}: expected a mapping of stage sections, got {overrides!r}")
+    sections = {}
+    for section, values in overrides.items():
+        if section not in SECTIONS:
+            known = ", ".join(SECTIONS)
+            raise ConfigError(f"{source}: unknown section {section!r} (known: {known})")
+        if values is None:
+            continue
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: section {section!r} must be a mapping")
+        cls = SECTIONS[section]
+        hints = typing.get_type_hints(cls)
+        current = getattr(cfg, section)
+        changes = {}
+        for key, value in values.items():
+            if key not in hints:
+                raise ConfigError(f"{source}: unknown key {section}.{key}")
+            changes[key] = _coerce(value, hints[key], f"{source}: {section}.{key}")
+        sections[section] = dataclasses.replace(current, **changes)
+    cfg = dataclasses.replace(cfg, **sections)
+    _validate(cfg, source)
+    return cfg
+
+
+def _validate(cfg: PipelineConfig, source: str) -> None:
+    f, m = cfg.features, cfg.match
+    checks = [
+        (f.max_image_size_px >= 64, "features.max_image_size_px", f.max_image_size_px, ">= 64"),
+        (f.max_num_features >= 16, "features.max_num_features", f.max_num_features, ">= 16"),
+        (f.camera_model in CAMERA_MODELS, "features.camera_model", f.camera_model,
+         "one of " + ", ".join(CAMERA_MODELS)),
+        (f.default_focal_factor > 0, "features.default_focal_factor", f.default_focal_factor,
+         "> 0"),
+        (f.sensor_width_mm is None or f.sensor_width_mm > 0, "features.sensor_width_mm",
+         f.sensor_width_mm, "> 0"),
+        (f.peak_threshold > 0, "features.peak_threshold", f.peak_threshold, "> 0"),
+        (0 < m.max_ratio <= 1, "match.max_ratio", m.max_ratio, "in (0, 1]"),
+        (m.max_distance > 0, "match.max_distance", m.max_distance, "> 0"),
+        (m.sequential_overlap >= 1, "match.sequential_overlap", m.sequential_overlap, ">= 1"),
+        (m.retrieval_num_images >= 1, "match.retrieval_num_images", m.retrieval_num_images,
+         ">= 1"),
+        (m.retrieval_num_words >= 16, "match.retrieval_num_words", m.retrieval_num_words,
+         ">= 16"),
+        (m.min_num_inliers >= 5, "match.min_num_inliers", m.min_num_inliers, ">= 5"),
+        (m.max_error_px > 0, "match.max_error_px", m.max_error_px, "> 0"),
+        (0 < m.ransac_confidence < 1, "match.ransac_confidence", m.ransac_confidence,
+         "in (0, 1)"),
+    ]
+    for ok, key, value, rule in checks:
+        if not ok:
+            raise ConfigError(f"{source}: {key} = {value!r} must be {rule}")
+
+
+def _read_yaml(path: Path, label: str) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{label}: file not found: {path}") from None
+    except OSError as e:
+        raise ConfigError(f"{label}: cannot read {path}: {e.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{label}: {path} is not valid YAML: {e}".splitlines()[0]) from None
+    return data or {}
+
+
+def preset_path(name: str) -> Path:
+    if name not in PRESET_NAMES:
+        raise ConfigError(f"--preset: unknown preset {name!r} (known: {', '.join(PRESET_NAMES)})")
+    return PRESETS_DIR / f"{name}.yaml"
+
+
+def load_config(
+    preset: str | None = "default",
+    config_file: Path | None = None,
+    overrides: dict[str, dict[str, Any]] | None = None,
+) -> PipelineConfig:
+    """Resolve the configuration: defaults < preset < ``config_file`` < ``overrides`` (flags).
+
+    ``overrides`` maps section -> key -> value; None values are ignored (flag not given).
+    """
+    cfg = PipelineConfig()
+    if preset is not None:
+        path = preset_path(preset)
+        cfg = _apply(cfg, _read_yaml(path, "--preset"), str(path))
+    if config_file is not None:
+        cfg = _apply(cfg, _read_yaml(Path(config_file), "--config"), str(config_file))
+    if overrides:
+        given = {
+            s: {k: v for k, v in kv.items() if v is not None} for s, kv in overrides.items()
+        }
+        cfg = _apply(cfg, {s: kv for s, kv in given.items() if kv}, "command-line option")
+    return cfg
+
+
+def to_plain(obj: Any) -> Any:
+    """A config (or section) as plain YAML/JSON-able data."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, tuple):
+        return [to_plain(v) for v in obj]
+    return obj
+
+
+def config_hash(section: Any) -> str:
+    """A stable hash of a config section's values."""
+    blob = json.dumps(to_plain(section), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def describe(section_cls: type) -> list[tuple[str, Any, str]]:
+    """(key, default, doc) of every field of a section class, for help output."""
+    return [
+        (f.name, to_plain(f.default), f.metadata.get("doc", ""))
+        for f in dataclasses.fields(section_cls)
+    ]
