@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench
+.PHONY: setup demo test lint clean bench bench-features
 
 setup: $(STAMP)
 
@@ -30,3 +30,8 @@ lint: setup
 
 clean:
 	rm -rf $(VENV) work *.egg-info
+
+bench: bench-features
+
+bench-features: setup
+	$(BIN)/python benchmarks/bench_features.py

@@ -1,0 +1,270 @@
+"""The ``mvs`` command: thin click adapters over ``mvs_cli.stages.<stage>.run``.
+
+A user's mistake (``UserInputError``) becomes a one-line message and exit status 2; ``-v``
+adds the traceback. Nothing else happens here: the work is in the stages.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import traceback
+from pathlib import Path
+from typing import Any
+
+import click
+
+from mvs_cli import __version__
+from mvs_cli.config import (
+    CAMERA_MODELS,
+    PRESET_NAMES,
+    CameraMode,
+    Extractor,
+    MatchStrategy,
+    PipelineConfig,
+    describe,
+    load_config,
+)
+from mvs_cli.errors import UserInputError
+
+log = logging.getLogger("mvs_cli")
+
+# Stages that later issues add to `mvs run` after matching.
+NOT_YET = ("sfm", "undistort", "depth", "fuse", "mesh")
+
+
+class _Group(click.Group):
+    """Maps library errors onto messages and exit codes, in one place."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except UserInputError as e:
+            if (ctx.obj or {}).get("verbose", 0) > 0:
+                traceback.print_exc()
+            click.echo(f"mvs: error: {e}", err=True)
+            ctx.exit(2)
+        except KeyboardInterrupt:
+            click.echo("mvs: interrupted; finished artifacts are kept", err=True)
+            ctx.exit(130)
+
+
+def _setup_logging(verbose: int, quiet: bool) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose > 0 else logging.INFO)
+    logger = logging.getLogger("mvs_cli")
+    logger.setLevel(level)
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(levelname).1s %(message)s"))
+        logger.addHandler(handler)
+    logger.propagate = False
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="mvs")
+@click.option("-v", "--verbose", count=True, help="More output; tracebacks for errors.")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors.")
+@click.pass_context
+def cli(ctx: click.Context, verbose: int, quiet: bool) -> None:
+    """mvs: photogrammetry from the command line (photos in; cameras, depth, mesh out)."""
+    ctx.obj = {"verbose": verbose}
+    _setup_logging(verbose, quiet)
+
+
+# ---- shared options ------------------------------------------------------------------------
+def _config_options(f):
+    f = click.option(
+        "--config", "config_file", type=click.Path(path_type=Path, dir_okay=False),
+        help="YAML file of overrides (sections features:, match:).",
+    )(f)
+    f = click.option(
+        "--preset", type=click.Choice(PRESET_NAMES), default="default", show_default=True,
+        help="Preset from configs/: fast, default or high.",
+    )(f)
+    return f
+
+
+def _force_option(f):
+    return click.option("--force", is_flag=True, help="Redo the stage even if up to date.")(f)
+
+
+def _features_options(f):
+    opts = [
+        click.option("--max-features", type=click.IntRange(min=16),
+                     help="Most SIFT keypoints per image."),
+        click.option("--max-image-size", type=click.IntRange(min=64),
+                     help="Largest image side used for extraction, px."),
+        click.option("--extractor", type=click.Choice([e.value for e in Extractor]),
+                     help="SIFT implementation."),
+        click.option("--root-sift/--no-root-sift", default=None,
+                     help="RootSIFT descriptors (default on)."),
+        click.option("--camera-model", type=click.Choice(CAMERA_MODELS),
+                     help="COLMAP camera model of the cameras created."),
+        click.option("--camera-params",
+                     help="Known intrinsics 'fx,fy,cx,cy,...' (model order, px of the "
+                          "original images); kept fixed later."),
+        click.option("--camera-mode", type=click.Choice([m.value for m in CameraMode]),
+                     help="auto: share by size and EXIF; single; per_image."),
+        click.option("--sensor-width-mm", type=click.FloatRange(min=0, min_open=True),
+                     help="Sensor width for EXIF focal lengths without 35 mm equivalent."),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def _match_options(f):
+    opts = [
+        click.option("--strategy", type=click.Choice([s.value for s in MatchStrategy]),
+                     help="Which pairs to match (default exhaustive)."),
+        click.option("--overlap", type=click.IntRange(min=1),
+                     help="sequential: match each image with the next N."),
+        click.option("--num-neighbors", type=click.IntRange(min=1),
+                     help="retrieval: most similar images matched per image."),
+        click.option("--guided/--no-guided", default=None,
+                     help="Guided matching after verification."),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def _resolve(preset: str, config_file: Path | None, **flags: Any) -> PipelineConfig:
+    return load_config(
+        preset,
+        config_file,
+        {
+            "features": {
+                "max_num_features": flags.get("max_features"),
+                "max_image_size_px": flags.get("max_image_size"),
+                "extractor": flags.get("extractor"),
+                "root_sift": flags.get("root_sift"),
+                "camera_model": flags.get("camera_model"),
+                "camera_params": flags.get("camera_params"),
+                "camera_mode": flags.get("camera_mode"),
+                "sensor_width_mm": flags.get("sensor_width_mm"),
+            },
+            "match": {
+                "strategy": flags.get("strategy"),
+                "sequential_overlap": flags.get("overlap"),
+                "retrieval_num_images": flags.get("num_neighbors"),
+                "guided_matching": flags.get("guided"),
+            },
+        },
+    )
+
+
+def _report(result) -> None:
+    if result.skipped:
+        click.echo(f"{result.stage}: up to date (use --force to redo)")
+        return
+    counts = ", ".join(f"{k} {v}" for k, v in result.counts.items())
+    click.echo(f"{result.stage}: {counts} ({result.wall_time_s:.1f} s)")
+
+
+# ---- commands ----------------------------------------------------------------------------
+@cli.command(short_help="Tie points: SIFT keypoints and camera priors into WS/database.db.")
+@click.argument("images", type=click.Path(path_type=Path))
+@click.argument("workspace", type=click.Path(path_type=Path))
+@_features_options
+@_config_options
+@_force_option
+def features(images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool,
+             **flags: Any) -> None:
+    """Tie points: SIFT keypoints and camera priors into WS/database.db."""
+    from mvs_cli.stages import features as stage
+    from mvs_cli.workspace import Workspace
+
+    cfg = _resolve(preset, config_file, **flags)
+    _report(stage.run(images, Workspace(workspace), cfg.features, force=force))
+
+
+@cli.command(short_help="Match tie points and verify pairs geometrically.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@_match_options
+@_config_options
+@_force_option
+def match(workspace: Path, preset: str, config_file: Path | None, force: bool,
+          **flags: Any) -> None:
+    """Matching and geometric verification of the tie points in WS."""
+    from mvs_cli.stages import match as stage
+    from mvs_cli.workspace import Workspace
+
+    cfg = _resolve(preset, config_file, **flags)
+    _report(stage.run(Workspace(workspace), cfg.match, force=force))
+
+
+@cli.command(short_help="Run the whole pipeline on an image folder.")
+@click.argument("images", type=click.Path(path_type=Path))
+@click.argument("workspace", type=click.Path(path_type=Path))
+@_features_options
+@_match_options
+@_config_options
+@_force_option
+def run(images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool,
+        **flags: Any) -> None:
+    """The whole pipeline on an image folder (so far: features, then matching)."""
+    from mvs_cli.stages import features as features_stage
+    from mvs_cli.stages import match as match_stage
+    from mvs_cli.workspace import Workspace
+
+    cfg = _resolve(preset, config_file, **flags)
+    ws = Workspace(workspace)
+    _report(features_stage.run(images, ws, cfg.features, force=force))
+    _report(match_stage.run(ws, cfg.match, force=force))
+    click.echo(
+        f"run: stopped after matching; the stages after it ({', '.join(NOT_YET)}) are not "
+        f"implemented yet. Workspace: {ws.root}"
+    )
+
+
+@cli.command(short_help="Write a synthetic sample scene with ground truth.")
+@click.argument("name", required=False)
+@click.argument("directory", required=False, type=click.Path(path_type=Path))
+@click.option("--list", "list_", is_flag=True, help="List the sample scenes.")
+@click.option("--force", is_flag=True, help="Write into a non-empty folder.")
+def sample(name: str | None, directory: Path | None, list_: bool, force: bool) -> None:
+    """Write a synthetic sample scene with ground truth (NAME DIR), or --list them."""
+    from mvs_cli.sample import DEFAULT_SCENE, list_scenes, write_scene
+
+    if list_:
+        for scene, doc in list_scenes():
+            mark = " (default)" if scene == DEFAULT_SCENE else ""
+            click.echo(f"{scene}{mark}: {doc}")
+        return
+    if name is None or directory is None:
+        raise click.UsageError("give NAME and DIR (see `mvs sample --list`)")
+    s = write_scene(name, directory, force=force)
+    click.echo(
+        f"sample: {s.name}: {s.num_views} views {s.width_px}x{s.height_px} in {s.out_dir} "
+        f"({s.wall_time_s:.1f} s)"
+    )
+
+
+@cli.command("config", short_help="Show the resolved configuration and its docs.")
+@_config_options
+@click.option("--docs", is_flag=True, help="List every key with its default and meaning.")
+def config_cmd(preset: str, config_file: Path | None, docs: bool) -> None:
+    """Print the resolved configuration (or, with --docs, every key documented)."""
+    import dataclasses
+
+    import yaml
+
+    from mvs_cli.config import to_plain
+
+    if docs:
+        for f in dataclasses.fields(PipelineConfig):
+            click.echo(f"{f.name}:")
+            for key, default, doc in describe(f.default_factory):  # type: ignore[misc]
+                click.echo(f"  {key} = {default!r}: {doc}")
+        return
+    cfg = load_config(preset, config_file)
+    click.echo(yaml.safe_dump(to_plain(cfg), sort_keys=False), nl=False)
+
+
+def main() -> None:
+    cli(prog_name="mvs")
+
+
+if __name__ == "__main__":
+    main()

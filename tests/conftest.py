@@ -1,0 +1,68 @@
+"""Shared fixtures: paths to the real datasets, and seeded synthetic image sets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+DATASETS = REPO.parent / "shared" / "datasets"
+
+
+def dataset(name: str) -> Path:
+    """Path to ``../shared/datasets/<name>``; skips the test, with the reason, when absent."""
+    path = DATASETS / name
+    if not path.exists():
+        pytest.skip(f"real dataset {path} is absent (it lives outside the repository)")
+    return path
+
+
+def texture(size_px: int = 1024, seed: int = 0) -> np.ndarray:
+    """A photo texture (scikit-image's astronaut and coffee), tiled, RGB uint8."""
+    from skimage import data
+
+    rng = np.random.default_rng(seed)
+    a = cv2.resize(data.astronaut(), (size_px // 2, size_px // 2), interpolation=cv2.INTER_AREA)
+    b = cv2.resize(data.coffee(), (size_px // 2, size_px // 2), interpolation=cv2.INTER_AREA)
+    tex = np.block([[[a], [b]], [[b[::-1]], [a[:, ::-1]]]]).reshape(size_px, size_px, 3)
+    noise = rng.normal(0, 4, tex.shape)
+    return np.clip(tex + noise, 0, 255).astype(np.uint8)
+
+
+def planar_views(n: int, size: tuple[int, int] = (480, 360), seed: int = 0) -> list[np.ndarray]:
+    """``n`` views of a textured plane related by mild homographies (ground truth: the
+    homographies), RGB uint8, ``size`` = (width, height) in px."""
+    rng = np.random.default_rng(seed)
+    tex = texture(1024, seed)
+    w, h = size
+    views = []
+    for i in range(n):
+        cx, cy = 512 + 30 * i, 512 + 10 * np.sin(i)
+        src = np.float32([[cx - 300, cy - 220], [cx + 300, cy - 220], [cx + 300, cy + 220],
+                          [cx - 300, cy + 220]])
+        src += rng.uniform(-25, 25, src.shape).astype(np.float32)
+        dst = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+        H = cv2.getPerspectiveTransform(src, dst)
+        views.append(cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR))
+    return views
+
+
+def write_views(folder: Path, views: list[np.ndarray], suffix: str = ".png") -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, v in enumerate(views):
+        p = folder / f"view_{i:02d}{suffix}"
+        cv2.imwrite(str(p), cv2.cvtColor(v, cv2.COLOR_RGB2BGR))
+        paths.append(p)
+    return paths
+
+
+@pytest.fixture
+def planar_dir(tmp_path: Path) -> Path:
+    """A folder of 4 synthetic planar views, 480x360 PNG."""
+    folder = tmp_path / "images"
+    write_views(folder, planar_views(4))
+    return folder

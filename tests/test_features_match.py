@@ -1,0 +1,160 @@
+"""features + match on seeded synthetic planar views (ground truth: a plane, homographies)."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from conftest import planar_views, write_views
+
+from mvs_cli.config import Extractor, MatchStrategy, load_config
+from mvs_cli.database import open_database, verified_pairs
+from mvs_cli.errors import ImageFolderError
+from mvs_cli.stages import features, match
+from mvs_cli.stages.features import descriptors_to_u8, root_sift
+from mvs_cli.workspace import Workspace
+
+CFG = load_config()
+
+
+def test_root_sift_is_unit_norm_and_u8_conversion():
+    d = np.random.default_rng(0).random((5, 128)).astype(np.float32) * 10
+    r = root_sift(d)
+    assert np.allclose(np.linalg.norm(r, axis=1), 1.0, atol=1e-5)
+    assert np.allclose(r**2 * np.abs(d).sum(1, keepdims=True), d, rtol=1e-4)
+    u8 = descriptors_to_u8(r)
+    assert u8.dtype == np.uint8 and u8.max() <= 255
+    assert descriptors_to_u8(np.array([[0.1, 0.6]]) ).tolist() == [[51, 255]]
+
+
+@pytest.fixture(scope="module")
+def matched_ws(tmp_path_factory) -> tuple[Path, Workspace]:
+    root = tmp_path_factory.mktemp("fm")
+    images = root / "images"
+    write_views(images, planar_views(5))
+    ws = Workspace(root / "ws")
+    features.run(images, ws, CFG.features)
+    match.run(ws, CFG.match)
+    return images, ws
+
+
+def test_database_contents(matched_ws):
+    _, ws = matched_ws
+    with open_database(ws.database_path) as db:
+        assert db.num_images() == 5 and db.num_cameras() == 1
+        assert db.num_frames() == 5 and db.num_rigs() == 1
+        kp = db.read_keypoints(1)
+        assert kp.shape[1] == 4 and len(kp) > 300
+        assert kp[:, 0].min() >= 0 and kp[:, 0].max() <= 480 and kp[:, 1].max() <= 360
+        cam = db.read_camera(1)
+        assert (cam.width, cam.height) == (480, 360)
+        assert cam.params[0] == pytest.approx(1.2 * 480)
+
+
+def test_all_neighbouring_pairs_verified(matched_ws):
+    _, ws = matched_ws
+    pairs = verified_pairs(ws.database_path)
+    for i in range(4):
+        key = (f"view_{i:02d}.png", f"view_{i + 1:02d}.png")
+        assert pairs.get(key, pairs.get(key[::-1], 0)) >= 100, key
+    rec = json.loads(ws.manifest_path.read_text())["stages"]
+    assert rec["match"]["counts"]["verified_pairs"] == len(pairs) >= 8
+    assert rec["features"]["counts"]["images"] == 5
+
+
+def test_verified_geometry_is_the_plane(matched_ws):
+    """Inlier matches of a planar scene obey the homography: the planar configuration."""
+    _, ws = matched_ws
+    with open_database(ws.database_path) as db:
+        g = db.read_two_view_geometry(1, 2)
+        k1, k2 = db.read_keypoints(1)[:, :2], db.read_keypoints(2)[:, :2]
+    m = g.inlier_matches
+    H = np.asarray(g.H)
+    p = np.c_[k1[m[:, 0]], np.ones(len(m))] @ H.T
+    err = np.linalg.norm(p[:, :2] / p[:, 2:] - k2[m[:, 1]], axis=1)
+    assert np.median(err) < 1.0
+    assert g.config in (pycolmap.TwoViewGeometryConfiguration.PLANAR,
+                        pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC,
+                        pycolmap.TwoViewGeometryConfiguration.PANORAMIC)
+
+
+def test_rerun_is_skipped_unless_inputs_or_settings_change(matched_ws):
+    images, ws = matched_ws
+    assert features.run(images, ws, CFG.features).skipped
+    assert match.run(ws, CFG.match).skipped
+    assert not match.run(ws, CFG.match, force=True).skipped
+    changed = dataclasses.replace(CFG.match, max_ratio=0.7)
+    assert not match.run(ws, changed).skipped
+    assert not match.run(ws, CFG.match).skipped  # back to the old settings: redo
+
+
+def test_downscaled_keypoints_are_in_original_pixels(tmp_path: Path):
+    images = tmp_path / "images"
+    write_views(images, planar_views(2, (960, 720)))
+    small = dataclasses.replace(CFG.features, max_image_size_px=480)
+    ws_s, ws_f = Workspace(tmp_path / "s"), Workspace(tmp_path / "f")
+    features.run(images, ws_s, small)
+    features.run(images, ws_f, CFG.features)
+    with open_database(ws_s.database_path) as a, open_database(ws_f.database_path) as b:
+        ks, kf = a.read_keypoints(1), b.read_keypoints(1)
+        assert (a.read_camera(1).width, a.read_camera(1).height) == (960, 720)
+    assert ks[:, 0].max() > 900 and ks[:, 1].max() > 650
+    # every coarse keypoint lies near a full-resolution one (same image, same frame)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(kf[:, :2]).query(ks[:, :2])
+    assert np.median(d) < 1.0
+
+
+@pytest.mark.parametrize("strategy", [MatchStrategy.SEQUENTIAL, MatchStrategy.RETRIEVAL])
+def test_other_strategies(tmp_path: Path, strategy: MatchStrategy):
+    images = tmp_path / "images"
+    write_views(images, planar_views(6, (320, 240)))
+    ws = Workspace(tmp_path / "ws")
+    features.run(images, ws, CFG.features)
+    cfg = dataclasses.replace(CFG.match, strategy=strategy, sequential_overlap=2,
+                              retrieval_num_images=2)
+    res = match.run(ws, cfg)
+    pairs = verified_pairs(ws.database_path)
+    assert res.counts["verified_pairs"] == len(pairs)
+    # at most 2 neighbours per image (+ quadratic overlap for sequential), neighbours found
+    assert 5 <= len(pairs) <= 12
+    if strategy is MatchStrategy.RETRIEVAL:
+        assert ws.vocab_tree_path.is_file()
+
+
+def test_opencv_extractor(tmp_path: Path):
+    images = tmp_path / "images"
+    write_views(images, planar_views(2, (320, 240)))
+    ws = Workspace(tmp_path / "ws")
+    cfg = dataclasses.replace(CFG.features, extractor=Extractor.OPENCV)
+    res = features.run(images, ws, cfg)
+    assert res.counts["keypoints_min"] > 200
+    match.run(ws, CFG.match)
+    assert max(verified_pairs(ws.database_path).values()) > 100
+
+
+def test_failed_rerun_keeps_the_database(tmp_path: Path, matched_ws):
+    images, ws = matched_ws
+    before = ws.database_path.read_bytes()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ImageFolderError):
+        features.run(empty, ws, CFG.features)
+    assert ws.database_path.read_bytes() == before
+    assert ws.stage_record("match") is not None
+
+
+def test_undecodable_images_leave_too_few(tmp_path: Path):
+    """Two files pass the header check but one is truncated: fewer than 2 decodable."""
+    images = tmp_path / "images"
+    (p0, p1) = write_views(images, planar_views(2, (320, 240)), suffix=".jpg")
+    data = p1.read_bytes()
+    p1.write_bytes(data[: len(data) // 4])
+    ws = Workspace(tmp_path / "ws")
+    with pytest.raises(ImageFolderError, match="1 decodable image"):
+        features.run(images, ws, CFG.features)
+    assert not ws.database_path.exists()
+    assert [p.name for p in ws.root.iterdir() if p.name.endswith(".tmp")] == []
