@@ -53,10 +53,12 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
     level = logging.WARNING if quiet else (logging.DEBUG if verbose > 0 else logging.INFO)
     logger = logging.getLogger("mvs_cli")
     logger.setLevel(level)
-    if not logger.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("%(levelname).1s %(message)s"))
-        logger.addHandler(handler)
+    for h in [h for h in logger.handlers if getattr(h, "_mvs_cli", False)]:
+        logger.removeHandler(h)
+    handler = logging.StreamHandler(sys.stderr)  # the stream of this invocation
+    handler.setFormatter(logging.Formatter("%(levelname).1s %(message)s"))
+    handler._mvs_cli = True  # type: ignore[attr-defined]
+    logger.addHandler(handler)
     logger.propagate = False
 
 

@@ -119,7 +119,7 @@ def run(image_dir: Path, ws: Workspace, cfg: FeaturesConfig, force: bool = False
 
     h_in, h_cfg = input_hash(image_dir, scan.images), config_hash(cfg)
     if not force and ws.is_up_to_date(STAGE, h_in, h_cfg):
-        log.info("features: up to date in %s (use --force to redo)", ws.root)
+        log.debug("features: up to date in %s (use --force to redo)", ws.root)
         rec = ws.stage_record(STAGE) or {}
         return StageResult(STAGE, True, 0.0, rec.get("counts", {}), (ws.database_path,))
 

@@ -87,7 +87,7 @@ def run(ws: Workspace, cfg: MatchConfig, force: bool = False) -> StageResult:
     upstream = ws.fingerprint("features") or ""
     h_in, h_cfg = hash_items([upstream]), config_hash(cfg)
     if not force and ws.is_up_to_date(STAGE, h_in, h_cfg):
-        log.info("match: up to date in %s (use --force to redo)", ws.root)
+        log.debug("match: up to date in %s (use --force to redo)", ws.root)
         rec = ws.stage_record(STAGE) or {}
         return StageResult(STAGE, True, 0.0, rec.get("counts", {}), (ws.database_path,))
 

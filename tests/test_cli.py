@@ -1,0 +1,158 @@
+"""The command line: help, the main job, and one test per bad-input case (exit 2, one line)."""
+
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from conftest import planar_views, write_views
+from mvs_cli.cli import cli
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+def error_line(result) -> str:
+    lines = [ln for ln in result.stderr.splitlines() if ln.startswith("mvs: error:")]
+    assert len(lines) == 1, result.stderr
+    assert "Traceback" not in result.stderr
+    return lines[0]
+
+
+def test_help_lists_commands_with_descriptions():
+    res = invoke("--help")
+    assert res.exit_code == 0
+    for name in ("features", "match", "run", "sample", "config"):
+        line = next(ln for ln in res.output.splitlines() if ln.strip().startswith(name + " "))
+        assert len(line.split(None, 1)[1]) > 10 and "..." not in line
+
+
+def test_run_features_then_match(tmp_path: Path, planar_dir: Path):
+    ws = tmp_path / "ws"
+    res = invoke("run", planar_dir, ws, "--preset", "fast")
+    assert res.exit_code == 0, res.output
+    assert "stopped after matching" in res.output
+    assert (ws / "database.db").is_file() and (ws / "workspace.json").is_file()
+    assert "max_image_size_px: 1024" in (ws / "config.yaml").read_text()
+    again = invoke("run", planar_dir, ws, "--preset", "fast")
+    assert again.output.count("up to date") == 2
+
+
+@pytest.fixture
+def images(tmp_path: Path) -> Path:
+    folder = tmp_path / "images"
+    write_views(folder, planar_views(2, (240, 180)))
+    return folder
+
+
+def test_missing_folder(tmp_path: Path):
+    res = invoke("features", tmp_path / "nope", tmp_path / "ws")
+    assert res.exit_code == 2
+    assert "image folder" in error_line(res) and "nope does not exist" in error_line(res)
+
+
+def test_empty_folder(tmp_path: Path):
+    (tmp_path / "e").mkdir()
+    res = invoke("features", tmp_path / "e", tmp_path / "ws")
+    assert res.exit_code == 2 and "is empty" in error_line(res)
+
+
+def test_fewer_than_two_readable(tmp_path: Path, images: Path):
+    (images / "view_01.png").write_bytes(b"")
+    res = invoke("features", images, tmp_path / "ws")
+    assert res.exit_code == 2
+    assert "1 readable image(s), at least 2" in error_line(res)
+    assert "view_01.png" in error_line(res)
+
+
+@pytest.mark.parametrize(
+    "name, content, reason",
+    [
+        ("zero.jpg", b"", "empty file (0 bytes)"),
+        ("corrupt.png", b"\x89PNG\r\n\x1a\n" + b"\x00" * 200, "not an image, or corrupt"),
+        ("notes.txt", b"hello", "unsupported format (.txt)"),
+        ("raw.heic", b"\x00" * 64, "unsupported format (.heic)"),
+        ("trunc.jpg", None, "cannot be decoded"),
+    ],
+)
+def test_bad_files_are_skipped_with_a_warning(tmp_path: Path, images: Path, name, content,
+                                              reason):
+    if content is None:  # a truncated JPEG: valid header, data cut short
+        (p,) = write_views(tmp_path / "j", planar_views(1, (240, 180)), suffix=".jpg")
+        content = p.read_bytes()[:800]
+    (images / name).write_bytes(content)
+    res = invoke("features", images, tmp_path / "ws")
+    assert res.exit_code == 0, res.output
+    warning = next(ln for ln in res.stderr.splitlines() if name in ln)
+    assert warning.startswith("W skipping") and reason in warning
+    assert "images 2" in res.output
+
+
+def test_mixed_sizes_get_separate_cameras(tmp_path: Path, images: Path):
+    write_views(images / "small", planar_views(2, (200, 150)))
+    res = invoke("features", images, tmp_path / "ws")
+    assert res.exit_code == 0 and "cameras 2" in res.output
+    res = invoke("features", images, tmp_path / "ws2", "--camera-mode", "single")
+    assert res.exit_code == 2 and "--camera-mode single" in error_line(res)
+
+
+def test_large_image_is_downscaled(tmp_path: Path, images: Path):
+    import cv2
+
+    big = cv2.resize(planar_views(1, (400, 300))[0], (4000, 3000))
+    cv2.imwrite(str(images / "big.jpg"), big)
+    res = invoke("features", images, tmp_path / "ws", "--max-image-size", "800")
+    assert res.exit_code == 0 and "images 3" in res.output
+
+
+def test_workspace_not_writable(tmp_path: Path, images: Path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    res = invoke("features", images, blocker / "ws")
+    assert res.exit_code == 2 and f"workspace {blocker / 'ws'} is not writable" in error_line(res)
+    res = invoke("features", images, blocker)
+    assert res.exit_code == 2 and "is not a folder" in error_line(res)
+
+
+def test_bad_options_name_the_option(tmp_path: Path, images: Path):
+    res = invoke("features", images, tmp_path / "ws", "--camera-model", "PINHOLE",
+                 "--camera-params", "500,500,120")
+    assert res.exit_code == 2 and "--camera-params: PINHOLE takes 4 values" in error_line(res)
+    res = invoke("features", images, tmp_path / "ws", "--camera-params", "a,b")
+    assert res.exit_code == 2 and "features.camera_params" in error_line(res)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("features:\n  max_featurs: 3\n")
+    res = invoke("features", images, tmp_path / "ws", "--config", bad)
+    assert res.exit_code == 2 and "bad.yaml: unknown key features.max_featurs" in error_line(res)
+    res = invoke("features", images, tmp_path / "ws", "--max-features", "3")
+    assert res.exit_code == 2 and "--max-features" in res.stderr
+
+
+def test_match_without_features(tmp_path: Path):
+    res = invoke("match", tmp_path / "ws")
+    assert res.exit_code == 2 and "run `mvs features IMAGES" in error_line(res)
+    assert not (tmp_path / "ws").exists()
+
+
+def test_verbose_shows_traceback(tmp_path: Path):
+    res = invoke("-v", "features", tmp_path / "nope", tmp_path / "ws")
+    assert res.exit_code == 2 and "Traceback" in res.stderr
+
+
+def test_nothing_computed_is_lost_on_bad_rerun(tmp_path: Path, images: Path):
+    ws = tmp_path / "ws"
+    assert invoke("run", images, ws).exit_code == 0
+    before = (ws / "database.db").read_bytes()
+    (tmp_path / "empty").mkdir()
+    res = invoke("run", tmp_path / "empty", ws)
+    assert res.exit_code == 2
+    assert (ws / "database.db").read_bytes() == before
+    assert '"match"' in (ws / "workspace.json").read_text()
+
+
+def test_config_command(tmp_path: Path):
+    res = invoke("config", "--preset", "high")
+    assert res.exit_code == 0 and "max_image_size_px: 3200" in res.output
+    res = invoke("config", "--docs")
+    assert "max_image_size_px = 2000: largest image side" in res.output
