@@ -76,11 +76,16 @@ def cli(ctx: click.Context, verbose: int, quiet: bool) -> None:
 # ---- shared options ------------------------------------------------------------------------
 def _config_options(f):
     f = click.option(
-        "--config", "config_file", type=click.Path(path_type=Path, dir_okay=False),
+        "--config",
+        "config_file",
+        type=click.Path(path_type=Path, dir_okay=False),
         help="YAML file of overrides (sections features:, match:).",
     )(f)
     f = click.option(
-        "--preset", type=click.Choice(PRESET_NAMES), default="default", show_default=True,
+        "--preset",
+        type=click.Choice(PRESET_NAMES),
+        default="default",
+        show_default=True,
         help="Preset from configs/: fast, default or high.",
     )(f)
     return f
@@ -92,23 +97,42 @@ def _force_option(f):
 
 def _features_options(f):
     opts = [
-        click.option("--max-features", type=click.IntRange(min=16),
-                     help="Most SIFT keypoints per image."),
-        click.option("--max-image-size", type=click.IntRange(min=64),
-                     help="Largest image side used for extraction, px."),
-        click.option("--extractor", type=click.Choice([e.value for e in Extractor]),
-                     help="SIFT implementation."),
-        click.option("--root-sift/--no-root-sift", default=None,
-                     help="RootSIFT descriptors (default on)."),
-        click.option("--camera-model", type=click.Choice(CAMERA_MODELS),
-                     help="COLMAP camera model of the cameras created."),
-        click.option("--camera-params",
-                     help="Known intrinsics 'fx,fy,cx,cy,...' (model order, px of the "
-                          "original images); kept fixed later."),
-        click.option("--camera-mode", type=click.Choice([m.value for m in CameraMode]),
-                     help="auto: share by size and EXIF; single; per_image."),
-        click.option("--sensor-width-mm", type=click.FloatRange(min=0, min_open=True),
-                     help="Sensor width for EXIF focal lengths without 35 mm equivalent."),
+        click.option(
+            "--max-features", type=click.IntRange(min=16), help="Most SIFT keypoints per image."
+        ),
+        click.option(
+            "--max-image-size",
+            type=click.IntRange(min=64),
+            help="Largest image side used for extraction, px.",
+        ),
+        click.option(
+            "--extractor",
+            type=click.Choice([e.value for e in Extractor]),
+            help="SIFT implementation.",
+        ),
+        click.option(
+            "--root-sift/--no-root-sift", default=None, help="RootSIFT descriptors (default on)."
+        ),
+        click.option(
+            "--camera-model",
+            type=click.Choice(CAMERA_MODELS),
+            help="COLMAP camera model of the cameras created.",
+        ),
+        click.option(
+            "--camera-params",
+            help="Known intrinsics 'fx,fy,cx,cy,...' (model order, px of the "
+            "original images); kept fixed later.",
+        ),
+        click.option(
+            "--camera-mode",
+            type=click.Choice([m.value for m in CameraMode]),
+            help="auto: share by size and EXIF; single; per_image.",
+        ),
+        click.option(
+            "--sensor-width-mm",
+            type=click.FloatRange(min=0, min_open=True),
+            help="Sensor width for EXIF focal lengths without 35 mm equivalent.",
+        ),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -117,14 +141,24 @@ def _features_options(f):
 
 def _match_options(f):
     opts = [
-        click.option("--strategy", type=click.Choice([s.value for s in MatchStrategy]),
-                     help="Which pairs to match (default exhaustive)."),
-        click.option("--overlap", type=click.IntRange(min=1),
-                     help="sequential: match each image with the next N."),
-        click.option("--num-neighbors", type=click.IntRange(min=1),
-                     help="retrieval: most similar images matched per image."),
-        click.option("--guided/--no-guided", default=None,
-                     help="Guided matching after verification."),
+        click.option(
+            "--strategy",
+            type=click.Choice([s.value for s in MatchStrategy]),
+            help="Which pairs to match (default exhaustive).",
+        ),
+        click.option(
+            "--overlap",
+            type=click.IntRange(min=1),
+            help="sequential: match each image with the next N.",
+        ),
+        click.option(
+            "--num-neighbors",
+            type=click.IntRange(min=1),
+            help="retrieval: most similar images matched per image.",
+        ),
+        click.option(
+            "--guided/--no-guided", default=None, help="Guided matching after verification."
+        ),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -171,8 +205,9 @@ def _report(result) -> None:
 @_features_options
 @_config_options
 @_force_option
-def features(images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool,
-             **flags: Any) -> None:
+def features(
+    images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
+) -> None:
     """Tie points: SIFT keypoints and camera priors into WS/database.db."""
     from mvs_cli.stages import features as stage
     from mvs_cli.workspace import Workspace
@@ -186,8 +221,9 @@ def features(images: Path, workspace: Path, preset: str, config_file: Path | Non
 @_match_options
 @_config_options
 @_force_option
-def match(workspace: Path, preset: str, config_file: Path | None, force: bool,
-          **flags: Any) -> None:
+def match(
+    workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
+) -> None:
     """Matching and geometric verification of the tie points in WS."""
     from mvs_cli.stages import match as stage
     from mvs_cli.workspace import Workspace
@@ -203,8 +239,9 @@ def match(workspace: Path, preset: str, config_file: Path | None, force: bool,
 @_match_options
 @_config_options
 @_force_option
-def run(images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool,
-        **flags: Any) -> None:
+def run(
+    images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
+) -> None:
     """The whole pipeline on an image folder (so far: features, then matching)."""
     from mvs_cli.stages import features as features_stage
     from mvs_cli.stages import match as match_stage

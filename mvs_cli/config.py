@@ -204,24 +204,33 @@ def _validate(cfg: PipelineConfig, source: str) -> None:
     checks = [
         (f.max_image_size_px >= 64, "features.max_image_size_px", f.max_image_size_px, ">= 64"),
         (f.max_num_features >= 16, "features.max_num_features", f.max_num_features, ">= 16"),
-        (f.camera_model in CAMERA_MODELS, "features.camera_model", f.camera_model,
-         "one of " + ", ".join(CAMERA_MODELS)),
-        (f.default_focal_factor > 0, "features.default_focal_factor", f.default_focal_factor,
-         "> 0"),
-        (f.sensor_width_mm is None or f.sensor_width_mm > 0, "features.sensor_width_mm",
-         f.sensor_width_mm, "> 0"),
+        (
+            f.camera_model in CAMERA_MODELS,
+            "features.camera_model",
+            f.camera_model,
+            "one of " + ", ".join(CAMERA_MODELS),
+        ),
+        (
+            f.default_focal_factor > 0,
+            "features.default_focal_factor",
+            f.default_focal_factor,
+            "> 0",
+        ),
+        (
+            f.sensor_width_mm is None or f.sensor_width_mm > 0,
+            "features.sensor_width_mm",
+            f.sensor_width_mm,
+            "> 0",
+        ),
         (f.peak_threshold > 0, "features.peak_threshold", f.peak_threshold, "> 0"),
         (0 < m.max_ratio <= 1, "match.max_ratio", m.max_ratio, "in (0, 1]"),
         (m.max_distance > 0, "match.max_distance", m.max_distance, "> 0"),
         (m.sequential_overlap >= 1, "match.sequential_overlap", m.sequential_overlap, ">= 1"),
-        (m.retrieval_num_images >= 1, "match.retrieval_num_images", m.retrieval_num_images,
-         ">= 1"),
-        (m.retrieval_num_words >= 16, "match.retrieval_num_words", m.retrieval_num_words,
-         ">= 16"),
+        (m.retrieval_num_images >= 1, "match.retrieval_num_images", m.retrieval_num_images, ">= 1"),
+        (m.retrieval_num_words >= 16, "match.retrieval_num_words", m.retrieval_num_words, ">= 16"),
         (m.min_num_inliers >= 5, "match.min_num_inliers", m.min_num_inliers, ">= 5"),
         (m.max_error_px > 0, "match.max_error_px", m.max_error_px, "> 0"),
-        (0 < m.ransac_confidence < 1, "match.ransac_confidence", m.ransac_confidence,
-         "in (0, 1)"),
+        (0 < m.ransac_confidence < 1, "match.ransac_confidence", m.ransac_confidence, "in (0, 1)"),
     ]
     for ok, key, value, rule in checks:
         if not ok:
@@ -264,9 +273,7 @@ def load_config(
     if config_file is not None:
         cfg = _apply(cfg, _read_yaml(Path(config_file), "--config"), str(config_file))
     if overrides:
-        given = {
-            s: {k: v for k, v in kv.items() if v is not None} for s, kv in overrides.items()
-        }
+        given = {s: {k: v for k, v in kv.items() if v is not None} for s, kv in overrides.items()}
         cfg = _apply(cfg, {s: kv for s, kv in given.items() if kv}, "command-line option")
     return cfg
 

@@ -46,8 +46,10 @@ def write_image(
     if keypoints.ndim != 2 or keypoints.shape[1] not in (2, 4, 6):
         raise ValueError(f"{keypoints.shape=} but expected (N, 4).")
     if descriptors_u8.shape[0] != keypoints.shape[0] or descriptors_u8.dtype != np.uint8:
-        raise ValueError(f"{descriptors_u8.shape=} {descriptors_u8.dtype=} for {len(keypoints)} "
-                         "keypoints; expected (N, 128) uint8.")
+        raise ValueError(
+            f"{descriptors_u8.shape=} {descriptors_u8.dtype=} for {len(keypoints)} "
+            "keypoints; expected (N, 128) uint8."
+        )
     image = pycolmap.Image(name=name, camera_id=camera_id, image_id=image_id)
     db.write_image(image, use_image_id=True)
     frame = pycolmap.Frame()
@@ -58,8 +60,9 @@ def write_image(
     db.write_keypoints(image_id, np.ascontiguousarray(keypoints, dtype=np.float32))
     db.write_descriptors(
         image_id,
-        pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT,
-                                    np.ascontiguousarray(descriptors_u8)),
+        pycolmap.FeatureDescriptors(
+            pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(descriptors_u8)
+        ),
     )
 
 

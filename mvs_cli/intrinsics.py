@@ -107,8 +107,7 @@ def group_cameras(images: list[ImageInfo], cfg: FeaturesConfig) -> list[CameraGr
         if cfg.camera_mode is CameraMode.PER_IMAGE:
             return (im.name,)
         e = im.exif
-        return (im.width_px, im.height_px, e.make, e.model, e.focal_length_mm,
-                e.focal_length_35mm)
+        return (im.width_px, im.height_px, e.make, e.model, e.focal_length_mm, e.focal_length_35mm)
 
     groups: dict[tuple, list[ImageInfo]] = {}
     for im in images:
@@ -119,8 +118,9 @@ def group_cameras(images: list[ImageInfo], cfg: FeaturesConfig) -> list[CameraGr
         first = members[0]
         w, h = first.width_px, first.height_px
         prior = focal_prior(w, h, first.exif, cfg)
-        cam = pycolmap.Camera.create_from_model_name(camera_id, cfg.camera_model,
-                                                     prior.focal_px, w, h)
+        cam = pycolmap.Camera.create_from_model_name(
+            camera_id, cfg.camera_model, prior.focal_px, w, h
+        )
         source = prior.source
         if cfg.camera_params is not None:
             cam.params = list(cfg.camera_params)

@@ -41,8 +41,9 @@ def planar_views(n: int, size: tuple[int, int] = (480, 360), seed: int = 0) -> l
     views = []
     for i in range(n):
         cx, cy = 512 + 30 * i, 512 + 10 * np.sin(i)
-        src = np.float32([[cx - 300, cy - 220], [cx + 300, cy - 220], [cx + 300, cy + 220],
-                          [cx - 300, cy + 220]])
+        src = np.float32(
+            [[cx - 300, cy - 220], [cx + 300, cy - 220], [cx + 300, cy + 220], [cx - 300, cy + 220]]
+        )
         src += rng.uniform(-25, 25, src.shape).astype(np.float32)
         dst = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
         H = cv2.getPerspectiveTransform(src, dst)

@@ -5,8 +5,9 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from conftest import planar_views, write_views
 from mvs_cli.cli import cli
+
+from conftest import planar_views, write_views
 
 
 def invoke(*args: str):
@@ -76,8 +77,7 @@ def test_fewer_than_two_readable(tmp_path: Path, images: Path):
         ("trunc.jpg", None, "cannot be decoded"),
     ],
 )
-def test_bad_files_are_skipped_with_a_warning(tmp_path: Path, images: Path, name, content,
-                                              reason):
+def test_bad_files_are_skipped_with_a_warning(tmp_path: Path, images: Path, name, content, reason):
     if content is None:  # a truncated JPEG: valid header, data cut short
         (p,) = write_views(tmp_path / "j", planar_views(1, (240, 180)), suffix=".jpg")
         content = p.read_bytes()[:800]
@@ -116,8 +116,15 @@ def test_workspace_not_writable(tmp_path: Path, images: Path):
 
 
 def test_bad_options_name_the_option(tmp_path: Path, images: Path):
-    res = invoke("features", images, tmp_path / "ws", "--camera-model", "PINHOLE",
-                 "--camera-params", "500,500,120")
+    res = invoke(
+        "features",
+        images,
+        tmp_path / "ws",
+        "--camera-model",
+        "PINHOLE",
+        "--camera-params",
+        "500,500,120",
+    )
     assert res.exit_code == 2 and "--camera-params: PINHOLE takes 4 values" in error_line(res)
     res = invoke("features", images, tmp_path / "ws", "--camera-params", "a,b")
     assert res.exit_code == 2 and "features.camera_params" in error_line(res)

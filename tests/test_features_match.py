@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
-from conftest import planar_views, write_views
 
 from mvs_cli.config import Extractor, MatchStrategy, load_config
 from mvs_cli.database import open_database, verified_pairs
@@ -15,6 +14,8 @@ from mvs_cli.errors import ImageFolderError
 from mvs_cli.stages import features, match
 from mvs_cli.stages.features import descriptors_to_u8, root_sift
 from mvs_cli.workspace import Workspace
+
+from conftest import planar_views, write_views
 
 CFG = load_config()
 
@@ -26,7 +27,7 @@ def test_root_sift_is_unit_norm_and_u8_conversion():
     assert np.allclose(r**2 * np.abs(d).sum(1, keepdims=True), d, rtol=1e-4)
     u8 = descriptors_to_u8(r)
     assert u8.dtype == np.uint8 and u8.max() <= 255
-    assert descriptors_to_u8(np.array([[0.1, 0.6]]) ).tolist() == [[51, 255]]
+    assert descriptors_to_u8(np.array([[0.1, 0.6]])).tolist() == [[51, 255]]
 
 
 @pytest.fixture(scope="module")
@@ -75,9 +76,11 @@ def test_verified_geometry_is_the_plane(matched_ws):
     p = np.c_[k1[m[:, 0]], np.ones(len(m))] @ H.T
     err = np.linalg.norm(p[:, :2] / p[:, 2:] - k2[m[:, 1]], axis=1)
     assert np.median(err) < 1.0
-    assert g.config in (pycolmap.TwoViewGeometryConfiguration.PLANAR,
-                        pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC,
-                        pycolmap.TwoViewGeometryConfiguration.PANORAMIC)
+    assert g.config in (
+        pycolmap.TwoViewGeometryConfiguration.PLANAR,
+        pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC,
+        pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
+    )
 
 
 def test_rerun_is_skipped_unless_inputs_or_settings_change(matched_ws):
@@ -114,8 +117,9 @@ def test_other_strategies(tmp_path: Path, strategy: MatchStrategy):
     write_views(images, planar_views(6, (320, 240)))
     ws = Workspace(tmp_path / "ws")
     features.run(images, ws, CFG.features)
-    cfg = dataclasses.replace(CFG.match, strategy=strategy, sequential_overlap=2,
-                              retrieval_num_images=2)
+    cfg = dataclasses.replace(
+        CFG.match, strategy=strategy, sequential_overlap=2, retrieval_num_images=2
+    )
     res = match.run(ws, cfg)
     pairs = verified_pairs(ws.database_path)
     assert res.counts["verified_pairs"] == len(pairs)

@@ -2,7 +2,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import planar_views, write_views
 from PIL import Image
 
 from mvs_cli.errors import ImageFolderError
@@ -13,10 +12,18 @@ from mvs_cli.images import (
     scan_images,
 )
 
+from conftest import planar_views, write_views
 
-def _jpeg_with_exif(path: Path, rgb: np.ndarray, orientation: int = 1, focal35: float | None = None,
-                    focal_mm: float | None = None, make: str | None = None,
-                    model: str | None = None) -> None:
+
+def _jpeg_with_exif(
+    path: Path,
+    rgb: np.ndarray,
+    orientation: int = 1,
+    focal35: float | None = None,
+    focal_mm: float | None = None,
+    make: str | None = None,
+    model: str | None = None,
+) -> None:
     exif = Image.Exif()
     exif[0x0112] = orientation
     if make:
@@ -64,8 +71,12 @@ def test_scan_folder_errors(tmp_path: Path, case: str):
     elif case == "one":
         write_views(folder, planar_views(1, (160, 120)))
         (folder / "bad.jpg").write_bytes(b"")
-    patterns = {"missing": "does not exist", "file": "is not a folder", "empty": "is empty",
-                "one": r"has 1 readable image\(s\), at least 2 are needed; skipped: bad.jpg"}
+    patterns = {
+        "missing": "does not exist",
+        "file": "is not a folder",
+        "empty": "is empty",
+        "one": r"has 1 readable image\(s\), at least 2 are needed; skipped: bad.jpg",
+    }
     with pytest.raises(ImageFolderError, match=patterns[case]):
         scan_images(folder)
 

@@ -39,8 +39,12 @@ def test_default_focal():
 
 def test_auto_groups_by_size_and_exif():
     a = ExifCamera(make="A", model="1", focal_length_35mm=28)
-    imgs = [_img("1", 640, 480, a), _img("2", 640, 480, a), _img("3", 640, 480),
-            _img("4", 800, 600, a)]
+    imgs = [
+        _img("1", 640, 480, a),
+        _img("2", 640, 480, a),
+        _img("3", 640, 480),
+        _img("4", 800, 600, a),
+    ]
     groups = group_cameras(imgs, CFG)
     assert [g.image_names for g in groups] == [("1", "2"), ("3",), ("4",)]
     assert [g.camera.camera_id for g in groups] == [1, 2, 3]

@@ -97,8 +97,7 @@ class _Extractor:
 
 def input_hash(image_dir: Path, images: list[ImageInfo]) -> str:
     return hash_items(
-        [str(Path(image_dir).resolve())]
-        + [(im.name, im.file_size, im.mtime_ns) for im in images]
+        [str(Path(image_dir).resolve())] + [(im.name, im.file_size, im.mtime_ns) for im in images]
     )
 
 
@@ -146,8 +145,13 @@ def run(image_dir: Path, ws: Workspace, cfg: FeaturesConfig, force: bool = False
         tmp_db.unlink()  # pycolmap creates the file itself
         with open_database(tmp_db) as db, ThreadPoolExecutor(_threads(cfg.num_threads)) as pool:
             results = pool.map(work, scan.images)
-            bar = tqdm(results, total=len(scan.images), desc="features", unit="img",
-                       disable=progress_enabled())
+            bar = tqdm(
+                results,
+                total=len(scan.images),
+                desc="features",
+                unit="img",
+                disable=progress_enabled(),
+            )
             image_id = 0
             for res in bar:
                 if isinstance(res, UnreadableImageError):
@@ -215,6 +219,9 @@ def run(image_dir: Path, ws: Workspace, cfg: FeaturesConfig, force: bool = False
     )
     log.info(
         "features: %d images, %d cameras, %.0f keypoints per image (%.1f s)",
-        counts["images"], counts["cameras"], counts["keypoints_mean"], wall,
+        counts["images"],
+        counts["cameras"],
+        counts["keypoints_mean"],
+        wall,
     )
     return StageResult(STAGE, False, wall, counts, (ws.database_path,), tuple(warnings))

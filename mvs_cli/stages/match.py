@@ -71,9 +71,7 @@ def build_vocab_tree(ws: Workspace, db_path, cfg: MatchConfig) -> tuple[int, int
     opts.num_visual_words = words
     opts.num_threads = cfg.num_threads
     pycolmap.set_random_seed(cfg.seed)
-    index.build(
-        opts, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, train)
-    )
+    index.build(opts, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, train))
     with atomic_path(ws.vocab_tree_path) as tmp:
         index.write(str(tmp))
     return words, len(train)
@@ -105,8 +103,9 @@ def run(ws: Workspace, cfg: MatchConfig, force: bool = False) -> StageResult:
             db.clear_matches()
             db.clear_two_view_geometries()
         if cfg.strategy is MatchStrategy.EXHAUSTIVE:
-            pycolmap.match_exhaustive(str(tmp_db), mopts, pycolmap.ExhaustivePairingOptions(),
-                                      vopts, pycolmap.Device.cpu)
+            pycolmap.match_exhaustive(
+                str(tmp_db), mopts, pycolmap.ExhaustivePairingOptions(), vopts, pycolmap.Device.cpu
+            )
         elif cfg.strategy is MatchStrategy.SEQUENTIAL:
             popts = pycolmap.SequentialPairingOptions()
             popts.overlap = cfg.sequential_overlap
@@ -138,14 +137,21 @@ def run(ws: Workspace, cfg: MatchConfig, force: bool = False) -> StageResult:
     }
     if summary.images_without_verified_pair:
         names = ", ".join(summary.images_without_verified_pair[:10])
-        log.warning("match: no verified pair for %d image(s): %s",
-                    len(summary.images_without_verified_pair), names)
+        log.warning(
+            "match: no verified pair for %d image(s): %s",
+            len(summary.images_without_verified_pair),
+            names,
+        )
     extra["unmatched_images"] = list(summary.images_without_verified_pair)
     wall = time.perf_counter() - t0
     ws.record_stage(
-        StageRecord(STAGE, to_plain(cfg), h_cfg, h_in, [ws.database_path.name], wall, counts,
-                    extra)
+        StageRecord(STAGE, to_plain(cfg), h_cfg, h_in, [ws.database_path.name], wall, counts, extra)
     )
-    log.info("match (%s): %d verified pairs of %d matched (%.1f s)", cfg.strategy.value,
-             counts["verified_pairs"], counts["matched_pairs"], wall)
+    log.info(
+        "match (%s): %d verified pairs of %d matched (%.1f s)",
+        cfg.strategy.value,
+        counts["verified_pairs"],
+        counts["matched_pairs"],
+        wall,
+    )
     return StageResult(STAGE, False, wall, counts, (ws.database_path,))
