@@ -43,6 +43,9 @@ class UnreadableImageError(Exception):
         self.name = name
         self.reason = reason
 
+    def __reduce__(self):  # picklable across the extraction process pool
+        return (type(self), (self.name, self.reason))
+
 
 @dataclass(frozen=True)
 class ExifCamera:

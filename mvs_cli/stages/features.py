@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import multiprocessing
 import os
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -95,6 +99,49 @@ class _Extractor:
         return kp, descriptors_to_u8(desc)
 
 
+ExtractResult = tuple[ImageInfo, np.ndarray, np.ndarray] | UnreadableImageError
+_worker: dict[str, Any] = {}
+
+
+def _init_worker(cfg: FeaturesConfig) -> None:
+    _worker["cfg"], _worker["extractor"] = cfg, _Extractor(cfg)
+
+
+def _extract_one(info: ImageInfo) -> ExtractResult:
+    """Decode one image at the processing size and extract its features; keypoints are
+    returned in pixels of the image as displayed (original size)."""
+    cfg: FeaturesConfig = _worker["cfg"]
+    try:
+        gray = load_image(info, cfg.max_image_size_px, gray=True)
+    except UnreadableImageError as e:
+        return e
+    kp, desc = _worker["extractor"](gray)
+    sx, sy = info.width_px / gray.shape[1], info.height_px / gray.shape[0]
+    kp = kp.copy()
+    kp[:, 0] *= sx
+    kp[:, 1] *= sy
+    kp[:, 2] *= 0.5 * (sx + sy)
+    return info, kp, desc
+
+
+@contextlib.contextmanager
+def _extraction(
+    cfg: FeaturesConfig, num_images: int
+) -> Iterator[Callable[[list[ImageInfo]], Iterator[ExtractResult]]]:
+    """A function mapping images to extraction results in order: in this process for one
+    worker, else in a process pool (pycolmap's SIFT holds the GIL, so threads do not help)."""
+    workers = min(_threads(cfg.num_threads), num_images)
+    if workers <= 1:
+        _init_worker(cfg)
+        yield lambda images: map(_extract_one, images)
+        return
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(
+        workers, multiprocessing.get_context(method), _init_worker, (cfg,)
+    ) as pool:
+        yield lambda images: pool.map(_extract_one, images)
+
+
 def input_hash(image_dir: Path, images: list[ImageInfo]) -> str:
     return hash_items(
         [str(Path(image_dir).resolve())] + [(im.name, im.file_size, im.mtime_ns) for im in images]
@@ -123,28 +170,13 @@ def run(image_dir: Path, ws: Workspace, cfg: FeaturesConfig, force: bool = False
         return StageResult(STAGE, True, 0.0, rec.get("counts", {}), (ws.database_path,))
 
     camera_of = {name: g for g in groups for name in g.image_names}
-    extractor = _Extractor(cfg)
-
-    def work(info: ImageInfo) -> tuple[ImageInfo, np.ndarray, np.ndarray] | UnreadableImageError:
-        try:
-            gray = load_image(info, cfg.max_image_size_px, gray=True)
-        except UnreadableImageError as e:
-            return e
-        kp, desc = extractor(gray)
-        sx, sy = info.width_px / gray.shape[1], info.height_px / gray.shape[0]
-        kp = kp.copy()
-        kp[:, 0] *= sx
-        kp[:, 1] *= sy
-        kp[:, 2] *= 0.5 * (sx + sy)
-        return info, kp, desc
 
     per_image: dict[str, int] = {}
     written_cameras: set[int] = set()
-    ws.invalidate("match")
     with atomic_path(ws.database_path) as tmp_db, colmap_log(ws, STAGE):
         tmp_db.unlink()  # pycolmap creates the file itself
-        with open_database(tmp_db) as db, ThreadPoolExecutor(_threads(cfg.num_threads)) as pool:
-            results = pool.map(work, scan.images)
+        with open_database(tmp_db) as db, _extraction(cfg, len(scan.images)) as extract:
+            results = extract(scan.images)
             bar = tqdm(
                 results,
                 total=len(scan.images),
@@ -174,6 +206,7 @@ def run(image_dir: Path, ws: Workspace, cfg: FeaturesConfig, force: bool = False
                 "are needed"
             )
 
+    ws.invalidate("match")  # the new database holds no matches
     counts_kp = np.array(list(per_image.values()))
     used = [g for g in groups if g.camera.camera_id in written_cameras]
     counts = {
