@@ -274,9 +274,9 @@ def sample(name: str | None, directory: Path | None, list_: bool, force: bool) -
     if name is None or directory is None:
         raise click.UsageError("give NAME and DIR (see `mvs sample --list`)")
     s = write_scene(name, directory, force=force)
+    how = "already there, kept" if s.reused else f"{s.wall_time_s:.1f} s"
     click.echo(
-        f"sample: {s.name}: {s.num_views} views {s.width_px}x{s.height_px} in {s.out_dir} "
-        f"({s.wall_time_s:.1f} s)"
+        f"sample: {s.name}: {s.num_views} views {s.width_px}x{s.height_px} in {s.out_dir} ({how})"
     )
 
 
