@@ -151,12 +151,12 @@ class SceneSpec:
 
 
 def _textures() -> dict[str, TextureSpec]:
-    photo = {"detail_repeat": 3.0, "detail_strength": 0.22}
+    photo = {"detail_repeat": 1.0, "detail_strength": 0.22}
     return {
         "ground": TextureSpec(
             GROUND_MOSAIC,
-            detail_repeat=16.0,
-            detail_strength=0.15,
+            detail_repeat=1.0,
+            detail_strength=0.3,
             mosaic_crop_px=128,
             mosaic_contrast=0.25,
         ),
@@ -167,9 +167,9 @@ def _textures() -> dict[str, TextureSpec]:
         "hubble": TextureSpec("hubble_deep_field", tint=(1.4, 1.4, 1.4), **photo),
         "ihc": TextureSpec("immunohistochemistry", **photo),
         "camera": TextureSpec("camera", tint=(0.95, 0.9, 0.8), **photo),
-        "brick": TextureSpec("brick", tint=(0.95, 0.62, 0.48), detail_repeat=4.0),
-        "grass": TextureSpec("grass", tint=(0.62, 0.85, 0.50), detail_repeat=2.0),
-        "gravel": TextureSpec("gravel", tint=(0.90, 0.88, 0.80), detail_repeat=2.0),
+        "brick": TextureSpec("brick", tint=(0.95, 0.62, 0.48), detail_repeat=1.0),
+        "grass": TextureSpec("grass", tint=(0.62, 0.85, 0.50), detail_repeat=1.0),
+        "gravel": TextureSpec("gravel", tint=(0.90, 0.88, 0.80), detail_repeat=1.0),
     }
 
 
@@ -184,15 +184,15 @@ def _scene_still_life() -> SceneSpec:
             28.0,
             ("astronaut", "coffee", "chelsea", "rocket", "ihc", "gravel"),
         ),
-        ObjectSpec("sphere", "sphere", (0.38,), (0.62, 0.38, 0.38), 15.0, ("coffee",), (2.0, 1.0)),
+        ObjectSpec("sphere", "sphere", (0.38,), (0.62, 0.38, 0.38), 15.0, ("coffee",), (1.0, 1.0)),
         ObjectSpec(
             "cylinder",
             "cylinder",
             (0.22, 0.95),
             (0.3, -0.55, 0.0),
             0.0,
-            ("brick", "gravel"),
-            (2.0, 1.5),
+            ("camera", "gravel"),
+            (1.0, 1.0),
         ),
         ObjectSpec(
             "wedge", "wedge", (0.8, 0.6, 0.42), (-0.6, -0.6, 0.0), -35.0, ("chelsea", "grass")

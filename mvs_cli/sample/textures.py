@@ -6,8 +6,8 @@ map ``u`` to columns and ``v`` to rows, ``(0, 0)`` is the top-left corner of the
 and ``(1, 1)`` the bottom-right corner of the bottom-right one; outside [0, 1) the texture
 repeats.
 
-An optional *detail* layer (a grey photo, normalised to mean 1) is multiplied in at a higher
-repeat rate so that every surface has texture at pixel scale, also where the photo is flat.
+An optional *detail* layer (seeded non-repeating noise, see :func:`detail_layer`) is multiplied
+in so that every surface has texture at pixel scale, also where the photo is flat.
 
 Only images bundled in scikit-image's wheel are used (no download).
 """
@@ -193,10 +193,23 @@ def ground_mosaic(
     return np.clip(out, 0.0, 1.0)
 
 
-def detail_layer() -> Float32Array:
-    """The grey detail layer: scikit-image's gravel, zero mean, unit standard deviation."""
-    g = load_photo("gravel")
-    return ((g - g.mean()) / g.std()).astype(np.float32)
+def detail_layer(size_px: int = 4096, seed: int = 7) -> Float32Array:
+    """The grey detail layer: seeded multi-octave noise, zero mean, unit standard deviation.
+
+    It never repeats within the texture, so surfaces sampling it once (``detail_repeat`` 1)
+    carry no repeated patterns that would make tie points match in the wrong place (a tiled
+    photo did: 13 % of the verified pairs of ``still_life`` were wrong).
+    """
+    rng = np.random.default_rng(seed)
+    out = np.zeros((size_px, size_px), np.float32)
+    cells = 8
+    while cells <= size_px // 2:
+        octave = rng.normal(0.0, 1.0, (cells, cells)).astype(np.float32)
+        out += cv2.resize(octave, (size_px, size_px), interpolation=cv2.INTER_CUBIC) * (
+            cells / size_px
+        ) ** 0.35
+        cells *= 2
+    return ((out - out.mean()) / out.std()).astype(np.float32)
 
 
 def make_texture(spec: TextureSpec, seed: int) -> MipTexture:

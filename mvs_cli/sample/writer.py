@@ -40,7 +40,7 @@ logger = logging.getLogger(__name__)
 
 GENERATOR = "mvs_cli.sample"
 FORMAT_VERSION = 1
-RENDERER_VERSION = 1  # bump when the rendered pixels change for the same parameters
+RENDERER_VERSION = 2  # bump when the rendered pixels change for the same parameters
 SCENE_JSON = "scene.json"
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed timestamp inside .npz files (determinism)
 
