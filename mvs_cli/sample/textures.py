@@ -205,9 +205,10 @@ def detail_layer(size_px: int = 4096, seed: int = 7) -> Float32Array:
     cells = 8
     while cells <= size_px // 2:
         octave = rng.normal(0.0, 1.0, (cells, cells)).astype(np.float32)
-        out += cv2.resize(octave, (size_px, size_px), interpolation=cv2.INTER_CUBIC) * (
-            cells / size_px
-        ) ** 0.35
+        out += (
+            cv2.resize(octave, (size_px, size_px), interpolation=cv2.INTER_CUBIC)
+            * (cells / size_px) ** 0.35
+        )
         cells *= 2
     return ((out - out.mean()) / out.std()).astype(np.float32)
 
