@@ -250,7 +250,7 @@ def run(image_dir: Path, ws: Workspace, cfg: FeaturesConfig, force: bool = False
             },
         )
     )
-    log.info(
+    log.debug(
         "features: %d images, %d cameras, %.0f keypoints per image (%.1f s)",
         counts["images"],
         counts["cameras"],

@@ -147,7 +147,7 @@ def run(ws: Workspace, cfg: MatchConfig, force: bool = False) -> StageResult:
     ws.record_stage(
         StageRecord(STAGE, to_plain(cfg), h_cfg, h_in, [ws.database_path.name], wall, counts, extra)
     )
-    log.info(
+    log.debug(
         "match (%s): %d verified pairs of %d matched (%.1f s)",
         cfg.strategy.value,
         counts["verified_pairs"],
