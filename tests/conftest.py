@@ -67,3 +67,13 @@ def planar_dir(tmp_path: Path) -> Path:
     folder = tmp_path / "images"
     write_views(folder, planar_views(4))
     return folder
+
+
+@pytest.fixture(scope="session")
+def still_life(tmp_path_factory) -> Path:
+    """The default sample scene, rendered once per test session (about 20 s)."""
+    from mvs_cli.sample import DEFAULT_SCENE, write_scene
+
+    out = tmp_path_factory.mktemp("sample") / DEFAULT_SCENE
+    write_scene(DEFAULT_SCENE, out)
+    return out
