@@ -1,3 +1,4 @@
 # The default preset: the dataclass defaults in mvs_cli/config.py apply; overrides only.
 features: {}
 match: {}
+sfm: {}

@@ -22,6 +22,7 @@ from mvs_cli.config import (
     Extractor,
     MatchStrategy,
     PipelineConfig,
+    SfmEngine,
     describe,
     load_config,
 )
@@ -180,6 +181,7 @@ def _resolve(preset: str, config_file: Path | None, **flags: Any) -> PipelineCon
                 "camera_mode": flags.get("camera_mode"),
                 "sensor_width_mm": flags.get("sensor_width_mm"),
             },
+            "sfm": {"engine": flags.get("engine"), "seed": flags.get("seed")},
             "match": {
                 "strategy": flags.get("strategy"),
                 "sequential_overlap": flags.get("overlap"),
@@ -230,6 +232,39 @@ def match(
 
     cfg = _resolve(preset, config_file, **flags)
     _report(stage.run(Workspace(workspace), cfg.match, force=force))
+
+
+@cli.command(short_help="Orientation: camera poses, intrinsics and sparse points.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@click.option(
+    "--engine",
+    type=click.Choice([e.value for e in SfmEngine]),
+    help="native (ours, default) or pycolmap (COLMAP's mapper).",
+)
+@click.option(
+    "--known-poses",
+    type=click.Path(path_type=Path),
+    help="COLMAP model (text or binary) whose cameras and poses are kept fixed; "
+    "only points are triangulated.",
+)
+@click.option("--seed", type=int, help="Random seed (deterministic runs).")
+@_config_options
+@_force_option
+def sfm(
+    workspace: Path,
+    engine: str | None,
+    known_poses: Path | None,
+    seed: int | None,
+    preset: str,
+    config_file: Path | None,
+    force: bool,
+) -> None:
+    """Orientation by incremental structure from motion into WS/sparse/<engine>/<k>/."""
+    from mvs_cli.stages import sfm as stage
+    from mvs_cli.workspace import Workspace
+
+    cfg = _resolve(preset, config_file, engine=engine, seed=seed)
+    _report(stage.run(Workspace(workspace), cfg.sfm, force=force, known_poses=known_poses))
 
 
 @cli.command(short_help="Run the whole pipeline on an image folder.")

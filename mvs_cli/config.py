@@ -119,12 +119,48 @@ class MatchConfig:
     num_threads: int = _f(-1, "matching threads, -1 = all cores")
 
 
+class SfmEngine(enum.StrEnum):
+    NATIVE = "native"
+    PYCOLMAP = "pycolmap"
+
+
+@dataclass(frozen=True, kw_only=True)
+class SfmConfig:
+    """Orientation: incremental structure from motion (camera poses, intrinsics, points)."""
+
+    engine: SfmEngine = _f(SfmEngine.NATIVE, "native (ours) or pycolmap (the reference)")
+    seed: int = _f(0, "random seed of every RANSAC (deterministic runs)")
+    min_num_matches: int = _f(15, "pairs with fewer verified inliers are ignored, count")
+    init_min_num_inliers: int = _f(100, "initial pair: least verified inliers, count")
+    init_min_tri_angle_deg: float = _f(16.0, "initial pair: median triangulation angle, deg")
+    init_max_pairs: int = _f(50, "initial pair: candidates tried before relaxing, count")
+    abs_pose_max_error_px: float = _f(12.0, "registration: RANSAC reprojection threshold, px")
+    abs_pose_min_num_inliers: int = _f(30, "registration: least 2D-3D inliers, count")
+    abs_pose_min_inlier_ratio: float = _f(0.25, "registration: least inlier fraction")
+    max_reg_trials: int = _f(2, "registration attempts per image between model growths, count")
+    tri_min_angle_deg: float = _f(1.5, "triangulation: least angle between two rays, deg")
+    max_reproj_error_px: float = _f(4.0, "observations above this reprojection error drop, px")
+    local_ba_num_images: int = _f(6, "local bundle adjustment: neighbours of a new image, count")
+    global_ba_ratio: float = _f(1.1, "global bundle adjustment when the model grew by this ratio")
+    ba_max_iterations: int = _f(50, "bundle adjustment: most solver iterations, count")
+    ba_function_tolerance: float = _f(1e-6, "bundle adjustment: stop at this relative cost change")
+    ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale, px")
+    refine_focal_length: bool = _f(True, "refine focal lengths (unless intrinsics were given)")
+    refine_principal_point: bool = _f(False, "refine principal points")
+    refine_extra_params: bool = _f(True, "refine distortion (unless intrinsics were given)")
+    refine_given_intrinsics: bool = _f(False, "refine intrinsics given to `mvs features` too")
+    min_model_size: int = _f(3, "smaller models are dropped, images")
+    multiple_models: bool = _f(True, "reconstruct disconnected image groups as more models")
+    num_threads: int = _f(-1, "solver threads, -1 = all cores")
+
+
 @dataclass(frozen=True, kw_only=True)
 class PipelineConfig:
     """Every stage's configuration, one section per stage."""
 
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
+    sfm: SfmConfig = field(default_factory=SfmConfig)
 
 
 SECTIONS: dict[str, type] = typing.get_type_hints(PipelineConfig)

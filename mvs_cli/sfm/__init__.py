@@ -1,0 +1,2 @@
+"""Orientation: our incremental structure from motion (``native``) and helpers shared with the
+``pycolmap`` reference engine."""

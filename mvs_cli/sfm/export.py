@@ -1,0 +1,82 @@
+"""Turning a mapper :class:`~mvs_cli.sfm.mapper.Model` into a COLMAP model on disk."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from mvs_cli.images import ImageInfo, UnreadableImageError, load_image
+from mvs_cli.sfm.data import MatchGraph
+from mvs_cli.sfm.geometry import to_rigid
+from mvs_cli.sfm.mapper import Model
+
+
+def to_reconstruction(
+    graph: MatchGraph, model: Model, image_infos: dict[str, ImageInfo] | None = None
+) -> pycolmap.Reconstruction:
+    """A pycolmap.Reconstruction with the model's cameras, registered images (with all their
+    keypoints as points2D) and triangulated points with their inlier observations.
+
+    Point colours are the mean RGB at the observations when ``image_infos`` (name -> info)
+    lets the images be read; else grey.
+    """
+    rec = pycolmap.Reconstruction()
+    images = sorted(model.poses)
+    for cid in sorted({graph.camera_of[i] for i in images}):
+        rec.add_camera_with_trivial_rig(model.cameras[cid])
+    for i in images:
+        im = pycolmap.Image(
+            name=graph.names[i],
+            keypoints=graph.keypoints[i],
+            camera_id=graph.camera_of[i],
+            image_id=i,
+        )
+        rec.add_image_with_trivial_frame(im, to_rigid(model.poses[i]))
+    g_all = np.flatnonzero(model.inlier & (graph.track_of >= 0))
+    g_all = g_all[model.triangulated[graph.track_of[g_all]]]
+    g_all = g_all[np.isin(graph.image_of[g_all], images)]
+    g_all = g_all[np.argsort(graph.track_of[g_all], kind="stable")]
+    tracks = graph.track_of[g_all]
+    colors = _colors(graph, g_all, tracks, image_infos)
+    bounds = np.flatnonzero(np.diff(tracks)) + 1
+    for s, e in zip(np.r_[0, bounds], np.r_[bounds, len(g_all)], strict=True):
+        if e - s < 2:
+            continue
+        track = pycolmap.Track()
+        for g in g_all[s:e]:
+            track.add_element(int(graph.image_of[g]), int(graph.kp_of[g]))
+        t = int(tracks[s])
+        rec.add_point3D(model.X[t], track, colors.get(t, np.full(3, 128, np.uint8)))
+    return rec
+
+
+def _colors(
+    graph: MatchGraph, g_idx: np.ndarray, tracks: np.ndarray, infos: dict[str, ImageInfo] | None
+) -> dict[int, np.ndarray]:
+    if not infos or len(g_idx) == 0:
+        return {}
+    acc = np.zeros((graph.num_tracks, 3))
+    cnt = np.zeros(graph.num_tracks)
+    for image_id in np.unique(graph.image_of[g_idx]):
+        info = infos.get(graph.names[int(image_id)])
+        if info is None:
+            continue
+        try:
+            rgb = load_image(info, gray=False)
+        except UnreadableImageError:
+            continue
+        sel = graph.image_of[g_idx] == image_id
+        xy = graph.keypoints[int(image_id)][graph.kp_of[g_idx[sel]]]
+        col = np.clip((xy - 0.5).round().astype(int), 0, [rgb.shape[1] - 1, rgb.shape[0] - 1])
+        np.add.at(acc, tracks[sel], rgb[col[:, 1], col[:, 0]])
+        np.add.at(cnt, tracks[sel], 1)
+    have = np.flatnonzero(cnt)
+    mean = (acc[have] / cnt[have, None]).round().astype(np.uint8)
+    return {int(t): c for t, c in zip(have, mean, strict=True)}
+
+
+def write_model(rec: pycolmap.Reconstruction, folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    rec.write_binary(str(folder))

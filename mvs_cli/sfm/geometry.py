@@ -1,0 +1,118 @@
+"""Vectorised multi-view geometry for the SfM engine.
+
+Poses are ``cam_from_world`` as 3 x 4 arrays ``[R | t]`` (x_cam = R x_world + t); camera
+centres ``c = -R^T t``. Pixel coordinates follow COLMAP (top-left pixel centre at 0.5, 0.5).
+Angles are in radians unless a name says ``_deg``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+
+
+def centre(pose: np.ndarray) -> np.ndarray:
+    """Camera centre in world coordinates of a 3 x 4 ``cam_from_world``."""
+    return -pose[:, :3].T @ pose[:, 3]
+
+
+def to_rigid(pose: np.ndarray) -> pycolmap.Rigid3d:
+    return pycolmap.Rigid3d(np.ascontiguousarray(pose, dtype=np.float64))
+
+
+def from_rigid(rigid: pycolmap.Rigid3d) -> np.ndarray:
+    return np.asarray(rigid.matrix(), dtype=np.float64).copy()
+
+
+def rotation_angle(R: np.ndarray) -> np.ndarray:
+    """Angle (rad) of rotation matrices (..., 3, 3)."""
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def world_rays(pose: np.ndarray, camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
+    """Unit ray directions in world coordinates through pixels ``xy`` (N, 2) -> (N, 3)."""
+    rays_cam = camera.cam_ray_from_img(np.ascontiguousarray(xy, dtype=np.float64))
+    return rays_cam @ pose[:, :3]  # R^T d for each row
+
+
+def project(
+    pose: np.ndarray, camera: pycolmap.Camera, X: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Project world points (N, 3): (pixels (N, 2), depth z in the camera (N,))."""
+    Xc = X @ pose[:, :3].T + pose[:, 3]
+    z = Xc[:, 2]
+    safe = np.where(z[:, None] > 1e-12, Xc, np.array([0.0, 0.0, 1.0]))
+    xy = camera.img_from_cam(np.ascontiguousarray(safe), False)
+    return np.asarray(xy), z
+
+
+def triangulate_midpoint(
+    track_index: np.ndarray, origins: np.ndarray, directions: np.ndarray, num_tracks: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares intersection of rays grouped by track.
+
+    Minimises the sum of squared distances of X to each ray of its track: with P = I - d d^T,
+    X = (sum P)^-1 (sum P c). Returns (X (T, 3), well_conditioned (T,)).
+    """
+    d = directions
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # (M, 3, 3)
+    A = np.zeros((num_tracks, 3, 3))
+    b = np.zeros((num_tracks, 3))
+    np.add.at(A, track_index, P)
+    np.add.at(b, track_index, np.einsum("mij,mj->mi", P, origins))
+    det = np.linalg.det(A)
+    ok = det > 1e-12
+    X = np.full((num_tracks, 3), np.nan)
+    if ok.any():
+        X[ok] = np.linalg.solve(A[ok], b[ok][:, :, None])[:, :, 0]
+    return X, ok
+
+
+def max_pair_angle(
+    track_index: np.ndarray, origins: np.ndarray, X: np.ndarray, num_tracks: int
+) -> np.ndarray:
+    """Largest angle (rad) at each track's point between the rays to two of its cameras.
+
+    ``track_index`` (M,) groups observations; ``origins`` (M, 3) are their camera centres.
+    """
+    u = origins - X[track_index]
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    order = np.argsort(track_index, kind="stable")
+    ti, u = track_index[order], u[order]
+    counts = np.bincount(ti, minlength=num_tracks)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    out = np.zeros(num_tracks)
+    for k in np.unique(counts[counts >= 2]):
+        tracks = np.flatnonzero(counts == k)
+        idx = starts[tracks][:, None] + np.arange(k)[None]
+        U = u[idx]  # (n, k, 3)
+        cos = np.einsum("nid,njd->nij", U, U)
+        out[tracks] = np.arccos(np.clip(cos.min(axis=(1, 2)), -1.0, 1.0))
+    return out
+
+
+def pyramid_score(xy: np.ndarray, width: int, height: int, levels: int = 6) -> float:
+    """COLMAP's visibility pyramid score: occupied cells of 2^l x 2^l grids, weighted by 2^l.
+
+    Rewards many points that are also well spread over the image.
+    """
+    if len(xy) == 0:
+        return 0.0
+    score = 0.0
+    u = np.clip(xy[:, 0] / width, 0.0, 1.0 - 1e-9)
+    v = np.clip(xy[:, 1] / height, 0.0, 1.0 - 1e-9)
+    for level in range(1, levels + 1):
+        n = 2**level
+        cells = (u * n).astype(np.int64) * n + (v * n).astype(np.int64)
+        score += len(np.unique(cells)) * n
+    return score
+
+
+def grid_coverage(xy: np.ndarray, width: int, height: int, cells: int = 8) -> float:
+    """Fraction of the cells of a ``cells x cells`` grid holding at least one point."""
+    if len(xy) == 0:
+        return 0.0
+    u = np.clip((xy[:, 0] / width * cells).astype(np.int64), 0, cells - 1)
+    v = np.clip((xy[:, 1] / height * cells).astype(np.int64), 0, cells - 1)
+    return len(np.unique(u * cells + v)) / cells**2

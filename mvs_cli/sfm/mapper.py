@@ -1,0 +1,598 @@
+"""Our incremental structure from motion (the ``native`` engine).
+
+The decisions are ours; pycolmap supplies building blocks only (relative pose from the verified
+two-view geometry, P3P/PnP RANSAC with refinement, Ceres bundle adjustment, camera models):
+
+1. initial pair: many verified inliers, well spread over both images, a configuration that
+   allows a pose (not planar or pure rotation), and a large median triangulation angle;
+   thresholds relax step by step when no pair passes;
+2. next-best view: the unregistered image seeing the most triangulated tracks, weighted by their
+   spread (COLMAP's visibility pyramid); robust absolute pose, refined;
+3. after each registration: track completion (observations of existing points in the new
+   image), triangulation of the tracks it makes possible, local bundle adjustment of the image
+   and its best-connected neighbours (the images sharing their points held constant), filtering;
+4. global bundle adjustment (refining focal length and distortion per camera, soft-L1 loss)
+   whenever the model has grown by ``global_ba_ratio``, followed by retriangulation of tracks
+   that failed before and filtering by reprojection error and triangulation angle;
+5. when no image can be added, a new model starts from the unused images (disconnected groups
+   give several models).
+
+Tracks come from :mod:`mvs_cli.sfm.data` (connected components of all verified matches).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pycolmap
+
+from mvs_cli.config import SfmConfig
+from mvs_cli.errors import UserInputError
+from mvs_cli.sfm.data import MatchGraph
+from mvs_cli.sfm.geometry import (
+    centre,
+    from_rigid,
+    grid_coverage,
+    max_pair_angle,
+    project,
+    pyramid_score,
+    to_rigid,
+    triangulate_midpoint,
+    world_rays,
+)
+
+log = logging.getLogger(__name__)
+
+
+class NoInitialPairError(UserInputError):
+    """No image pair is good enough to start a model."""
+
+
+@dataclass
+class Model:
+    """One reconstructed model: poses, refined cameras and triangulated tracks.
+
+    ``X[t]`` is valid where ``triangulated[t]``; ``inlier[g]`` says whether the keypoint with
+    global index ``g`` currently observes its track's point (only for registered images).
+    """
+
+    poses: dict[int, np.ndarray]
+    cameras: dict[int, pycolmap.Camera]
+    X: np.ndarray
+    triangulated: np.ndarray
+    inlier: np.ndarray
+    stats: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_images(self) -> int:
+        return len(self.poses)
+
+    @property
+    def num_points(self) -> int:
+        return int(self.triangulated.sum())
+
+
+def _copy_camera(cam: pycolmap.Camera) -> pycolmap.Camera:
+    c = pycolmap.Camera.create_from_model_name(
+        cam.camera_id, cam.model.name, 1.0, cam.width, cam.height
+    )
+    c.params = list(cam.params)
+    c.has_prior_focal_length = cam.has_prior_focal_length
+    return c
+
+
+class NativeMapper:
+    """Incremental SfM over a :class:`MatchGraph`.
+
+    Args:
+        graph: images, keypoints, pairs and tracks from the database.
+        cfg: the ``sfm`` configuration.
+        fixed_intrinsics: camera ids whose intrinsics stay as given.
+        progress: called with (registered images, total images) after each registration.
+    """
+
+    def __init__(
+        self,
+        graph: MatchGraph,
+        cfg: SfmConfig,
+        fixed_intrinsics: set[int] | frozenset[int] = frozenset(),
+        progress: Callable[[int, int], None] | None = None,
+    ):
+        self.g = graph
+        self.cfg = cfg
+        self.fixed_intrinsics = set(fixed_intrinsics)
+        self.progress = progress
+        self.rng = np.random.default_rng(cfg.seed)
+        self.order, self.starts = graph.track_observations()
+        self.obs_track = graph.track_of[self.order]
+        self.obs_image = graph.image_of[self.order]
+        self.obs_xy = (
+            np.concatenate([graph.keypoints[i] for i in graph.image_ids])[self.order]
+            if len(self.order)
+            else np.zeros((0, 2))
+        )
+        self.obs_usable = graph.usable[self.order]
+        self.timings: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ helpers
+    def _timed(self, key: str, t0: float) -> None:
+        self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
+
+    def _ransac(self, max_error: float) -> pycolmap.RANSACOptions:
+        o = pycolmap.RANSACOptions()
+        o.max_error = max_error
+        o.random_seed = int(self.rng.integers(2**31 - 1))
+        return o
+
+    def _refine_intrinsics(self, camera_id: int) -> bool:
+        return camera_id not in self.fixed_intrinsics
+
+    def _obs_in(self, model: Model, registered_only: bool = True) -> np.ndarray:
+        """Mask over observations (sorted by track) whose image is registered and usable."""
+        reg = np.isin(self.obs_image, np.fromiter(model.poses, dtype=np.int64))
+        return reg & self.obs_usable if registered_only else self.obs_usable
+
+    # ------------------------------------------------------------------ triangulation
+    def _rays(self, model: Model, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World rays (origins, unit directions) of observations ``idx``."""
+        origins = np.zeros((len(idx), 3))
+        dirs = np.zeros((len(idx), 3))
+        images = self.obs_image[idx]
+        for image_id in np.unique(images):
+            sel = images == image_id
+            pose = model.poses[int(image_id)]
+            cam = model.cameras[self.g.camera_of[int(image_id)]]
+            origins[sel] = centre(pose)
+            dirs[sel] = world_rays(pose, cam, self.obs_xy[idx[sel]])
+        return origins, dirs
+
+    def _reproject(
+        self, model: Model, idx: np.ndarray, X: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Reprojection error (px) and depth of observations ``idx`` against points ``X``."""
+        err = np.full(len(idx), np.inf)
+        depth = np.zeros(len(idx))
+        images = self.obs_image[idx]
+        for image_id in np.unique(images):
+            sel = np.flatnonzero(images == image_id)
+            pose = model.poses[int(image_id)]
+            cam = model.cameras[self.g.camera_of[int(image_id)]]
+            xy, z = project(pose, cam, X[sel])
+            err[sel] = np.linalg.norm(xy - self.obs_xy[idx[sel]], axis=1)
+            depth[sel] = z
+        err[~np.isfinite(err)] = np.inf
+        return err, depth
+
+    def triangulate(self, model: Model, tracks: np.ndarray | None = None) -> int:
+        """Triangulate untriangulated tracks (all, or those in ``tracks``) that have at least
+        two usable observations in registered images. Returns the number of new points."""
+        t0 = time.perf_counter()
+        cand = ~model.triangulated
+        if tracks is not None:
+            sel = np.zeros_like(cand)
+            sel[tracks] = True
+            cand &= sel
+        obs = self._obs_in(model) & cand[self.obs_track]
+        counts = np.bincount(self.obs_track[obs], minlength=self.g.num_tracks)
+        obs &= counts[self.obs_track] >= 2
+        if not obs.any():
+            self._timed("triangulate", t0)
+            return 0
+        idx = np.flatnonzero(obs)
+        tri_max_err = self.cfg.max_reproj_error_px
+        keep = np.ones(len(idx), dtype=bool)
+        X = None
+        for _ in range(2):  # triangulate, drop outlying rays, triangulate again
+            sub = idx[keep]
+            origins, dirs = self._rays(model, sub)
+            X_all, ok = triangulate_midpoint(self.obs_track[sub], origins, dirs, self.g.num_tracks)
+            X = X_all
+            err, depth = self._reproject(model, sub, np.nan_to_num(X_all[self.obs_track[sub]]))
+            good = (err <= tri_max_err) & (depth > 0) & ok[self.obs_track[sub]]
+            new_keep = np.zeros(len(idx), dtype=bool)
+            new_keep[np.flatnonzero(keep)[good]] = True
+            if (new_keep == keep).all():
+                break
+            keep = new_keep
+        sub = idx[keep]
+        tr = self.obs_track[sub]
+        n_ok = np.bincount(tr, minlength=self.g.num_tracks)
+        origins, _ = self._rays(model, sub)
+        angle = max_pair_angle(tr, origins, np.nan_to_num(X), self.g.num_tracks)
+        new = (n_ok >= 2) & (angle >= np.deg2rad(self.cfg.tri_min_angle_deg)) & cand
+        new &= np.isfinite(X).all(axis=1)
+        model.X[new] = X[new]
+        model.triangulated |= new
+        good_obs = sub[new[tr]]
+        model.inlier[self.order[good_obs]] = True
+        self._timed("triangulate", t0)
+        return int(new.sum())
+
+    def complete_tracks(self, model: Model, images: list[int] | None = None) -> int:
+        """Add observations of existing points in registered images (optionally only in
+        ``images``) that reproject within the threshold. Returns how many were added."""
+        t0 = time.perf_counter()
+        obs = self._obs_in(model) & model.triangulated[self.obs_track]
+        obs &= ~model.inlier[self.order]
+        if images is not None:
+            obs &= np.isin(self.obs_image, images)
+        idx = np.flatnonzero(obs)
+        if len(idx) == 0:
+            self._timed("complete", t0)
+            return 0
+        err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
+        good = idx[(err <= self.cfg.max_reproj_error_px) & (depth > 0)]
+        model.inlier[self.order[good]] = True
+        self._timed("complete", t0)
+        return len(good)
+
+    def filter(self, model: Model) -> tuple[int, int]:
+        """Drop observations above the reprojection threshold or behind their camera, then
+        points with fewer than two observations or too small a triangulation angle.
+        Returns (observations dropped, points dropped)."""
+        t0 = time.perf_counter()
+        obs = self._obs_in(model) & model.triangulated[self.obs_track]
+        obs &= model.inlier[self.order]
+        idx = np.flatnonzero(obs)
+        err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
+        bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
+        model.inlier[self.order[bad]] = False
+        keep = idx[~np.isin(idx, bad)]
+        tr = self.obs_track[keep]
+        n_ok = np.bincount(tr, minlength=self.g.num_tracks)
+        origins, _ = self._rays(model, keep)
+        angle = max_pair_angle(tr, origins, model.X, self.g.num_tracks)
+        drop = model.triangulated & ((n_ok < 2) | (angle < np.deg2rad(self.cfg.tri_min_angle_deg)))
+        model.triangulated &= ~drop
+        gone = self._obs_in(model, registered_only=False) & drop[self.obs_track]
+        model.inlier[self.order[gone]] = False
+        self._timed("filter", t0)
+        return len(bad), int(drop.sum())
+
+    # ------------------------------------------------------------------ bundle adjustment
+    def bundle_adjust(
+        self,
+        model: Model,
+        variable: set[int],
+        constant: set[int],
+        refine_intrinsics: bool,
+        robust: bool = True,
+    ) -> float:
+        """Refine the poses of ``variable`` images (``constant`` ones held fixed), the points
+        they observe and, optionally, free intrinsics. Returns the final mean reprojection
+        error in px."""
+        t0 = time.perf_counter()
+        images = sorted(variable | constant)
+        obs = self._obs_in(model) & model.triangulated[self.obs_track]
+        obs &= model.inlier[self.order] & np.isin(self.obs_image, images)
+        # points must be seen by two images of the problem, one of them variable (when any is)
+        n = np.bincount(self.obs_track[obs], minlength=self.g.num_tracks)
+        use = n >= 2
+        if variable:
+            var_obs = obs & np.isin(self.obs_image, sorted(variable))
+            use &= np.bincount(self.obs_track[var_obs], minlength=self.g.num_tracks) > 0
+        obs &= use[self.obs_track]
+        idx = np.flatnonzero(obs)
+        if len(idx) == 0:
+            return float("nan")
+
+        rec = pycolmap.Reconstruction()
+        cam_ids = sorted({self.g.camera_of[i] for i in images})
+        for cid in cam_ids:
+            rec.add_camera_with_trivial_rig(model.cameras[cid])
+        for i in images:
+            im = pycolmap.Image(
+                name=self.g.names[i],
+                keypoints=self.g.keypoints[i],
+                camera_id=self.g.camera_of[i],
+                image_id=i,
+            )
+            rec.add_image_with_trivial_frame(im, to_rigid(model.poses[i]))
+        tracks = self.obs_track[idx]
+        kp = self.g.kp_of[self.order[idx]]
+        img = self.obs_image[idx]
+        bounds = np.flatnonzero(np.diff(tracks)) + 1
+        point_of_track = {}
+        for s, e in zip(np.r_[0, bounds], np.r_[bounds, len(idx)], strict=True):
+            track = pycolmap.Track()
+            for k in range(s, e):
+                track.add_element(int(img[k]), int(kp[k]))
+            t = int(tracks[s])
+            point_of_track[t] = rec.add_point3D(model.X[t], track)
+
+        config = pycolmap.BundleAdjustmentConfig()
+        for i in images:
+            config.add_image(i)
+        for i in constant:
+            config.set_constant_rig_from_world_pose(rec.image(i).frame_id)
+        if variable and len(constant) < 2:
+            config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        refine = {cid: refine_intrinsics and self._refine_intrinsics(cid) for cid in cam_ids}
+        for cid, r in refine.items():
+            if not r:
+                config.set_constant_cam_intrinsics(cid)
+        opts = pycolmap.BundleAdjustmentOptions()
+        opts.print_summary = False
+        opts.refine_focal_length = self.cfg.refine_focal_length
+        opts.refine_principal_point = self.cfg.refine_principal_point
+        opts.refine_extra_params = self.cfg.refine_extra_params
+        opts.ceres.loss_function_type = (
+            pycolmap.LossFunctionType.SOFT_L1 if robust else pycolmap.LossFunctionType.TRIVIAL
+        )
+        opts.ceres.loss_function_scale = self.cfg.ba_loss_scale_px
+        opts.ceres.solver_options.max_num_iterations = self.cfg.ba_max_iterations
+        opts.ceres.solver_options.function_tolerance = self.cfg.ba_function_tolerance
+        opts.ceres.solver_options.num_threads = self.cfg.num_threads
+        t_solve = time.perf_counter()
+        summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+        self._timed("ba_solve", t_solve)
+        log.debug(
+            "BA %d+%d images, %d points: %s",
+            len(variable),
+            len(constant),
+            len(point_of_track),
+            getattr(summary, "brief_report", lambda: "")(),
+        )
+
+        for i in variable:
+            model.poses[i] = from_rigid(rec.image(i).cam_from_world())
+        for cid, r in refine.items():
+            if r:
+                model.cameras[cid].params = list(rec.camera(cid).params)
+        pts = rec.points3D
+        for t, pid in point_of_track.items():
+            model.X[t] = pts[pid].xyz
+        err = rec.compute_mean_reprojection_error()
+        self._timed("bundle_adjust", t0)
+        return float(err)
+
+    def global_ba(self, model: Model, final: bool = False) -> float:
+        """Adjust every image, points and free intrinsics; then filter, retriangulate and
+        complete tracks. Intermediate adjustments use a plain least-squares loss (outliers
+        were filtered at ``max_reproj_error_px``; it converges in a few iterations), the final
+        one the robust soft-L1 loss."""
+        images = set(model.poses)
+        err = self.bundle_adjust(model, images, set(), refine_intrinsics=True, robust=final)
+        self.filter(model)
+        self.triangulate(model)
+        self.complete_tracks(model)
+        self.filter(model)
+        return err
+
+    def local_ba(self, model: Model, image_id: int) -> float:
+        """Adjust ``image_id`` and the images sharing most points with it; the other images
+        that observe those points are held constant."""
+        obs = self._obs_in(model) & model.triangulated[self.obs_track]
+        obs &= model.inlier[self.order]
+        mine = np.zeros(self.g.num_tracks, dtype=bool)
+        mine[self.obs_track[obs & (self.obs_image == image_id)]] = True
+        shared = obs & mine[self.obs_track] & (self.obs_image != image_id)
+        ids, counts = np.unique(self.obs_image[shared], return_counts=True)
+        order = np.argsort(-counts, kind="stable")
+        local = {image_id} | {int(i) for i in ids[order[: self.cfg.local_ba_num_images]]}
+        # images observing the local points but outside the local set stay fixed
+        pts = np.zeros(self.g.num_tracks, dtype=bool)
+        pts[self.obs_track[obs & np.isin(self.obs_image, sorted(local))]] = True
+        others = {int(i) for i in np.unique(self.obs_image[obs & pts[self.obs_track]])}
+        constant = others - local
+        if len(local) == len(model.poses):
+            constant = set()
+        err = self.bundle_adjust(model, local, constant, refine_intrinsics=False)
+        self.filter(model)
+        return err
+
+    # ------------------------------------------------------------------ initialisation
+    def _new_model(self) -> Model:
+        return Model(
+            poses={},
+            cameras={cid: _copy_camera(c) for cid, c in self.g.cameras.items()},
+            X=np.zeros((self.g.num_tracks, 3)),
+            triangulated=np.zeros(self.g.num_tracks, dtype=bool),
+            inlier=np.zeros(len(self.g.track_of), dtype=bool),
+        )
+
+    def _pair_candidates(self, used: set[int]) -> list[tuple[float, object]]:
+        out = []
+        for p in self.g.pairs:
+            if p.image_id1 in used or p.image_id2 in used or not p.allows_pose:
+                continue
+            k1 = self.g.keypoints[p.image_id1][p.matches[:, 0]]
+            k2 = self.g.keypoints[p.image_id2][p.matches[:, 1]]
+            c1 = self.g.cameras[self.g.camera_of[p.image_id1]]
+            c2 = self.g.cameras[self.g.camera_of[p.image_id2]]
+            spread = min(
+                grid_coverage(k1, c1.width, c1.height), grid_coverage(k2, c2.width, c2.height)
+            )
+            out.append((p.num_inliers * spread, p))
+        out.sort(key=lambda x: -x[0])
+        return out
+
+    def _try_initial_pair(self, pair, min_inliers: int, min_angle_deg: float) -> Model | None:
+        g = self.g
+        i, j = pair.image_id1, pair.image_id2
+        if pair.num_inliers < min_inliers:
+            return None
+        geom = pair.geometry
+        c1, c2 = g.cameras[g.camera_of[i]], g.cameras[g.camera_of[j]]
+        if not pycolmap.estimate_two_view_geometry_pose(
+            c1, g.keypoints[i], c2, g.keypoints[j], geom
+        ):
+            return None
+        if np.rad2deg(geom.tri_angle) < min_angle_deg:
+            return None
+        model = self._new_model()
+        model.poses[i] = np.c_[np.eye(3), np.zeros(3)]
+        model.poses[j] = from_rigid(geom.cam2_from_cam1)
+        n = self.triangulate(model)
+        if n < min(min_inliers, 50):
+            return None
+        self.bundle_adjust(model, {i, j}, set(), refine_intrinsics=False)
+        self.filter(model)
+        if model.num_points < min(min_inliers, 50):
+            return None
+        log.debug(
+            "initial pair %s / %s: %d points, median angle %.1f deg",
+            g.names[i],
+            g.names[j],
+            model.num_points,
+            np.rad2deg(geom.tri_angle),
+        )
+        return model
+
+    def initialise(self, used: set[int]) -> Model:
+        """Find an initial pair among images not in ``used``; thresholds relax in steps."""
+        cands = self._pair_candidates(used)
+        if not cands:
+            raise NoInitialPairError("no verified image pair allows a relative pose")
+        min_inl, min_ang = self.cfg.init_min_num_inliers, self.cfg.init_min_tri_angle_deg
+        for step in range(4):
+            for _, pair in cands[: self.cfg.init_max_pairs]:
+                model = self._try_initial_pair(pair, min_inl, min_ang)
+                if model is not None:
+                    return model
+            min_inl, min_ang = max(15, min_inl // 2), min_ang / 2
+            log.debug(
+                "no initial pair at step %d; relaxing to %d inliers, %.1f deg",
+                step,
+                min_inl,
+                min_ang,
+            )
+        raise NoInitialPairError(
+            f"no initial image pair found among {len(cands)} candidates (the best has "
+            f"{cands[0][1].num_inliers} inliers): the images may overlap too little or be "
+            "taken from one spot; try more overlapping photos, `mvs match --guided`, or known "
+            "intrinsics (--camera-params)"
+        )
+
+    # ------------------------------------------------------------------ registration
+    def _next_images(self, model: Model, used: set[int]) -> list[tuple[float, int]]:
+        obs = self.obs_usable & model.triangulated[self.obs_track]
+        scores = []
+        for image_id in self.g.image_ids:
+            i = int(image_id)
+            if i in model.poses or i in used:
+                continue
+            sel = obs & (self.obs_image == i)
+            n = int(sel.sum())
+            if n < self.cfg.abs_pose_min_num_inliers:
+                continue
+            cam = self.g.cameras[self.g.camera_of[i]]
+            scores.append((pyramid_score(self.obs_xy[sel], cam.width, cam.height), i))
+        scores.sort(key=lambda x: -x[0])
+        return scores
+
+    def register(self, model: Model, image_id: int) -> bool:
+        """Estimate the pose of ``image_id`` from its 2D-3D correspondences."""
+        t0 = time.perf_counter()
+        sel = np.flatnonzero(
+            self.obs_usable & model.triangulated[self.obs_track] & (self.obs_image == image_id)
+        )
+        points2D = self.obs_xy[sel]
+        points3D = model.X[self.obs_track[sel]]
+        cid = self.g.camera_of[image_id]
+        cam = model.cameras[cid]
+        shared = any(self.g.camera_of[i] == cid for i in model.poses)
+        refine = self._refine_intrinsics(cid) and not shared
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.ransac = self._ransac(self.cfg.abs_pose_max_error_px)
+        est.ransac.min_inlier_ratio = 0.1
+        ref = pycolmap.AbsolutePoseRefinementOptions()
+        ref.refine_focal_length = refine and self.cfg.refine_focal_length
+        ref.refine_extra_params = refine and self.cfg.refine_extra_params
+        res = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, cam, est, ref)
+        self._timed("register", t0)
+        if res is None:
+            return False
+        mask = np.asarray(res["inlier_mask"]).reshape(-1)
+        n = int(mask.sum())
+        if n < self.cfg.abs_pose_min_num_inliers or n < self.cfg.abs_pose_min_inlier_ratio * len(
+            sel
+        ):
+            return False
+        model.poses[image_id] = from_rigid(res["cam_from_world"])
+        model.inlier[self.order[sel[mask]]] = True
+        return True
+
+    def grow(self, model: Model, used: set[int]) -> None:
+        """Register images into ``model`` until none can be added."""
+        trials: dict[int, int] = {}
+        last_global = model.num_images
+        total = len(self.g.image_ids)
+        while True:
+            added = False
+            for _, image_id in self._next_images(model, used):
+                if trials.get(image_id, 0) >= self.cfg.max_reg_trials:
+                    continue
+                if not self.register(model, image_id):
+                    trials[image_id] = trials.get(image_id, 0) + 1
+                    continue
+                added = True
+                self.complete_tracks(model, [image_id])
+                mine = np.unique(self.obs_track[self.obs_image == image_id])
+                self.triangulate(model, mine)
+                if model.num_images >= self.cfg.global_ba_ratio * last_global or (
+                    model.num_images <= 5
+                ):
+                    self.global_ba(model)
+                    last_global = model.num_images
+                else:
+                    self.local_ba(model, image_id)
+                if self.progress:
+                    self.progress(model.num_images, total)
+                trials.clear()
+                break
+            if not added:
+                break
+        self.global_ba(model, final=True)
+
+    # ------------------------------------------------------------------ known poses
+    def triangulate_known(
+        self, poses: dict[int, np.ndarray], cameras: dict[int, pycolmap.Camera]
+    ) -> Model:
+        """Keep the given poses and cameras fixed; triangulate, refine points only, filter."""
+        model = self._new_model()
+        model.poses = {i: p.copy() for i, p in poses.items()}
+        for cid, cam in cameras.items():
+            model.cameras[cid] = _copy_camera(cam)
+        fixed = set(model.poses)
+        for _ in range(2):
+            self.triangulate(model)
+            self.complete_tracks(model)
+            self.filter(model)
+            self.bundle_adjust(model, set(), fixed, refine_intrinsics=False)
+            self.filter(model)
+        return model
+
+    # ------------------------------------------------------------------ driver
+    def run(self) -> list[Model]:
+        """Reconstruct every model that can be made; largest first."""
+        models: list[Model] = []
+        used: set[int] = set()
+        while True:
+            try:
+                model = self.initialise(used)
+            except NoInitialPairError:
+                if models:
+                    break
+                raise
+            self.grow(model, used)
+            if model.num_images >= self.cfg.min_model_size:
+                models.append(model)
+            used |= set(model.poses)
+            log.debug(
+                "model %d: %d images, %d points", len(models), model.num_images, model.num_points
+            )
+            if not self.cfg.multiple_models:
+                break
+            if len(self.g.image_ids) - len(used) < self.cfg.min_model_size:
+                break
+        if not models:
+            raise NoInitialPairError(
+                f"no model of at least {self.cfg.min_model_size} images could be built"
+            )
+        models.sort(key=lambda m: (-m.num_images, -m.num_points))
+        return models

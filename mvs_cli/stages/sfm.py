@@ -1,0 +1,323 @@
+"""``mvs sfm WS``: camera poses, intrinsics and sparse points from the verified matches.
+
+Engines: ``native`` (ours, :mod:`mvs_cli.sfm.mapper`) and ``pycolmap`` (COLMAP's incremental
+mapper, the reference). Models go to ``WS/sparse/<engine>/<k>/`` as COLMAP binary models,
+k = 0 the largest. ``known_poses`` keeps the cameras and poses of a given COLMAP model fixed
+and only triangulates (native engine, ``WS/sparse/native/0``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import pycolmap
+from tqdm import tqdm
+
+from mvs_cli.config import SfmConfig, SfmEngine, config_hash, to_plain
+from mvs_cli.errors import MissingInputError, UserInputError
+from mvs_cli.images import ImageInfo, scan_images
+from mvs_cli.sfm.data import MatchGraph, load_match_graph
+from mvs_cli.sfm.export import to_reconstruction
+from mvs_cli.sfm.geometry import from_rigid
+from mvs_cli.sfm.mapper import NativeMapper
+from mvs_cli.stages.common import StageResult, colmap_log, hash_items, progress_enabled
+from mvs_cli.workspace import StageRecord, Workspace
+
+log = logging.getLogger(__name__)
+
+STAGE = "sfm"
+
+
+class KnownPosesError(UserInputError):
+    """The --known-poses model cannot be used with this workspace."""
+
+
+def model_stats(rec: pycolmap.Reconstruction) -> dict[str, Any]:
+    """Registered images, points, mean track length and mean reprojection error (px)."""
+    rec.update_point_3d_errors()
+    n_points = rec.num_points3D()
+    return {
+        "registered_images": rec.num_reg_images(),
+        "points3D": n_points,
+        "mean_track_length": round(float(rec.compute_mean_track_length()), 3) if n_points else 0,
+        "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4)
+        if n_points
+        else 0.0,
+    }
+
+
+def _image_infos(ws: Workspace) -> dict[str, ImageInfo]:
+    """Image headers for point colours; empty when the image folder has gone."""
+    rec = ws.stage_record("features") or {}
+    folder = rec.get("image_dir")
+    if not folder or not Path(folder).is_dir():
+        return {}
+    try:
+        return {im.name: im for im in scan_images(Path(folder)).images}
+    except UserInputError:
+        return {}
+
+
+def _fixed_cameras(ws: Workspace, cfg: SfmConfig) -> set[int]:
+    if cfg.refine_given_intrinsics:
+        return set()
+    rec = ws.stage_record("features") or {}
+    return {c["camera_id"] for c in rec.get("cameras", []) if c.get("params_fixed")}
+
+
+@contextlib.contextmanager
+def _model_dir(ws: Workspace, engine: str):
+    """A temporary folder for the models; it replaces ``WS/sparse/<engine>`` on success."""
+    final = ws.sparse_dir(engine, 0).parent
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{engine}.", dir=final.parent))
+    try:
+        yield tmp
+        old = final.parent / f".{engine}.old"
+        if old.exists():
+            shutil.rmtree(old)
+        if final.exists():
+            os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _run_native(
+    ws: Workspace, graph: MatchGraph, cfg: SfmConfig, out: Path, infos: dict[str, ImageInfo]
+) -> list[dict[str, Any]]:
+    bar = tqdm(total=len(graph.image_ids), desc="sfm", unit="img", disable=progress_enabled())
+
+    def progress(n: int, total: int) -> None:
+        bar.n = n
+        bar.refresh()
+
+    mapper = NativeMapper(graph, cfg, _fixed_cameras(ws, cfg), progress)
+    try:
+        models = mapper.run()
+    finally:
+        bar.close()
+    log.debug("native timings: %s", {k: round(v, 2) for k, v in mapper.timings.items()})
+    stats = []
+    for k, model in enumerate(models):
+        rec = to_reconstruction(graph, model, infos)
+        (out / str(k)).mkdir()
+        rec.write_binary(str(out / str(k)))
+        stats.append(model_stats(rec))
+    return stats
+
+
+def _pycolmap_options(cfg: SfmConfig, fixed: set[int]) -> pycolmap.IncrementalPipelineOptions:
+    o = pycolmap.IncrementalPipelineOptions()
+    o.min_num_matches = cfg.min_num_matches
+    o.multiple_models = cfg.multiple_models
+    o.min_model_size = cfg.min_model_size
+    o.random_seed = cfg.seed
+    o.num_threads = cfg.num_threads
+    o.extract_colors = True
+    o.ba_refine_focal_length = cfg.refine_focal_length
+    o.ba_refine_principal_point = cfg.refine_principal_point
+    o.ba_refine_extra_params = cfg.refine_extra_params
+    o.ba_global_frames_ratio = cfg.global_ba_ratio
+    o.ba_global_points_ratio = cfg.global_ba_ratio
+    o.constant_cameras = set(fixed)
+    m = o.mapper
+    m.init_min_num_inliers = cfg.init_min_num_inliers
+    m.init_min_tri_angle = cfg.init_min_tri_angle_deg
+    m.abs_pose_max_error = cfg.abs_pose_max_error_px
+    m.abs_pose_min_num_inliers = cfg.abs_pose_min_num_inliers
+    m.abs_pose_min_inlier_ratio = cfg.abs_pose_min_inlier_ratio
+    m.filter_max_reproj_error = cfg.max_reproj_error_px
+    m.filter_min_tri_angle = cfg.tri_min_angle_deg
+    m.ba_local_num_images = cfg.local_ba_num_images
+    m.max_reg_trials = max(cfg.max_reg_trials, 1)
+    m.random_seed = cfg.seed
+    return o
+
+
+def _run_pycolmap(ws: Workspace, cfg: SfmConfig, out: Path) -> list[dict[str, Any]]:
+    rec_features = ws.stage_record("features") or {}
+    image_dir = rec_features.get("image_dir", ".")
+    raw = out / "raw"
+    raw.mkdir()
+    pycolmap.set_random_seed(cfg.seed)
+    with colmap_log(ws, STAGE):
+        models = pycolmap.incremental_mapping(
+            str(ws.database_path),
+            image_dir,
+            str(raw),
+            _pycolmap_options(cfg, _fixed_cameras(ws, cfg)),
+        )
+    shutil.rmtree(raw)
+    ordered = sorted(models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
+    if not ordered:
+        raise UserInputError(
+            f"pycolmap found no model in {ws.root}: no good initial image pair; try more "
+            "overlapping photos, `mvs match --guided`, or `--engine native`"
+        )
+    stats = []
+    for k, rec in enumerate(ordered):
+        (out / str(k)).mkdir()
+        rec.write_binary(str(out / str(k)))
+        stats.append(model_stats(rec))
+    return stats
+
+
+def load_known_model(path: Path) -> pycolmap.Reconstruction:
+    path = Path(path)
+    if not path.is_dir():
+        raise KnownPosesError(f"--known-poses: {path} is not a folder")
+    has_text = (path / "images.txt").is_file() and (path / "cameras.txt").is_file()
+    has_bin = (path / "images.bin").is_file() and (path / "cameras.bin").is_file()
+    if not (has_text or has_bin):
+        raise KnownPosesError(
+            f"--known-poses: {path} holds no COLMAP model (cameras/images .txt or .bin)"
+        )
+    try:
+        rec = pycolmap.Reconstruction(str(path))
+    except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on bad files
+        raise KnownPosesError(f"--known-poses: cannot read the model in {path}: {e}") from None
+    if rec.num_reg_images() == 0:
+        raise KnownPosesError(f"--known-poses: the model in {path} has no posed images")
+    return rec
+
+
+def _run_known(
+    ws: Workspace,
+    graph: MatchGraph,
+    cfg: SfmConfig,
+    known: Path,
+    out: Path,
+    infos: dict[str, ImageInfo],
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    rec = load_known_model(known)
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+    poses, cameras = {}, {}
+    for image_id in graph.image_ids:
+        i = int(image_id)
+        im = by_name.get(graph.names[i])
+        if im is None:
+            continue
+        kcam = rec.camera(im.camera_id)
+        dcam = graph.cameras[graph.camera_of[i]]
+        if (kcam.width, kcam.height) != (dcam.width, dcam.height):
+            raise KnownPosesError(
+                f"--known-poses: {graph.names[i]} is {kcam.width}x{kcam.height} px in {known} "
+                f"but {dcam.width}x{dcam.height} px in the database"
+            )
+        cid = graph.camera_of[i]
+        if cid in cameras and list(cameras[cid].params) != list(kcam.params):
+            raise KnownPosesError(
+                f"--known-poses: images sharing database camera {cid} have different "
+                f"intrinsics in {known}; rerun `mvs features` with --camera-mode per_image"
+            )
+        cam = pycolmap.Camera.create_from_model_name(
+            cid, kcam.model.name, 1.0, kcam.width, kcam.height
+        )
+        cam.params = list(kcam.params)
+        cameras[cid] = cam
+        poses[i] = from_rigid(im.cam_from_world())
+    if len(poses) < 2:
+        raise KnownPosesError(
+            f"--known-poses: only {len(poses)} of the database's images are posed in {known} "
+            "(images are matched by name)"
+        )
+    missing = sorted(set(graph.names.values()) - set(by_name))
+    if missing:
+        log.warning(
+            "--known-poses: %d image(s) not in %s are left out: %s",
+            len(missing),
+            known,
+            ", ".join(missing[:5]),
+        )
+    mapper = NativeMapper(
+        graph,
+        dataclasses.replace(cfg, refine_focal_length=False, refine_extra_params=False),
+        set(cameras),
+    )
+    model = mapper.triangulate_known(poses, cameras)
+    rec_out = to_reconstruction(graph, model, infos)
+    (out / "0").mkdir()
+    rec_out.write_binary(str(out / "0"))
+    return [model_stats(rec_out)], {
+        "known_poses": str(known.resolve()),
+        "known_poses_missing": missing,
+    }
+
+
+def _known_hash(known: Path | None) -> str:
+    if known is None:
+        return ""
+    files = sorted(p for p in Path(known).glob("*") if p.is_file())
+    return hash_items([(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files])
+
+
+def run(
+    ws: Workspace, cfg: SfmConfig, force: bool = False, known_poses: Path | None = None
+) -> StageResult:
+    """Orient the images of ``ws`` with ``cfg.engine``; or, with ``known_poses``, triangulate
+    points for the given cameras. Returns the counts of the largest model."""
+    t0 = time.perf_counter()
+    ws.require_database(STAGE)
+    if ws.stage_record("match") is None:
+        raise MissingInputError(
+            f"no verified matches in {ws.root}: run `mvs match {ws.root}` before `mvs sfm`"
+        )
+    if known_poses is not None:
+        load_known_model(known_poses)  # validate before touching anything
+        if cfg.engine is not SfmEngine.NATIVE:
+            raise KnownPosesError("--known-poses works with --engine native only")
+    ws.ensure_writable()
+    engine = cfg.engine.value
+    h_in = hash_items([ws.fingerprint("match") or "", _known_hash(known_poses)])
+    h_cfg = config_hash(cfg)
+    rec = ws.stage_record(STAGE)
+    if (
+        not force
+        and rec is not None
+        and rec.get("engine") == engine
+        and ws.is_up_to_date(STAGE, h_in, h_cfg)
+    ):
+        return StageResult(STAGE, True, 0.0, rec.get("counts", {}), (ws.sparse_dir(engine, 0),))
+
+    graph = None
+    if known_poses is not None or cfg.engine is SfmEngine.NATIVE:
+        graph = load_match_graph(ws.database_path, cfg.min_num_matches)
+        if graph.num_tracks == 0 or not graph.pairs:
+            raise UserInputError(
+                f"no image pair in {ws.database_path} has {cfg.min_num_matches} or more "
+                "verified matches: nothing to orient"
+            )
+    extra: dict[str, Any] = {"engine": engine}
+    infos = _image_infos(ws)
+    with _model_dir(ws, engine) as out:
+        if known_poses is not None:
+            stats, more = _run_known(ws, graph, cfg, Path(known_poses), out, infos)
+            extra.update(more)
+        elif cfg.engine is SfmEngine.NATIVE:
+            stats = _run_native(ws, graph, cfg, out, infos)
+        else:
+            stats = _run_pycolmap(ws, cfg, out)
+    with_db = ws.stage_record("features") or {}
+    total = int(with_db.get("counts", {}).get("images", 0))
+    counts = {
+        "models": len(stats),
+        "images": total,
+        **stats[0],
+    }
+    extra["models"] = stats
+    wall = time.perf_counter() - t0
+    outputs = [str(ws.sparse_dir(engine, k).relative_to(ws.root)) for k in range(len(stats))]
+    ws.record_stage(StageRecord(STAGE, to_plain(cfg), h_cfg, h_in, outputs, wall, counts, extra))
+    return StageResult(
+        STAGE, False, wall, counts, tuple(ws.sparse_dir(engine, k) for k in range(len(stats)))
+    )

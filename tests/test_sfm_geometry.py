@@ -1,0 +1,80 @@
+"""Invariants of the SfM geometry helpers on tiny arrays."""
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mvs_cli.sfm.geometry import (
+    centre,
+    from_rigid,
+    grid_coverage,
+    max_pair_angle,
+    project,
+    pyramid_score,
+    rotation_angle,
+    to_rigid,
+    triangulate_midpoint,
+    world_rays,
+)
+
+CAM = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 500.0, 640, 480)
+
+
+def _pose(rotvec, c) -> np.ndarray:
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    return np.c_[R, -R @ np.asarray(c, float)]
+
+
+def test_pose_helpers_round_trip():
+    pose = _pose([0.1, -0.2, 0.3], [1.0, 2.0, -3.0])
+    assert np.allclose(centre(pose), [1, 2, -3])
+    assert np.allclose(from_rigid(to_rigid(pose)), pose)
+    R = Rotation.from_rotvec([0, 0, 0.25]).as_matrix()
+    assert rotation_angle(R) == pytest.approx(0.25)
+    assert np.allclose(pose[:, :3] @ pose[:, :3].T, np.eye(3))
+
+
+def test_rays_reproject_and_midpoint_recovers_points():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (20, 3)) + [0, 0, 6]
+    poses = [_pose([0, a, 0], [3 * np.sin(-a), 0, 6 - 6 * np.cos(a)]) for a in (0.0, 0.2, -0.3)]
+    idx, orig, dirs = [], [], []
+    for pose in poses:
+        xy, z = project(pose, CAM, X)
+        assert (z > 0).all()
+        d = world_rays(pose, CAM, xy)
+        assert np.allclose(np.linalg.norm(d, axis=1), 1)
+        # the ray through a point's projection passes through the point
+        v = X - centre(pose)
+        assert np.allclose(np.cross(d, v), 0, atol=1e-9)
+        idx.append(np.arange(20))
+        orig.append(np.repeat(centre(pose)[None], 20, 0))
+        dirs.append(d)
+    idx, orig, dirs = np.concatenate(idx), np.concatenate(orig), np.concatenate(dirs)
+    Xt, ok = triangulate_midpoint(idx, orig, dirs, 20)
+    assert ok.all() and np.allclose(Xt, X, atol=1e-9)
+    ang = max_pair_angle(idx, orig, Xt, 20)
+    assert (ang > np.deg2rad(2)).all() and (ang < np.deg2rad(40)).all()
+
+
+def test_parallel_rays_are_not_triangulated():
+    d = np.array([[0, 0, 1.0], [0, 0, 1.0]])
+    o = np.array([[0, 0, 0.0], [0, 0, 1.0]])
+    _, ok = triangulate_midpoint(np.array([0, 0]), o, d, 1)
+    assert not ok[0]
+
+
+def test_max_pair_angle_exact():
+    X = np.zeros((1, 3))
+    o = np.array([[1.0, 0, 0], [0, 1.0, 0], [1.0, 1.0, 0]])
+    assert max_pair_angle(np.zeros(3, int), o, X, 1)[0] == pytest.approx(np.pi / 2)
+
+
+def test_scores_reward_spread():
+    rng = np.random.default_rng(1)
+    spread = rng.uniform(0, 1, (100, 2)) * [640, 480]
+    clumped = rng.uniform(0, 0.1, (100, 2)) * [640, 480]
+    assert pyramid_score(spread, 640, 480) > pyramid_score(clumped, 640, 480)
+    assert grid_coverage(spread, 640, 480) > 0.7 > grid_coverage(clumped, 640, 480)
+    assert pyramid_score(np.zeros((0, 2)), 640, 480) == 0.0
