@@ -248,6 +248,7 @@ def match(
     "only points are triangulated.",
 )
 @click.option("--seed", type=int, help="Random seed (deterministic runs).")
+@click.option("--check", is_flag=True, help="Run both engines and compare their largest models.")
 @_config_options
 @_force_option
 def sfm(
@@ -255,16 +256,108 @@ def sfm(
     engine: str | None,
     known_poses: Path | None,
     seed: int | None,
+    check: bool,
     preset: str,
     config_file: Path | None,
     force: bool,
 ) -> None:
     """Orientation by incremental structure from motion into WS/sparse/<engine>/<k>/."""
+    from mvs_cli.sfm_eval import format_comparison
     from mvs_cli.stages import sfm as stage
     from mvs_cli.workspace import Workspace
 
     cfg = _resolve(preset, config_file, engine=engine, seed=seed)
-    _report(stage.run(Workspace(workspace), cfg.sfm, force=force, known_poses=known_poses))
+    ws = Workspace(workspace)
+    if not check:
+        _report(stage.run(ws, cfg.sfm, force=force, known_poses=known_poses))
+        return
+    if known_poses is not None:
+        raise click.UsageError("--check and --known-poses cannot be combined")
+    main_res, other_res, comparison = stage.run_check(ws, cfg.sfm, force=force)
+    main = cfg.sfm.engine.value
+    other = "pycolmap" if main == "native" else "native"
+    for label, res in ((other, other_res), (main, main_res)):
+        click.echo(f"[{label}] ", nl=False)
+        _report(res)
+    click.echo(format_comparison(comparison, main, other, per_image=False))
+
+
+def _comparison_command(
+    model_a: Path,
+    model_b: Path,
+    as_json: bool,
+    max_rotation_deg: float | None,
+    max_position: float | None,
+    labels: tuple[str, str],
+) -> None:
+    import json
+
+    from mvs_cli.sfm_eval import compare_models, exceeds, format_comparison, load_model
+
+    comparison = compare_models(load_model(model_a), load_model(model_b))
+    reasons = exceeds(comparison, max_rotation_deg, max_position)
+    if as_json:
+        click.echo(json.dumps({**comparison.to_dict(), "exceeded": reasons}, indent=2))
+    else:
+        click.echo(format_comparison(comparison, *labels))
+        for r in reasons:
+            click.echo(f"exceeded: {r}")
+    if reasons:
+        click.get_current_context().exit(1)
+
+
+def _threshold_options(f):
+    f = click.option(
+        "--max-position",
+        type=float,
+        help="Exit 1 when an image's position error exceeds this (A's units).",
+    )(f)
+    f = click.option(
+        "--max-rotation-deg",
+        type=float,
+        help="Exit 1 when an image's rotation error exceeds this, deg.",
+    )(f)
+    return click.option("--json", "as_json", is_flag=True, help="Print JSON.")(f)
+
+
+@cli.command("sfm-compare", short_help="Compare two models (images matched by name).")
+@click.argument("model_a", type=click.Path(path_type=Path))
+@click.argument("model_b", type=click.Path(path_type=Path))
+@_threshold_options
+def sfm_compare(
+    model_a: Path,
+    model_b: Path,
+    as_json: bool,
+    max_rotation_deg: float | None,
+    max_position: float | None,
+) -> None:
+    """Align MODEL_B to MODEL_A (robust similarity) and report per-image and relative pose
+    errors; exit 1 when the thresholds are exceeded."""
+    _comparison_command(model_a, model_b, as_json, max_rotation_deg, max_position, ("A", "B"))
+
+
+@cli.command("sfm-eval", short_help="Score a model against ground-truth cameras.")
+@click.argument("model", type=click.Path(path_type=Path))
+@click.option(
+    "--gt",
+    "gt_model",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Ground-truth COLMAP model (e.g. a dataset's gt_colmap).",
+)
+@_threshold_options
+def sfm_eval(
+    model: Path,
+    gt_model: Path,
+    as_json: bool,
+    max_rotation_deg: float | None,
+    max_position: float | None,
+) -> None:
+    """Errors of MODEL against the ground truth: aligned rotation/position per image, and
+    alignment-free relative rotation and translation-direction errors with their AUC."""
+    _comparison_command(
+        gt_model, model, as_json, max_rotation_deg, max_position, ("truth", "model")
+    )
 
 
 @cli.command(short_help="Run the whole pipeline on an image folder.")

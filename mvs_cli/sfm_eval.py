@@ -586,7 +586,7 @@ def _align(pa: _Poses, pb: _Poses, thr: float, seed: int) -> tuple[_Fit, float]:
     else:
         why = "centres well conditioned"
         chosen = centre
-    logger.info(
+    logger.debug(
         "aligned B to A with %s (%s): %d/%d inliers, scale %.6g",
         chosen.method,
         why,

@@ -207,7 +207,7 @@ class Workspace:
             return False
         return all((self.root / p).exists() for p in rec.get("outputs", []))
 
-    def _write_manifest(self, data: dict[str, Any]) -> None:
+    def write_manifest(self, data: dict[str, Any]) -> None:
         atomic_write_text(self.manifest_path, json.dumps(data, indent=2, sort_keys=False) + "\n")
 
     def record_stage(self, record: StageRecord) -> None:
@@ -224,7 +224,7 @@ class Workspace:
             **record.extra,
         }
         data["stages"][record.stage] = entry
-        self._write_manifest(data)
+        self.write_manifest(data)
         self.save_config_section(record.stage, record.config)
 
     def invalidate(self, *stages: str) -> None:
@@ -235,7 +235,7 @@ class Workspace:
             if data["stages"].pop(s, None) is not None:
                 changed = True
         if changed:
-            self._write_manifest(data)
+            self.write_manifest(data)
 
     def save_config_section(self, section: str, values: dict[str, Any]) -> None:
         cfg: dict[str, Any] = {}

@@ -28,6 +28,7 @@ from mvs_cli.sfm.data import MatchGraph, load_match_graph
 from mvs_cli.sfm.export import to_reconstruction
 from mvs_cli.sfm.geometry import from_rigid
 from mvs_cli.sfm.mapper import NativeMapper
+from mvs_cli.sfm_eval import ModelComparison, compare_models, load_model
 from mvs_cli.stages.common import StageResult, colmap_log, hash_items, progress_enabled
 from mvs_cli.workspace import StageRecord, Workspace
 
@@ -173,22 +174,11 @@ def _run_pycolmap(ws: Workspace, cfg: SfmConfig, out: Path) -> list[dict[str, An
 
 
 def load_known_model(path: Path) -> pycolmap.Reconstruction:
-    path = Path(path)
-    if not path.is_dir():
-        raise KnownPosesError(f"--known-poses: {path} is not a folder")
-    has_text = (path / "images.txt").is_file() and (path / "cameras.txt").is_file()
-    has_bin = (path / "images.bin").is_file() and (path / "cameras.bin").is_file()
-    if not (has_text or has_bin):
-        raise KnownPosesError(
-            f"--known-poses: {path} holds no COLMAP model (cameras/images .txt or .bin)"
-        )
+    """The --known-poses model (text or binary), or a KnownPosesError naming it."""
     try:
-        rec = pycolmap.Reconstruction(str(path))
-    except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on bad files
-        raise KnownPosesError(f"--known-poses: cannot read the model in {path}: {e}") from None
-    if rec.num_reg_images() == 0:
-        raise KnownPosesError(f"--known-poses: the model in {path} has no posed images")
-    return rec
+        return load_model(Path(path))
+    except UserInputError as e:
+        raise KnownPosesError(f"--known-poses: {e}") from None
 
 
 def _run_known(
@@ -321,3 +311,26 @@ def run(
     return StageResult(
         STAGE, False, wall, counts, tuple(ws.sparse_dir(engine, k) for k in range(len(stats)))
     )
+
+
+def run_check(
+    ws: Workspace, cfg: SfmConfig, force: bool = False
+) -> tuple[StageResult, StageResult, ModelComparison]:
+    """Run both engines and compare their largest models (the other engine first, so that
+    the workspace's ``sfm`` record is the configured engine's). Returns (configured engine's
+    result, other engine's result, comparison of the other's model against the configured)."""
+    other = SfmEngine.PYCOLMAP if cfg.engine is SfmEngine.NATIVE else SfmEngine.NATIVE
+    res_other = run(ws, dataclasses.replace(cfg, engine=other), force=force)
+    res_main = run(ws, cfg, force=force)
+    comparison = compare_models(
+        load_model(ws.sparse_dir(cfg.engine.value, 0)), load_model(ws.sparse_dir(other.value, 0))
+    )
+    data = ws.load_manifest()
+    data["stages"][STAGE]["check"] = {
+        "reference": cfg.engine.value,
+        "compared": other.value,
+        "counts": {cfg.engine.value: res_main.counts, other.value: res_other.counts},
+        "comparison": comparison.to_dict(),
+    }
+    ws.write_manifest(data)
+    return res_main, res_other, comparison
