@@ -77,3 +77,17 @@ def still_life(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sample") / DEFAULT_SCENE
     write_scene(DEFAULT_SCENE, out)
     return out
+
+
+@pytest.fixture(scope="session")
+def still_life_ws(still_life: Path, tmp_path_factory):
+    """A workspace of the default sample scene with features and matches (default preset)."""
+    from mvs_cli.config import load_config
+    from mvs_cli.stages import features, match
+    from mvs_cli.workspace import Workspace
+
+    cfg = load_config()
+    ws = Workspace(tmp_path_factory.mktemp("still_life_ws") / "ws")
+    features.run(still_life / "images", ws, cfg.features)
+    match.run(ws, cfg.match)
+    return ws

@@ -19,11 +19,12 @@ def _fundamental(K: np.ndarray, a: pycolmap.Image, b: pycolmap.Image) -> np.ndar
     return Ki.T @ tx @ rel.rotation.matrix() @ Ki
 
 
-def test_verified_pairs_agree_with_ground_truth(still_life: Path, tmp_path: Path):
+def test_verified_pairs_agree_with_ground_truth(still_life: Path, still_life_ws: Workspace):
     cfg = load_config()
-    ws = Workspace(tmp_path / "ws")
+    ws = still_life_ws
     f = features.run(still_life / "images", ws, cfg.features)
     m = match.run(ws, cfg.match)
+    assert f.skipped and m.skipped  # made by the fixture with the same settings
     assert f.counts["images"] == 20 and f.counts["cameras"] == 1
     assert f.counts["keypoints_min"] > 2000
     assert m.counts["verified_pairs"] >= 160  # of 190 pairs

@@ -2,9 +2,12 @@
 
 Every keypoint of every image gets a *global index* ``g = offset[image] + k``. Verified inlier
 matches are edges between global indices; their connected components are the feature tracks
-(each a candidate 3D point), built once with a union-find (scipy's connected components) as
-OpenSfM does. A track that holds two keypoints of one image is inconsistent there: those
-observations are marked unusable and the rest of the track is kept.
+(each a candidate 3D point), as in OpenSfM. A wrong match that slipped through verification
+can chain two tracks, or many, into one; such a component shows itself by holding two
+keypoints of one image. Those components are rebuilt by a greedy union-find that takes the
+matches of the strongest pairs first and refuses any union that would put two keypoints of
+one image into one track. Components without such a conflict (nearly all, on real data) stay
+as they are, so the Python loop only visits the few conflicting edges.
 """
 
 from __future__ import annotations
@@ -99,6 +102,65 @@ class MatchGraph:
         return order, starts
 
 
+def _conflict_free_tracks(
+    a: np.ndarray, b: np.ndarray, strength: np.ndarray, image_of: np.ndarray, total: int
+) -> np.ndarray:
+    """Track label per global keypoint (-1 for none) from match edges ``a``-``b``.
+
+    Connected components are kept where no image appears twice; the others are rebuilt by a
+    greedy union-find over their edges in ``strength`` order (ascending) that refuses unions
+    joining two keypoints of one image.
+    """
+    graph = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(total, total))
+    _, labels = connected_components(graph, directed=False)
+    labels = labels.astype(np.int64)
+    matched = np.zeros(total, dtype=bool)
+    matched[a] = True
+    matched[b] = True
+    labels[~matched] = -1
+    nodes = np.flatnonzero(matched)
+    key = labels[nodes] * (int(image_of.max()) + 1) + image_of[nodes]
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    bad = np.unique(labels[nodes[counts[inv] > 1]])
+    if len(bad) == 0:
+        return labels
+    in_bad = np.isin(labels[a], bad)
+    order = np.flatnonzero(in_bad)[np.argsort(strength[in_bad], kind="stable")]
+    parent: dict[int, int] = {}
+    images: dict[int, set[int]] = {}
+
+    def find(x: int) -> int:
+        root = x
+        while parent.get(root, root) != root:
+            root = parent[root]
+        while parent.get(x, x) != root:  # path compression
+            parent[x], x = root, parent[x]
+        return root
+
+    img = image_of.tolist()
+    for e in order.tolist():
+        u, v = int(a[e]), int(b[e])
+        ru, rv = find(u), find(v)
+        if ru == rv:
+            continue
+        iu = images.setdefault(ru, {img[ru]})
+        iv = images.setdefault(rv, {img[rv]})
+        if not iu.isdisjoint(iv):
+            continue  # the union would see one image twice
+        if len(iu) < len(iv):
+            ru, rv, iu, iv = rv, ru, iv, iu
+        parent[rv] = ru
+        iu |= iv
+        del images[rv]
+    rebuilt = np.flatnonzero(np.isin(labels, bad))
+    base = int(labels.max()) + 1
+    roots = np.array([find(int(x)) for x in rebuilt], dtype=np.int64)
+    # keypoints left alone by the refusals are no track
+    _, root_inv, root_counts = np.unique(roots, return_inverse=True, return_counts=True)
+    labels[rebuilt] = np.where(root_counts[root_inv] > 1, base + roots, -1)
+    return labels
+
+
 def load_match_graph(db_path: Path, min_num_matches: int = 15) -> MatchGraph:
     """Read the database and build tracks from its verified inlier matches."""
     with open_database(db_path) as db:
@@ -126,7 +188,7 @@ def load_match_graph(db_path: Path, min_num_matches: int = 15) -> MatchGraph:
     )
 
     pairs: list[PairData] = []
-    edges_a, edges_b = [], []
+    edges_a, edges_b, pair_inliers = [], [], []
     for pid, g in zip(pair_ids, geoms, strict=True):
         m = np.asarray(g.inlier_matches, dtype=np.int64).reshape(-1, 2)
         if len(m) < min_num_matches:
@@ -135,6 +197,7 @@ def load_match_graph(db_path: Path, min_num_matches: int = 15) -> MatchGraph:
         if i not in offset or j not in offset:
             continue
         pairs.append(PairData(i, j, m, int(g.config), g))
+        pair_inliers.append(len(m))
         edges_a.append(offset[i] + m[:, 0])
         edges_b.append(offset[j] + m[:, 1])
     pairs.sort(key=lambda p: (p.image_id1, p.image_id2))
@@ -143,20 +206,18 @@ def load_match_graph(db_path: Path, min_num_matches: int = 15) -> MatchGraph:
     usable = np.ones(total, dtype=bool)
     num_tracks = 0
     if edges_a:
+        strength = np.concatenate(
+            [
+                np.full(len(e), -p, dtype=np.int64)
+                for e, p in zip(edges_a, pair_inliers, strict=True)
+            ]
+        )
         a, b = np.concatenate(edges_a), np.concatenate(edges_b)
-        graph = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(total, total))
-        _, labels = connected_components(graph, directed=False)
-        matched = np.zeros(total, dtype=bool)
-        matched[a] = True
-        matched[b] = True
-        # renumber the components that hold matched keypoints as 0 .. num_tracks - 1
+        labels = _conflict_free_tracks(a, b, strength, image_of, total)
+        matched = labels >= 0
         uniq, track_ids = np.unique(labels[matched], return_inverse=True)
         track_of[matched] = track_ids
         num_tracks = len(uniq)
-        # a track seen twice in one image is inconsistent there
-        key = track_of[matched] * (image_ids.max() + 1) + image_of[matched]
-        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-        usable[np.flatnonzero(matched)[counts[inv] > 1]] = False
     log.debug(
         "match graph: %d images, %d pairs, %d tracks, %d conflicting observations",
         len(image_ids),

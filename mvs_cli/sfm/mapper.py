@@ -447,7 +447,11 @@ class NativeMapper:
         """Find an initial pair among images not in ``used``; thresholds relax in steps."""
         cands = self._pair_candidates(used)
         if not cands:
-            raise NoInitialPairError("no verified image pair allows a relative pose")
+            raise NoInitialPairError(
+                "no verified image pair allows a relative pose (every pair is a plane seen "
+                "from afar or a pure rotation): try photos taken while moving around the "
+                "scene, not only turning the camera"
+            )
         min_inl, min_ang = self.cfg.init_min_num_inliers, self.cfg.init_min_tri_angle_deg
         for step in range(4):
             for _, pair in cands[: self.cfg.init_max_pairs]:

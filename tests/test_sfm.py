@@ -1,0 +1,235 @@
+"""Orientation: the native engine on seeded synthetic scenes, the stage, known poses, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from click.testing import CliRunner
+
+from mvs_cli.cli import cli
+from mvs_cli.config import SfmEngine, load_config
+from mvs_cli.database import open_database
+from mvs_cli.errors import MissingInputError, UserInputError
+from mvs_cli.sfm.data import load_match_graph
+from mvs_cli.sfm.export import to_reconstruction
+from mvs_cli.sfm.mapper import NativeMapper
+from mvs_cli.sfm_eval import compare_models, load_model
+from mvs_cli.stages import features, match, sfm
+from mvs_cli.workspace import Workspace
+
+from conftest import dataset, planar_views, write_views
+
+CFG = load_config().sfm
+
+
+def synthetic_db(
+    path: Path,
+    num_images: int = 12,
+    seed: int = 1,
+    outlier_ratio: float = 0.1,
+    focal_error: float = 1.08,
+) -> pycolmap.Reconstruction:
+    """A pycolmap synthetic scene (0.5 px keypoint noise) written to ``path``; a fraction of
+    wrong matches is injected into every verified pair, and the camera's focal length prior is
+    off by ``focal_error``. Returns the ground-truth reconstruction."""
+    pycolmap.set_random_seed(seed)
+    opts = pycolmap.SyntheticDatasetOptions()
+    opts.num_rigs, opts.num_cameras_per_rig = 1, 1
+    opts.num_frames_per_rig = num_images
+    opts.num_points3D = 400
+    with open_database(path) as db:
+        gt = pycolmap.synthesize_dataset(opts, db)
+        noise = pycolmap.SyntheticNoiseOptions()
+        noise.point2D_stddev = 0.5
+        pycolmap.synthesize_noise(noise, gt, db)
+        rng = np.random.default_rng(seed)
+        n_kp = {im.image_id: len(db.read_keypoints(im.image_id)) for im in db.read_all_images()}
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, g in zip(pair_ids, geoms, strict=True):
+            i, j = pycolmap.pair_id_to_image_pair(pid)
+            m = np.asarray(g.inlier_matches)
+            k = int(outlier_ratio * len(m))
+            wrong = np.c_[rng.integers(0, n_kp[i], k), rng.integers(0, n_kp[j], k)]
+            g.inlier_matches = np.concatenate([m, wrong]).astype(np.uint32)
+            db.update_two_view_geometry(i, j, g)
+        cam = db.read_camera(1)
+        cam.params = [cam.params[0] * focal_error, *list(cam.params)[1:]]
+        db.update_camera(cam)
+    return gt
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory) -> tuple[Path, pycolmap.Reconstruction]:
+    path = tmp_path_factory.mktemp("synth") / "database.db"
+    return path, synthetic_db(path)
+
+
+def test_native_registers_all_with_small_errors(synth):
+    path, gt = synth
+    graph = load_match_graph(path)
+    (model,) = NativeMapper(graph, CFG).run()
+    rec = to_reconstruction(graph, model)
+    assert rec.num_reg_images() == 12
+    c = compare_models(gt, rec)
+    assert c.pairs.rotation_median_deg < 0.1 and c.pairs.rotation_max_deg < 0.3
+    assert c.pairs.direction_median_deg < 0.5
+    true_f = next(iter(gt.cameras.values())).params[0]
+    assert next(iter(rec.cameras.values())).params[0] == pytest.approx(true_f, rel=0.01)
+    rec.update_point_3d_errors()
+    assert rec.compute_mean_reprojection_error() < 1.0
+    # the injected wrong matches are not in the model: 400 true points at most
+    assert 300 <= rec.num_points3D() <= 400
+    for im in rec.images.values():  # rotations are orthonormal
+        R = im.cam_from_world().rotation.matrix()
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)
+
+
+def test_native_is_deterministic(synth):
+    path, _ = synth
+    graph = load_match_graph(path)
+    a = NativeMapper(graph, CFG).run()[0]
+    b = NativeMapper(graph, CFG).run()[0]
+    assert a.poses.keys() == b.poses.keys()
+    for i in a.poses:
+        assert np.array_equal(a.poses[i], b.poses[i])
+
+
+def test_disconnected_groups_give_two_models(tmp_path: Path):
+    path = tmp_path / "database.db"
+    synthetic_db(path, num_images=12, outlier_ratio=0.0)
+    with open_database(path) as db:
+        for pid in db.read_two_view_geometries()[0]:
+            i, j = pycolmap.pair_id_to_image_pair(pid)
+            if (i <= 6) != (j <= 6):
+                db.delete_two_view_geometry(i, j)
+    graph = load_match_graph(path)
+    models = NativeMapper(graph, CFG).run()
+    assert [m.num_images for m in models] == [6, 6]
+    assert {frozenset(m.poses) for m in models} == {frozenset(range(1, 7)), frozenset(range(7, 13))}
+
+
+def test_no_pair_allows_a_pose(tmp_path: Path):
+    """Planar views only yield homographies: no initial pair, a message saying what to try."""
+    images = tmp_path / "images"
+    write_views(images, planar_views(4, (320, 240)))
+    ws = Workspace(tmp_path / "ws")
+    cfg = load_config()
+    features.run(images, ws, cfg.features)
+    match.run(ws, cfg.match)
+    with pytest.raises(UserInputError, match="pose|initial"):
+        sfm.run(ws, cfg.sfm)
+    res = CliRunner().invoke(cli, ["sfm", str(ws.root)])
+    assert res.exit_code == 2 and "try" in res.stderr and "Traceback" not in res.stderr
+    assert not ws.sparse_dir("native", 0).exists()
+
+
+def test_stage_needs_matches(tmp_path: Path):
+    ws = Workspace(tmp_path / "ws")
+    with pytest.raises(MissingInputError, match="run `mvs features"):
+        sfm.run(ws, CFG)
+    images = tmp_path / "images"
+    write_views(images, planar_views(2, (200, 150)))
+    features.run(images, ws, load_config().features)
+    with pytest.raises(MissingInputError, match=r"run `mvs match .*` before `mvs sfm`"):
+        sfm.run(ws, CFG)
+
+
+def test_sample_scene_both_engines(still_life: Path, still_life_ws: Workspace):
+    ws = still_life_ws
+    gt = load_model(still_life / "gt" / "sparse")
+    errors = {}
+    for engine in (SfmEngine.PYCOLMAP, SfmEngine.NATIVE):
+        res = sfm.run(ws, dataclasses.replace(CFG, engine=engine))
+        assert res.counts["registered_images"] == 20 and res.counts["models"] == 1
+        c = compare_models(gt, load_model(ws.sparse_dir(engine.value, 0)))
+        errors[engine] = c.pairs.rotation_median_deg
+        assert c.pairs.rotation_max_deg < 0.2
+        assert c.position_max_rel < 0.01
+    assert errors[SfmEngine.NATIVE] <= errors[SfmEngine.PYCOLMAP] + 0.05
+    assert errors[SfmEngine.NATIVE] < 0.05
+    rec = ws.stage_record("sfm")
+    assert rec["engine"] == "native" and rec["counts"]["mean_reprojection_error_px"] < 1.0
+    assert sfm.run(ws, CFG).skipped  # same inputs and settings
+
+    runner = CliRunner()
+    res = runner.invoke(
+        cli,
+        [
+            "sfm-eval",
+            str(ws.sparse_dir("native", 0)),
+            "--gt",
+            str(still_life / "gt" / "sparse"),
+            "--json",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    assert data["num_common"] == 20 and data["pairs"]["auc"]["5"] > 0.95
+    res = runner.invoke(
+        cli,
+        [
+            "sfm-compare",
+            str(ws.sparse_dir("native", 0)),
+            str(ws.sparse_dir("pycolmap", 0)),
+            "--max-rotation-deg",
+            "1e-6",
+        ],
+    )
+    assert res.exit_code == 1 and "exceeded" in res.stdout
+
+
+def test_known_poses_on_sample_scene(still_life: Path, still_life_ws: Workspace):
+    ws = still_life_ws
+    gt_dir = still_life / "gt" / "sparse"
+    res = sfm.run(ws, CFG, known_poses=gt_dir)
+    assert res.counts["registered_images"] == 20
+    assert res.counts["points3D"] > 5000
+    assert res.counts["mean_reprojection_error_px"] < 0.5
+    rec = load_model(ws.sparse_dir("native", 0))
+    gt = load_model(gt_dir)
+    gt_by_name = {im.name: im for im in gt.images.values()}
+    for im in rec.images.values():  # poses and intrinsics are exactly the given ones
+        ref = gt_by_name[im.name]
+        assert np.allclose(im.cam_from_world().matrix(), ref.cam_from_world().matrix())
+        assert np.allclose(rec.camera(im.camera_id).params, gt.camera(ref.camera_id).params)
+    # the points lie on the ground-truth surface
+    from mvs_cli.o3d import open3d
+
+    o3d = open3d()
+    mesh = o3d.t.geometry.TriangleMesh.from_legacy(
+        o3d.io.read_triangle_mesh(str(still_life / "gt" / "mesh.ply"))
+    )
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh)
+    xyz = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float32)
+    dist = scene.compute_distance(o3d.core.Tensor(xyz)).numpy()
+    assert np.median(dist) < 0.002 and np.quantile(dist, 0.95) < 0.02
+
+
+def test_known_poses_bad_input(still_life_ws: Workspace, tmp_path: Path):
+    with pytest.raises(UserInputError, match="--known-poses"):
+        sfm.run(still_life_ws, CFG, known_poses=tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    res = CliRunner().invoke(
+        cli, ["sfm", str(still_life_ws.root), "--known-poses", str(tmp_path / "empty")]
+    )
+    assert res.exit_code == 2 and "--known-poses" in res.stderr
+
+
+@pytest.mark.real
+def test_temple_against_ground_truth(tmp_path: Path):
+    images = dataset("middlebury_mview_templeSparseRing")
+    ws = Workspace(tmp_path / "ws")
+    cfg = load_config()
+    features.run(images, ws, cfg.features)
+    match.run(ws, cfg.match)
+    res = sfm.run(ws, cfg.sfm)
+    assert res.counts["registered_images"] >= 13  # pycolmap: 13 of 16
+    c = compare_models(load_model(images / "gt_colmap"), load_model(ws.sparse_dir("native", 0)))
+    assert c.pairs.rotation_median_deg < 1.0  # pycolmap: 0.89 deg here
+    assert c.pairs.auc[5] > 0.7
