@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench bench-features
+.PHONY: setup demo test lint clean bench bench-features bench-sfm
 
 setup: $(STAMP)
 
@@ -31,7 +31,10 @@ lint: setup
 clean:
 	rm -rf $(VENV) work *.egg-info
 
-bench: bench-features
+bench: bench-features bench-sfm
 
 bench-features: setup
 	$(BIN)/python benchmarks/bench_features.py
+
+bench-sfm: setup
+	$(BIN)/python benchmarks/bench_sfm.py
