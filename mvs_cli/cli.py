@@ -31,7 +31,7 @@ from mvs_cli.errors import UserInputError
 log = logging.getLogger("mvs_cli")
 
 # Stages that later issues add to `mvs run` after matching.
-NOT_YET = ("sfm", "undistort", "depth", "fuse", "mesh")
+NOT_YET = ("undistort", "depth", "fuse", "mesh")
 
 
 class _Group(click.Group):
@@ -365,23 +365,31 @@ def sfm_eval(
 @click.argument("workspace", type=click.Path(path_type=Path))
 @_features_options
 @_match_options
+@click.option(
+    "--engine",
+    type=click.Choice([e.value for e in SfmEngine]),
+    help="SfM engine: native (default) or pycolmap.",
+)
 @_config_options
 @_force_option
 def run(
     images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
 ) -> None:
-    """The whole pipeline on an image folder (so far: features, then matching)."""
+    """The whole pipeline on an image folder (so far: features, matching, orientation)."""
     from mvs_cli.stages import features as features_stage
     from mvs_cli.stages import match as match_stage
+    from mvs_cli.stages import sfm as sfm_stage
     from mvs_cli.workspace import Workspace
 
     cfg = _resolve(preset, config_file, **flags)
     ws = Workspace(workspace)
     _report(features_stage.run(images, ws, cfg.features, force=force))
     _report(match_stage.run(ws, cfg.match, force=force))
+    _report(sfm_stage.run(ws, cfg.sfm, force=force))
+    models = ws.sparse_dir(cfg.sfm.engine.value, 0).parent
     click.echo(
-        f"run: stopped after matching; the stages after it ({', '.join(NOT_YET)}) are not "
-        f"implemented yet. Workspace: {ws.root}"
+        f"run: stopped after orientation (models in {models}); the stages after it "
+        f"({', '.join(NOT_YET)}) are not implemented yet"
     )
 
 

@@ -29,15 +29,20 @@ def test_help_lists_commands_with_descriptions():
         assert len(line.split(None, 1)[1]) > 10 and "..." not in line
 
 
-def test_run_features_then_match(tmp_path: Path, planar_dir: Path):
+SMALL = ("--preset", "fast", "--max-image-size", "400", "--max-features", "1500")
+
+
+def test_run_the_pipeline(tmp_path: Path, still_life: Path):
     ws = tmp_path / "ws"
-    res = invoke("run", planar_dir, ws, "--preset", "fast")
+    res = invoke("run", still_life / "images", ws, *SMALL)
     assert res.exit_code == 0, res.output
-    assert "stopped after matching" in res.output
+    assert "stopped after orientation" in res.output
+    assert "registered_images 20" in res.output
     assert (ws / "database.db").is_file() and (ws / "workspace.json").is_file()
-    assert "max_image_size_px: 1024" in (ws / "config.yaml").read_text()
-    again = invoke("run", planar_dir, ws, "--preset", "fast")
-    assert again.output.count("up to date") == 2
+    assert (ws / "sparse" / "native" / "0" / "images.bin").is_file()
+    assert "max_image_size_px: 400" in (ws / "config.yaml").read_text()
+    again = invoke("run", still_life / "images", ws, *SMALL)
+    assert again.output.count("up to date") == 3
 
 
 @pytest.fixture
@@ -147,15 +152,18 @@ def test_verbose_shows_traceback(tmp_path: Path):
     assert res.exit_code == 2 and "Traceback" in res.stderr
 
 
-def test_nothing_computed_is_lost_on_bad_rerun(tmp_path: Path, images: Path):
+def test_nothing_computed_is_lost_on_bad_rerun(tmp_path: Path, still_life: Path):
     ws = tmp_path / "ws"
-    assert invoke("run", images, ws).exit_code == 0
+    assert invoke("run", still_life / "images", ws, *SMALL).exit_code == 0
     before = (ws / "database.db").read_bytes()
+    model = (ws / "sparse" / "native" / "0" / "images.bin").read_bytes()
     (tmp_path / "empty").mkdir()
-    res = invoke("run", tmp_path / "empty", ws)
+    res = invoke("run", tmp_path / "empty", ws, *SMALL)
     assert res.exit_code == 2
     assert (ws / "database.db").read_bytes() == before
-    assert '"match"' in (ws / "workspace.json").read_text()
+    assert (ws / "sparse" / "native" / "0" / "images.bin").read_bytes() == model
+    manifest = (ws / "workspace.json").read_text()
+    assert '"match"' in manifest and '"sfm"' in manifest
 
 
 def test_config_command(tmp_path: Path):
