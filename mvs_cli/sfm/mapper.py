@@ -261,17 +261,18 @@ class NativeMapper:
         constant: set[int],
         refine_intrinsics: bool,
         robust: bool = True,
+        min_track_length: int = 2,
     ) -> float:
         """Refine the poses of ``variable`` images (``constant`` ones held fixed), the points
-        they observe and, optionally, free intrinsics. Returns the final mean reprojection
-        error in px."""
+        they observe (seen at least ``min_track_length`` times) and, optionally, free
+        intrinsics. Returns the final mean reprojection error in px."""
         t0 = time.perf_counter()
         images = sorted(variable | constant)
         obs = self._obs_in(model) & model.triangulated[self.obs_track]
         obs &= model.inlier[self.order] & np.isin(self.obs_image, images)
         # points must be seen by two images of the problem, one of them variable (when any is)
         n = np.bincount(self.obs_track[obs], minlength=self.g.num_tracks)
-        use = n >= 2
+        use = n >= max(2, min_track_length)
         if variable:
             var_obs = obs & np.isin(self.obs_image, sorted(variable))
             use &= np.bincount(self.obs_track[var_obs], minlength=self.g.num_tracks) > 0
@@ -356,7 +357,14 @@ class NativeMapper:
         were filtered at ``max_reproj_error_px``; it converges in a few iterations), the final
         one the robust soft-L1 loss."""
         images = set(model.poses)
-        err = self.bundle_adjust(model, images, set(), refine_intrinsics=True, robust=final)
+        err = self.bundle_adjust(
+            model,
+            images,
+            set(),
+            refine_intrinsics=True,
+            robust=final,
+            min_track_length=2 if final else self._interim_track_length(model),
+        )
         self.filter(model)
         self.triangulate(model)
         self.complete_tracks(model)
@@ -381,9 +389,23 @@ class NativeMapper:
         constant = others - local
         if len(local) == len(model.poses):
             constant = set()
-        err = self.bundle_adjust(model, local, constant, refine_intrinsics=False)
+        self.filter(model)  # drop the new image's PnP inliers above max_reproj_error_px first
+        err = self.bundle_adjust(
+            model,
+            local,
+            constant,
+            refine_intrinsics=False,
+            robust=False,
+            min_track_length=self._interim_track_length(model),
+        )
         self.filter(model)
         return err
+
+    def _interim_track_length(self, model: Model) -> int:
+        """Points that adjustments before the final one use: those seen three times or more
+        once the model has four images (two-view points add little to the poses but half the
+        cost); the final adjustment refines every point."""
+        return 3 if model.num_images >= 4 else 2
 
     # ------------------------------------------------------------------ initialisation
     def _new_model(self) -> Model:
