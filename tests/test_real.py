@@ -11,7 +11,7 @@ import pytest
 
 from mvs_cli.config import load_config
 from mvs_cli.database import match_summary
-from mvs_cli.stages import features, match
+from mvs_cli.stages import features, match, sfm
 from mvs_cli.workspace import Workspace
 
 from conftest import dataset
@@ -52,3 +52,7 @@ def test_lund_sequence(tmp_path: Path):
     assert m.counts["verified_pairs"] >= 206  # 0.9 x COLMAP's 229
     summary = match_summary(ws.database_path)
     assert summary.images_without_verified_pair == ()
+    # orientation: pycolmap's mapper is erratic here (2, 11 or 28 of 29); ours is not
+    res = sfm.run(ws, CFG.sfm)
+    assert res.counts["registered_images"] >= 27
+    assert res.counts["mean_reprojection_error_px"] < 1.0
