@@ -233,3 +233,20 @@ def test_temple_against_ground_truth(tmp_path: Path):
     c = compare_models(load_model(images / "gt_colmap"), load_model(ws.sparse_dir("native", 0)))
     assert c.pairs.rotation_median_deg < 1.0  # pycolmap: 0.89 deg here
     assert c.pairs.auc[5] > 0.7
+
+
+def test_images_without_matches(tmp_path: Path):
+    """Two unrelated images: matching verifies no pair; sfm says there is nothing to orient."""
+    rng = np.random.default_rng(3)
+    images = tmp_path / "images"
+    noise = [
+        np.repeat(rng.integers(0, 255, (240, 320, 1), dtype=np.uint8), 3, axis=2) for _ in range(2)
+    ]
+    write_views(images, noise)
+    ws = Workspace(tmp_path / "ws")
+    cfg = load_config()
+    features.run(images, ws, cfg.features)
+    assert match.run(ws, cfg.match).counts["verified_pairs"] == 0
+    res = CliRunner().invoke(cli, ["sfm", str(ws.root)])
+    assert res.exit_code == 2
+    assert "verified matches: nothing to orient" in res.stderr

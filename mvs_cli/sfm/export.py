@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pycolmap
 
@@ -14,13 +12,12 @@ from mvs_cli.sfm.mapper import Model
 
 
 def to_reconstruction(
-    graph: MatchGraph, model: Model, image_infos: dict[str, ImageInfo] | None = None
+    graph: MatchGraph, model: Model, colors: dict[int, np.ndarray] | None = None
 ) -> pycolmap.Reconstruction:
     """A pycolmap.Reconstruction with the model's cameras, registered images (with all their
     keypoints as points2D) and triangulated points with their inlier observations.
 
-    Point colours are the mean RGB at the observations when ``image_infos`` (name -> info)
-    lets the images be read; else grey.
+    ``colors`` maps track ids to RGB (see :func:`track_colors`); missing ones are grey.
     """
     rec = pycolmap.Reconstruction()
     images = sorted(model.poses)
@@ -39,7 +36,7 @@ def to_reconstruction(
     g_all = g_all[np.isin(graph.image_of[g_all], images)]
     g_all = g_all[np.argsort(graph.track_of[g_all], kind="stable")]
     tracks = graph.track_of[g_all]
-    colors = _colors(graph, g_all, tracks, image_infos)
+    colors = colors or {}
     bounds = np.flatnonzero(np.diff(tracks)) + 1
     for s, e in zip(np.r_[0, bounds], np.r_[bounds, len(g_all)], strict=True):
         if e - s < 2:
@@ -52,9 +49,18 @@ def to_reconstruction(
     return rec
 
 
-def _colors(
-    graph: MatchGraph, g_idx: np.ndarray, tracks: np.ndarray, infos: dict[str, ImageInfo] | None
+def track_colors(
+    graph: MatchGraph, models: list[Model], infos: dict[str, ImageInfo] | None
 ) -> dict[int, np.ndarray]:
+    """Mean RGB of each triangulated track over its inlier observations in ``models``, reading
+    every image once (``infos``: name -> image as `mvs features` read it)."""
+    inlier = np.zeros(len(graph.track_of), dtype=bool)
+    for model in models:
+        ok = model.inlier & (graph.track_of >= 0)
+        ok[ok] &= model.triangulated[graph.track_of[ok]]
+        inlier |= ok
+    g_idx = np.flatnonzero(inlier)
+    tracks = graph.track_of[g_idx]
     if not infos or len(g_idx) == 0:
         return {}
     acc = np.zeros((graph.num_tracks, 3))
@@ -75,8 +81,3 @@ def _colors(
     have = np.flatnonzero(cnt)
     mean = (acc[have] / cnt[have, None]).round().astype(np.uint8)
     return {int(t): c for t, c in zip(have, mean, strict=True)}
-
-
-def write_model(rec: pycolmap.Reconstruction, folder: Path) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    rec.write_binary(str(folder))

@@ -247,6 +247,11 @@ def run(image_dir: Path, ws: Workspace, cfg: FeaturesConfig, force: bool = False
                 "cameras": cameras,
                 "skipped_files": [w for w in warnings],
                 "keypoints_per_image": per_image,
+                "image_geometry": {
+                    im.name: [im.width_px, im.height_px, im.orientation]
+                    for im in scan.images
+                    if im.name in per_image
+                },
             },
         )
     )

@@ -23,9 +23,9 @@ from tqdm import tqdm
 
 from mvs_cli.config import SfmConfig, SfmEngine, config_hash, to_plain
 from mvs_cli.errors import MissingInputError, UserInputError
-from mvs_cli.images import ImageInfo, scan_images
+from mvs_cli.images import ExifCamera, ImageInfo
 from mvs_cli.sfm.data import MatchGraph, load_match_graph
-from mvs_cli.sfm.export import to_reconstruction
+from mvs_cli.sfm.export import to_reconstruction, track_colors
 from mvs_cli.sfm.geometry import from_rigid
 from mvs_cli.sfm.mapper import NativeMapper
 from mvs_cli.sfm_eval import ModelComparison, compare_models, load_model
@@ -56,15 +56,18 @@ def model_stats(rec: pycolmap.Reconstruction) -> dict[str, Any]:
 
 
 def _image_infos(ws: Workspace) -> dict[str, ImageInfo]:
-    """Image headers for point colours; empty when the image folder has gone."""
+    """The images as `mvs features` read them (size and EXIF orientation), for point colours;
+    empty when the image folder has gone."""
     rec = ws.stage_record("features") or {}
-    folder = rec.get("image_dir")
-    if not folder or not Path(folder).is_dir():
+    folder = Path(rec.get("image_dir", ""))
+    geometry = rec.get("image_geometry", {})
+    if not folder.is_dir():
         return {}
-    try:
-        return {im.name: im for im in scan_images(Path(folder)).images}
-    except UserInputError:
-        return {}
+    return {
+        name: ImageInfo(name, folder / name, w, h, orientation, ExifCamera(), 0, 0)
+        for name, (w, h, orientation) in geometry.items()
+        if (folder / name).is_file()
+    }
 
 
 def _fixed_cameras(ws: Workspace, cfg: SfmConfig) -> set[int]:
@@ -108,9 +111,10 @@ def _run_native(
     finally:
         bar.close()
     log.debug("native timings: %s", {k: round(v, 2) for k, v in mapper.timings.items()})
+    colors = track_colors(graph, models, infos)
     stats = []
     for k, model in enumerate(models):
-        rec = to_reconstruction(graph, model, infos)
+        rec = to_reconstruction(graph, model, colors)
         (out / str(k)).mkdir()
         rec.write_binary(str(out / str(k)))
         stats.append(model_stats(rec))
@@ -235,7 +239,7 @@ def _run_known(
         set(cameras),
     )
     model = mapper.triangulate_known(poses, cameras)
-    rec_out = to_reconstruction(graph, model, infos)
+    rec_out = to_reconstruction(graph, model, track_colors(graph, [model], infos))
     (out / "0").mkdir()
     rec_out.write_binary(str(out / "0"))
     return [model_stats(rec_out)], {
