@@ -34,15 +34,12 @@ from mvs_cli.config import SfmConfig
 from mvs_cli.errors import UserInputError
 from mvs_cli.sfm.data import MatchGraph
 from mvs_cli.sfm.geometry import (
-    centre,
     from_rigid,
     grid_coverage,
     max_pair_angle,
-    project,
     pyramid_score,
     to_rigid,
     triangulate_midpoint,
-    world_rays,
 )
 
 log = logging.getLogger(__name__)
@@ -116,6 +113,10 @@ class NativeMapper:
             else np.zeros((0, 2))
         )
         self.obs_usable = graph.usable[self.order]
+        camera_of = np.zeros(int(graph.image_ids.max()) + 1, dtype=np.int64)
+        for i, cid in graph.camera_of.items():
+            camera_of[i] = cid
+        self._obs_camera = camera_of[self.obs_image]
         self.timings: dict[str, float] = {}
 
     # ------------------------------------------------------------------ helpers
@@ -137,34 +138,56 @@ class NativeMapper:
         return reg & self.obs_usable if registered_only else self.obs_usable
 
     # ------------------------------------------------------------------ triangulation
+    def _pose_arrays(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
+        """(R, t) indexed by image id: (max_id + 1, 3, 3) and (max_id + 1, 3); identity for
+        unregistered images."""
+        n = int(self.g.image_ids.max()) + 1
+        R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        t = np.zeros((n, 3))
+        for i, pose in model.poses.items():
+            R[i], t[i] = pose[:, :3], pose[:, 3]
+        return R, t
+
+    def _cam_rays(self, model: Model, idx: np.ndarray) -> np.ndarray:
+        """Unit rays in the camera frame of observations ``idx`` (cached per camera while its
+        parameters stay the same)."""
+        cache = self.__dict__.setdefault("_ray_cache", {})
+        rays = self.__dict__.setdefault("_rays_cam", np.zeros((len(self.order), 3)))
+        cams = self._obs_camera[idx]
+        for cid in np.unique(cams):
+            cam = model.cameras[int(cid)]
+            key = tuple(cam.params)
+            if cache.get(int(cid)) != key:
+                sel = self._obs_camera == cid
+                rays[sel] = cam.cam_ray_from_img(np.ascontiguousarray(self.obs_xy[sel]))
+                cache[int(cid)] = key
+        return rays[idx]
+
     def _rays(self, model: Model, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World rays (origins, unit directions) of observations ``idx``."""
-        origins = np.zeros((len(idx), 3))
-        dirs = np.zeros((len(idx), 3))
-        images = self.obs_image[idx]
-        for image_id in np.unique(images):
-            sel = images == image_id
-            pose = model.poses[int(image_id)]
-            cam = model.cameras[self.g.camera_of[int(image_id)]]
-            origins[sel] = centre(pose)
-            dirs[sel] = world_rays(pose, cam, self.obs_xy[idx[sel]])
+        R, t = self._pose_arrays(model)
+        img = self.obs_image[idx]
+        Ri = R[img]
+        origins = -np.einsum("mji,mj->mi", Ri, t[img])  # c = -R^T t
+        dirs = np.einsum("mji,mj->mi", Ri, self._cam_rays(model, idx))  # R^T d
         return origins, dirs
 
     def _reproject(
         self, model: Model, idx: np.ndarray, X: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Reprojection error (px) and depth of observations ``idx`` against points ``X``."""
+        R, t = self._pose_arrays(model)
+        img = self.obs_image[idx]
+        Xc = np.einsum("mij,mj->mi", R[img], X) + t[img]
+        depth = Xc[:, 2]
+        safe = np.where(depth[:, None] > 1e-12, Xc, np.array([0.0, 0.0, 1.0]))
         err = np.full(len(idx), np.inf)
-        depth = np.zeros(len(idx))
-        images = self.obs_image[idx]
-        for image_id in np.unique(images):
-            sel = np.flatnonzero(images == image_id)
-            pose = model.poses[int(image_id)]
-            cam = model.cameras[self.g.camera_of[int(image_id)]]
-            xy, z = project(pose, cam, X[sel])
-            err[sel] = np.linalg.norm(xy - self.obs_xy[idx[sel]], axis=1)
-            depth[sel] = z
-        err[~np.isfinite(err)] = np.inf
+        cams = self._obs_camera[idx]
+        for cid in np.unique(cams):
+            sel = cams == cid
+            xy = model.cameras[int(cid)].img_from_cam(np.ascontiguousarray(safe[sel]), False)
+            err[sel] = np.linalg.norm(np.asarray(xy) - self.obs_xy[idx[sel]], axis=1)
+        err[~np.isfinite(err) | (depth <= 1e-12)] = np.inf
         return err, depth
 
     def triangulate(self, model: Model, tracks: np.ndarray | None = None) -> int:
