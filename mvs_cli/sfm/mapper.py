@@ -253,12 +253,14 @@ class NativeMapper:
         self._timed("complete", t0)
         return len(good)
 
-    def filter(self, model: Model) -> tuple[int, int]:
+    def filter(self, model: Model, tracks: np.ndarray | None = None) -> tuple[int, int]:
         """Drop observations above the reprojection threshold or behind their camera, then
-        points with fewer than two observations or too small a triangulation angle.
+        points with fewer than two observations or too small a triangulation angle; only
+        among ``tracks`` (a mask over tracks) when given.
         Returns (observations dropped, points dropped)."""
         t0 = time.perf_counter()
-        obs = self._obs_in(model) & model.triangulated[self.obs_track]
+        considered = model.triangulated if tracks is None else model.triangulated & tracks
+        obs = self._obs_in(model) & considered[self.obs_track]
         obs &= model.inlier[self.order]
         idx = np.flatnonzero(obs)
         err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
@@ -269,7 +271,7 @@ class NativeMapper:
         n_ok = np.bincount(tr, minlength=self.g.num_tracks)
         origins, _ = self._rays(model, keep)
         angle = max_pair_angle(tr, origins, model.X, self.g.num_tracks)
-        drop = model.triangulated & ((n_ok < 2) | (angle < np.deg2rad(self.cfg.tri_min_angle_deg)))
+        drop = considered & ((n_ok < 2) | (angle < np.deg2rad(self.cfg.tri_min_angle_deg)))
         model.triangulated &= ~drop
         gone = self._obs_in(model, registered_only=False) & drop[self.obs_track]
         model.inlier[self.order[gone]] = False
@@ -376,9 +378,14 @@ class NativeMapper:
 
     def global_ba(self, model: Model, final: bool = False) -> float:
         """Adjust every image, points and free intrinsics; then filter, retriangulate and
-        complete tracks. Intermediate adjustments use a plain least-squares loss (outliers
-        were filtered at ``max_reproj_error_px``; it converges in a few iterations), the final
-        one the robust soft-L1 loss."""
+        complete tracks.
+
+        Intermediate adjustments use a plain least-squares loss (outliers were filtered at
+        ``max_reproj_error_px``; it converges in a few iterations) and the points seen three
+        times or more. The final one uses the robust soft-L1 loss on the same points for the
+        poses and intrinsics, then refines every point, two-view ones included, with the
+        cameras held fixed (independent per point, so cheap).
+        """
         images = set(model.poses)
         err = self.bundle_adjust(
             model,
@@ -386,11 +393,13 @@ class NativeMapper:
             set(),
             refine_intrinsics=True,
             robust=final,
-            min_track_length=2 if final else self._interim_track_length(model),
+            min_track_length=self._interim_track_length(model),
         )
         self.filter(model)
         self.triangulate(model)
         self.complete_tracks(model)
+        if final:
+            err = self.bundle_adjust(model, set(), images, refine_intrinsics=False)
         self.filter(model)
         return err
 
@@ -412,7 +421,7 @@ class NativeMapper:
         constant = others - local
         if len(local) == len(model.poses):
             constant = set()
-        self.filter(model)  # drop the new image's PnP inliers above max_reproj_error_px first
+        self.filter(model, pts)  # drop the new image's PnP inliers above the threshold first
         err = self.bundle_adjust(
             model,
             local,
@@ -421,7 +430,7 @@ class NativeMapper:
             robust=False,
             min_track_length=self._interim_track_length(model),
         )
-        self.filter(model)
+        self.filter(model, pts)  # only the local points moved
         return err
 
     def _interim_track_length(self, model: Model) -> int:
