@@ -196,6 +196,21 @@ def processing_size(width_px: int, height_px: int, max_size_px: int) -> tuple[in
     return max(1, round(width_px * scale)), max(1, round(height_px * scale))
 
 
+_OPENCV_SUFFIXES = frozenset({".png", ".bmp"})
+
+
+def _read_with_opencv(info: ImageInfo, gray: bool) -> np.ndarray | None:
+    """PNG and BMP without EXIF rotation decode faster with OpenCV; None means: use PIL (which
+    also reports why a file is unreadable)."""
+    if info.orientation != 1 or info.path.suffix.lower() not in _OPENCV_SUFFIXES:
+        return None
+    flags = cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR
+    arr = cv2.imread(str(info.path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
+    if arr is None or (arr.shape[1], arr.shape[0]) != (info.width_px, info.height_px):
+        return None
+    return arr if gray else cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+
+
 def load_image(info: ImageInfo, max_size_px: int | None = None, gray: bool = True) -> np.ndarray:
     """Decode an image, apply its EXIF orientation and downscale it to ``max_size_px``.
 
@@ -207,6 +222,11 @@ def load_image(info: ImageInfo, max_size_px: int | None = None, gray: bool = Tru
         if max_size_px is None
         else processing_size(info.width_px, info.height_px, max_size_px)
     )
+    arr = _read_with_opencv(info, gray)
+    if arr is not None:
+        if (arr.shape[1], arr.shape[0]) != target:
+            arr = cv2.resize(arr, target, interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(arr)
     try:
         with _pixel_limit(info.width_px * info.height_px), Image.open(info.path) as im:
             raw = target if info.orientation not in _TRANSPOSED_ORIENTATIONS else target[::-1]
