@@ -142,7 +142,13 @@ class SfmConfig:
     max_reproj_error_px: float = _f(4.0, "observations above this reprojection error drop, px")
     local_ba_num_images: int = _f(6, "local bundle adjustment: neighbours of a new image, count")
     global_ba_ratio: float = _f(1.1, "global bundle adjustment when the model grew by this ratio")
-    ba_max_iterations: int = _f(50, "bundle adjustment: most solver iterations, count")
+    ba_max_iterations: int = _f(50, "final bundle adjustment: most solver iterations, count")
+    ba_interim_max_iterations: int = _f(
+        25, "local and intermediate bundle adjustments: most solver iterations, count"
+    )
+    intrinsics_min_images: int = _f(
+        4, "refine intrinsics only in models of at least this many images, count"
+    )
     ba_function_tolerance: float = _f(1e-6, "bundle adjustment: stop at this relative cost change")
     ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale, px")
     refine_focal_length: bool = _f(True, "refine focal lengths (unless intrinsics were given)")

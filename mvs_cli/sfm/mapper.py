@@ -287,6 +287,7 @@ class NativeMapper:
         refine_intrinsics: bool,
         robust: bool = True,
         min_track_length: int = 2,
+        final: bool = False,
     ) -> float:
         """Refine the poses of ``variable`` images (``constant`` ones held fixed), the points
         they observe (seen at least ``min_track_length`` times) and, optionally, free
@@ -350,7 +351,9 @@ class NativeMapper:
             pycolmap.LossFunctionType.SOFT_L1 if robust else pycolmap.LossFunctionType.TRIVIAL
         )
         opts.ceres.loss_function_scale = self.cfg.ba_loss_scale_px
-        opts.ceres.solver_options.max_num_iterations = self.cfg.ba_max_iterations
+        opts.ceres.solver_options.max_num_iterations = (
+            self.cfg.ba_max_iterations if final else self.cfg.ba_interim_max_iterations
+        )
         opts.ceres.solver_options.function_tolerance = self.cfg.ba_function_tolerance
         opts.ceres.solver_options.num_threads = self.cfg.num_threads
         t_solve = time.perf_counter()
@@ -391,15 +394,16 @@ class NativeMapper:
             model,
             images,
             set(),
-            refine_intrinsics=True,
+            refine_intrinsics=model.num_images >= self.cfg.intrinsics_min_images,
             robust=final,
+            final=final,
             min_track_length=self._interim_track_length(model),
         )
         self.filter(model)
         self.triangulate(model)
         self.complete_tracks(model)
         if final:
-            err = self.bundle_adjust(model, set(), images, refine_intrinsics=False)
+            err = self.bundle_adjust(model, set(), images, refine_intrinsics=False, final=True)
         self.filter(model)
         return err
 
