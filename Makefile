@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench bench-features bench-sfm
+.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba
 
 setup: $(STAMP)
 
@@ -31,10 +31,13 @@ lint: setup
 clean:
 	rm -rf $(VENV) work *.egg-info
 
-bench: bench-features bench-sfm
+bench: bench-features bench-sfm bench-ba
 
 bench-features: setup
 	$(BIN)/python benchmarks/bench_features.py
 
 bench-sfm: setup
 	$(BIN)/python benchmarks/bench_sfm.py
+
+bench-ba: setup
+	$(BIN)/python benchmarks/bench_ba.py

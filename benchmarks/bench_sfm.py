@@ -1,0 +1,697 @@
+"""Orientation: ``mvs sfm`` with the ``native`` engine against the ``pycolmap`` engine.
+
+For each dataset (the sample scene is generated; the others are under ``../shared/datasets``
+and skipped, with the reason, when absent):
+
+1. a workspace with the project's ``features`` + ``match`` stages (preset ``default``; fountain
+   at largest side 1536), made once;
+2. for each engine (native, pycolmap): ``mvs_cli.stages.sfm.run(..., force=True)`` ``--runs``
+   times with seeds 0, 1, ...; per run the largest model's registered images, points, mean
+   reprojection error and wall time, and where a ground truth exists
+   ``mvs_cli.sfm_eval.compare_models(gt, model)``: alignment-free relative rotation errors
+   (median and max over image pairs, degrees) and the relative pose AUC@5deg;
+3. where a ground truth exists and the dataset asks for it, the same on a second workspace
+   whose ``features`` stage is given the ground-truth intrinsics (PINHOLE, kept fixed by
+   ``sfm``), ``--runs-known`` runs per engine.
+
+Targets (PASS/FAIL; exit status 1 when one fails):
+
+1. native registers at least as many images as pycolmap on every dataset (native's fewest
+   over runs >= pycolmap's most over runs);
+2. lund: native registers >= 27 of 29 images in one model in every run;
+3. self-calibrated: native median relative rotation error <= pycolmap's + 0.05 deg
+   (medians over runs);
+4. known intrinsics on fountain: native median relative rotation error < 0.1 deg;
+5. native/pycolmap ratio of the median sfm wall time <= 1.5 on every dataset.
+
+The results are printed and written to the section ``## Orientation (sfm)`` of
+``BENCHMARKS.md`` (the rest of the file is kept).
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_sfm.py [--datasets sample,temple,fountain] [--runs 3]
+        [--runs-known 1] [--out BENCHMARKS.md] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mvs_cli.config import load_config
+from mvs_cli.errors import UserInputError
+from mvs_cli.images import scan_images
+from mvs_cli.sample import DEFAULT_SCENE, write_scene
+from mvs_cli.sfm_eval import compare_models, load_model
+from mvs_cli.stages import features, match, sfm
+from mvs_cli.workspace import Workspace
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+
+log = logging.getLogger("bench_sfm")
+
+REPO_ROOT = bf.REPO_ROOT
+DATASETS_ROOT = bf.DATASETS_ROOT
+SECTION_TITLE = "## Orientation (sfm)"
+ENGINES = ("native", "pycolmap")
+AUC_DEG = 5
+LUND_MIN_REGISTERED = 27
+ROT_TOLERANCE_DEG = 0.05  # target 3: native <= pycolmap + this
+KNOWN_FOUNTAIN_MAX_DEG = 0.1  # target 4
+TIME_RATIO_MAX = 1.5  # target 5
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """One benchmark dataset: where its images and ground truth are and how it is run."""
+
+    key: str  # short name used on the command line
+    image_rel: str | None  # image folder relative to DATASETS_ROOT; None = generated sample
+    gt_rel: str | None  # ground-truth COLMAP model relative to DATASETS_ROOT; None = none
+    max_image_size_px: int | None = None  # features' largest side; None = preset default
+    known: bool = False  # also run with the ground-truth intrinsics
+    min_registered: int | None = None  # target 2: native registers >= this in every run
+
+
+DATASETS: tuple[DatasetSpec, ...] = (
+    DatasetSpec("sample", None, None, known=True),
+    DatasetSpec(
+        "temple",
+        "middlebury_mview_templeSparseRing",
+        "middlebury_mview_templeSparseRing/gt_colmap",
+        known=True,
+    ),
+    DatasetSpec(
+        "dino", "middlebury_mview_dinoSparseRing", "middlebury_mview_dinoSparseRing/gt_colmap"
+    ),
+    DatasetSpec(
+        "fountain",
+        "strecha_fountain-P11/images",
+        "strecha_fountain-P11/gt_colmap",
+        max_image_size_px=1536,
+        known=True,
+    ),
+    DatasetSpec("lund", "opensfm_lund/images", None, min_registered=LUND_MIN_REGISTERED),
+)
+
+
+# ---- results --------------------------------------------------------------------------------
+
+
+@dataclass
+class RunResult:
+    """One sfm run of one engine: the largest model, compared with the ground truth."""
+
+    seed: int
+    registered: int = 0
+    models: int = 0
+    points: int = 0
+    reproj_px: float = math.nan
+    wall_s: float = math.nan
+    rot_median_deg: float = math.nan  # relative rotation error over image pairs vs GT
+    rot_max_deg: float = math.nan
+    auc5: float = math.nan
+    error: str | None = None  # why there is no model / no comparison
+
+
+@dataclass
+class EngineResult:
+    engine: str
+    runs: list[RunResult] = field(default_factory=list)
+
+    @property
+    def registered(self) -> list[int]:
+        return [r.registered for r in self.runs]
+
+    def median(self, attr: str) -> float:
+        """Median over runs of ``attr``, ignoring runs without a value (nan when none)."""
+        vals = [v for r in self.runs if not math.isnan(v := getattr(r, attr))]
+        return statistics.median(vals) if vals else math.nan
+
+
+@dataclass
+class VariantResult:
+    """One dataset with one intrinsics mode ("self": self-calibrated, "known": GT given)."""
+
+    spec: DatasetSpec
+    intrinsics: str
+    num_images: int
+    image_size: str
+    has_gt: bool
+    features_s: float
+    match_s: float
+    engines: dict[str, EngineResult]
+
+    @property
+    def native(self) -> EngineResult:
+        return self.engines["native"]
+
+    @property
+    def pycolmap(self) -> EngineResult:
+        return self.engines["pycolmap"]
+
+    @property
+    def time_ratio(self) -> float:
+        n, p = self.native.median("wall_s"), self.pycolmap.median("wall_s")
+        return n / p if p > 0 else math.nan
+
+    @property
+    def label(self) -> str:
+        return f"{self.spec.key} ({self.intrinsics})"
+
+
+@dataclass(frozen=True)
+class Target:
+    number: int
+    text: str
+    where: str
+    measured: str
+    ok: bool
+
+
+# ---- ground truth ---------------------------------------------------------------------------
+
+
+def gt_intrinsics(gt_dir: Path) -> tuple[int, int, tuple[float, ...]] | str:
+    """(width, height, (fx, fy, cx, cy)) shared by every camera of ``gt_dir/cameras.txt``, or
+    the reason why there is no such single PINHOLE camera."""
+    path = gt_dir / "cameras.txt"
+    if not path.is_file():
+        return f"{path} not found"
+    cams = set()
+    for line in path.read_text().splitlines():
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < 4:
+            return f"{path}: cannot parse {line!r}"
+        if parts[1] != "PINHOLE" or len(parts) != 8:
+            return f"{path}: camera {parts[0]} is {parts[1]}, not PINHOLE fx fy cx cy"
+        cams.add((int(parts[2]), int(parts[3]), tuple(float(v) for v in parts[4:8])))
+    if not cams:
+        return f"{path} lists no camera"
+    if len(cams) > 1:
+        return f"{path}: the cameras do not share one set of intrinsics ({len(cams)} distinct)"
+    return cams.pop()
+
+
+# ---- running --------------------------------------------------------------------------------
+
+
+def make_workspace(
+    image_dir: Path, ws_dir: Path, features_overrides: dict
+) -> tuple[Workspace, float, float]:
+    """Features + match with the default preset; (workspace, features s, match s)."""
+    cfg = load_config("default", None, {"features": features_overrides})
+    ws = Workspace(ws_dir)
+    t0 = time.perf_counter()
+    features.run(image_dir, ws, cfg.features, force=True)
+    t1 = time.perf_counter()
+    match.run(ws, cfg.match, force=True)
+    t2 = time.perf_counter()
+    return ws, t1 - t0, t2 - t1
+
+
+def sfm_once(
+    ws: Workspace,
+    features_overrides: dict,
+    engine: str,
+    seed: int,
+    gt,  # pycolmap.Reconstruction | None
+) -> RunResult:
+    cfg = load_config(
+        "default", None, {"features": features_overrides, "sfm": {"engine": engine, "seed": seed}}
+    )
+    out = RunResult(seed)
+    t0 = time.perf_counter()
+    try:
+        res = sfm.run(ws, cfg.sfm, force=True)
+    except UserInputError as e:
+        out.wall_s = time.perf_counter() - t0
+        out.error = f"{type(e).__name__}: {e}"
+        return out
+    except Exception as e:  # a bug rather than a property of the data: keep going, say so
+        log.exception("  %s seed %d raised", engine, seed)
+        out.wall_s = time.perf_counter() - t0
+        out.error = f"{type(e).__name__}: {e}"
+        return out
+    c = res.counts
+    out.wall_s = res.wall_time_s
+    out.registered = int(c.get("registered_images", 0))
+    out.models = int(c.get("models", 0))
+    out.points = int(c.get("points3D", 0))
+    out.reproj_px = float(c.get("mean_reprojection_error_px", math.nan))
+    if gt is not None:
+        try:
+            cmp = compare_models(gt, load_model(ws.sparse_dir(engine, 0)))
+        except UserInputError as e:
+            out.error = f"comparison: {e}"
+        else:
+            out.rot_median_deg = cmp.pairs.rotation_median_deg
+            out.rot_max_deg = cmp.pairs.rotation_max_deg
+            out.auc5 = cmp.pairs.auc.get(AUC_DEG, math.nan)
+    return out
+
+
+def bench_variant(
+    spec: DatasetSpec,
+    intrinsics: str,
+    image_dir: Path,
+    gt_dir: Path | None,
+    ws_dir: Path,
+    features_overrides: dict,
+    runs: int,
+) -> VariantResult:
+    infos = scan_images(image_dir).images
+    sizes = sorted({(im.width_px, im.height_px) for im in infos})
+    size = ", ".join(f"{w}x{h}" for w, h in sizes)
+    log.info(
+        "%s (%s intrinsics): %d images %s in %s", spec.key, intrinsics, len(infos), size, image_dir
+    )
+    ws, feat_s, match_s = make_workspace(image_dir, ws_dir, features_overrides)
+    log.info("  features %.1f s, match %.1f s", feat_s, match_s)
+    gt = load_model(gt_dir) if gt_dir is not None else None
+    engines = {}
+    for engine in ENGINES:
+        er = EngineResult(engine)
+        for seed in range(runs):
+            r = sfm_once(ws, features_overrides, engine, seed, gt)
+            er.runs.append(r)
+            log.info(
+                "  %-8s seed %d: %2d/%d registered (%d models), %d points, reproj %.3f px, "
+                "rot median %.3f max %.3f deg, AUC@5 %.3f, %.1f s%s",
+                engine,
+                seed,
+                r.registered,
+                len(infos),
+                r.models,
+                r.points,
+                r.reproj_px,
+                r.rot_median_deg,
+                r.rot_max_deg,
+                r.auc5,
+                r.wall_s,
+                f"  [{r.error}]" if r.error else "",
+            )
+        engines[engine] = er
+    return VariantResult(
+        spec, intrinsics, len(infos), size, gt is not None, feat_s, match_s, engines
+    )
+
+
+def dataset_dirs(spec: DatasetSpec, work: Path) -> tuple[Path, Path | None] | str:
+    """(image folder, ground-truth model folder or None), or the reason to skip."""
+    if spec.image_rel is None:
+        scene = work / "scene"
+        try:
+            summary = write_scene(DEFAULT_SCENE, scene)
+        except Exception as e:  # SampleSceneError, or open3d missing
+            return f"cannot generate the sample scene {DEFAULT_SCENE!r}: {e}"
+        log.info(
+            "sample: scene %r written to %s (%.1f s)", DEFAULT_SCENE, scene, summary.wall_time_s
+        )
+        return scene / "images", scene / "gt" / "sparse"
+    image_dir = DATASETS_ROOT / spec.image_rel
+    if not image_dir.is_dir():
+        return f"{image_dir} not found"
+    gt_dir = DATASETS_ROOT / spec.gt_rel if spec.gt_rel else None
+    if gt_dir is not None and not gt_dir.is_dir():
+        log.warning("%s: ground truth %s not found: no errors measured", spec.key, gt_dir)
+        gt_dir = None
+    return image_dir, gt_dir
+
+
+def bench_dataset(
+    spec: DatasetSpec, work_root: Path, runs: int, runs_known: int, skipped: list[str]
+) -> list[VariantResult]:
+    work = work_root / spec.key
+    dirs = dataset_dirs(spec, work)
+    if isinstance(dirs, str):
+        print(f"skipping {spec.key}: {dirs}", file=sys.stderr)
+        skipped.append(f"{spec.key}: {dirs}")
+        return []
+    image_dir, gt_dir = dirs
+    base = {"max_image_size_px": spec.max_image_size_px} if spec.max_image_size_px else {}
+    results = [bench_variant(spec, "self", image_dir, gt_dir, work / "self", base, runs)]
+    if not spec.known or runs_known <= 0:
+        return results
+    reason = None
+    if gt_dir is None:
+        reason = "no ground truth"
+    else:
+        intr = gt_intrinsics(gt_dir)
+        if isinstance(intr, str):
+            reason = intr
+        else:
+            w, h, params = intr
+            sizes = {(im.width_px, im.height_px) for im in scan_images(image_dir).images}
+            if sizes != {(w, h)}:
+                reason = f"ground-truth camera is {w}x{h}, images are {sorted(sizes)}"
+    if reason:
+        print(f"skipping {spec.key} with known intrinsics: {reason}", file=sys.stderr)
+        skipped.append(f"{spec.key} (known intrinsics): {reason}")
+        return results
+    known = {**base, "camera_model": "PINHOLE", "camera_params": ",".join(map(repr, params))}
+    results.append(
+        bench_variant(spec, "known", image_dir, gt_dir, work / "known", known, runs_known)
+    )
+    return results
+
+
+# ---- targets --------------------------------------------------------------------------------
+
+
+def _deg(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{x:.3f}"
+
+
+def targets(results: Sequence[VariantResult]) -> list[Target]:
+    out: list[Target] = []
+    for v in results:  # 1
+        n_min, p_max = min(v.native.registered), max(v.pycolmap.registered)
+        out.append(
+            Target(
+                1,
+                "native registered (fewest) >= pycolmap (most)",
+                v.label,
+                f"{n_min} vs {p_max} of {v.num_images}",
+                n_min >= p_max,
+            )
+        )
+    for v in results:  # 2
+        if v.spec.min_registered is None or v.intrinsics != "self":
+            continue
+        regs = v.native.registered
+        out.append(
+            Target(
+                2,
+                f"native registers >= {v.spec.min_registered} of {v.num_images} in every run",
+                v.label,
+                ", ".join(map(str, regs)),
+                min(regs) >= v.spec.min_registered,
+            )
+        )
+    for v in results:  # 3
+        if v.intrinsics != "self" or not v.has_gt:
+            continue
+        n, p = v.native.median("rot_median_deg"), v.pycolmap.median("rot_median_deg")
+        ok = not math.isnan(n) and (math.isnan(p) or n <= p + ROT_TOLERANCE_DEG)
+        out.append(
+            Target(
+                3,
+                f"native rot. error <= pycolmap + {ROT_TOLERANCE_DEG} deg",
+                v.label,
+                f"{_deg(n)} vs {_deg(p)} deg",
+                ok,
+            )
+        )
+    for v in results:  # 4
+        if v.spec.key != "fountain" or v.intrinsics != "known":
+            continue
+        n = v.native.median("rot_median_deg")
+        out.append(
+            Target(
+                4,
+                f"native rot. error < {KNOWN_FOUNTAIN_MAX_DEG} deg",
+                v.label,
+                f"{_deg(n)} deg",
+                not math.isnan(n) and n < KNOWN_FOUNTAIN_MAX_DEG,
+            )
+        )
+    for v in results:  # 5
+        r = v.time_ratio
+        out.append(
+            Target(
+                5,
+                f"sfm time native/pycolmap <= {TIME_RATIO_MAX}",
+                v.label,
+                f"{v.native.median('wall_s'):.1f} / {v.pycolmap.median('wall_s'):.1f} s = "
+                + ("n/a" if math.isnan(r) else f"{r:.2f}"),
+                not math.isnan(r) and r <= TIME_RATIO_MAX,
+            )
+        )
+    return out
+
+
+# ---- reporting ------------------------------------------------------------------------------
+
+
+def _num(x: float, fmt: str) -> str:
+    return "-" if math.isnan(x) else format(x, fmt)
+
+
+HEADER = (
+    "dataset",
+    "intrinsics",
+    "engine",
+    "registered min (runs)",
+    "rot. err. median deg",
+    "rot. err. max deg",
+    f"AUC@{AUC_DEG}deg",
+    "reproj. px",
+    "sfm s",
+    "time native/pycolmap",
+)
+
+
+def table_rows(results: Sequence[VariantResult]) -> list[tuple[str, ...]]:
+    rows = []
+    for v in results:
+        for engine in ENGINES:
+            e = v.engines[engine]
+            regs = e.registered
+            rows.append(
+                (
+                    f"{v.spec.key} ({v.num_images} x {v.image_size})",
+                    v.intrinsics,
+                    engine,
+                    f"{min(regs)}/{v.num_images} ({', '.join(map(str, regs))})",
+                    _num(e.median("rot_median_deg"), ".3f"),
+                    _num(e.median("rot_max_deg"), ".3f"),
+                    _num(e.median("auc5"), ".3f"),
+                    _num(e.median("reproj_px"), ".3f"),
+                    _num(e.median("wall_s"), ".1f"),
+                    _num(v.time_ratio, ".2f") if engine == "native" else "",
+                )
+            )
+    return rows
+
+
+RUNS_HEADER = (
+    "dataset",
+    "intrinsics",
+    "engine",
+    "seed",
+    "registered",
+    "models",
+    "points",
+    "rot. median deg",
+    "rot. max deg",
+    f"AUC@{AUC_DEG}deg",
+    "reproj. px",
+    "sfm s",
+    "note",
+)
+
+
+def runs_rows(results: Sequence[VariantResult]) -> list[tuple[str, ...]]:
+    rows = []
+    for v in results:
+        for engine in ENGINES:
+            for r in v.engines[engine].runs:
+                rows.append(
+                    (
+                        v.spec.key,
+                        v.intrinsics,
+                        engine,
+                        str(r.seed),
+                        f"{r.registered}/{v.num_images}",
+                        str(r.models),
+                        str(r.points),
+                        _num(r.rot_median_deg, ".3f"),
+                        _num(r.rot_max_deg, ".3f"),
+                        _num(r.auc5, ".3f"),
+                        _num(r.reproj_px, ".3f"),
+                        _num(r.wall_s, ".1f"),
+                        (r.error or "").replace("|", "/").splitlines()[0] if r.error else "",
+                    )
+                )
+    return rows
+
+
+TARGET_HEADER = ("#", "target", "dataset", "measured", "result")
+
+
+def target_rows(ts: Sequence[Target]) -> list[tuple[str, ...]]:
+    return [(str(t.number), t.text, t.where, t.measured, "PASS" if t.ok else "FAIL") for t in ts]
+
+
+def markdown_section(
+    results: Sequence[VariantResult],
+    ts: Sequence[Target],
+    skipped: Sequence[str],
+    runs: int,
+    runs_known: int,
+    command: str,
+    total_s: float,
+) -> str:
+    overall = "PASS" if all(t.ok for t in ts) else "FAIL"
+    parts = [
+        SECTION_TITLE,
+        "",
+        f"`{command}` — the `sfm` stage with `engine: native` (ours) against `engine: "
+        "pycolmap` (COLMAP's incremental mapper) on the same workspace: `features` + `match` "
+        "once (preset `default`; fountain at largest side 1536), then `sfm --force` "
+        f"{runs} run(s) per engine, seeds {', '.join(map(str, range(runs)))} (known "
+        f"intrinsics: {runs_known} run(s)). Intrinsics `self`: self-calibrated "
+        "(SIMPLE_RADIAL, preset default); `known`: "
+        "the ground truth's PINHOLE intrinsics given to `features` and kept fixed by `sfm`. "
+        "Registered: images in the largest model, the fewest over runs (every run in "
+        "brackets). Rotation errors: alignment-free relative rotation errors over all pairs "
+        "of images registered in both the ground truth and the largest model "
+        f"(`mvs_cli.sfm_eval.compare_models(gt, model).pairs`), median and max over pairs; "
+        f"AUC@{AUC_DEG}deg: relative pose AUC (error = max(rotation, translation "
+        "direction)); reprojection error: the model's mean. Rotation errors, AUC, "
+        "reprojection error and sfm wall seconds are medians over runs (runs without a model "
+        "left out); a run without a model counts 0 registered. Time ratio: native / pycolmap "
+        "of the median sfm wall time, both measured in this run.",
+        "",
+        f"Machine: {bf.machine_info()}. Total benchmark time {total_s / 60:.1f} min.",
+        "",
+        bf.md_table(HEADER, table_rows(results)),
+        "",
+        f"Targets ({overall}):",
+        "",
+        bf.md_table(TARGET_HEADER, target_rows(ts)),
+        "",
+    ]
+    if skipped:
+        parts += ["Skipped:", ""] + [f"- {s}" for s in skipped] + [""]
+    parts += [
+        "Every run:",
+        "",
+        bf.md_table(RUNS_HEADER, runs_rows(results)),
+        "",
+    ]
+    return "\n".join(parts)
+
+
+def replace_section(text: str, section: str, title: str = SECTION_TITLE) -> str:
+    """``text`` with the section titled ``title`` replaced by ``section`` (or appended)."""
+    lines = text.splitlines(keepends=True)
+    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == title), None)
+    if start is None:
+        head = text.rstrip("\n")
+        return (head + "\n\n" if head else "# Benchmarks\n\n") + section
+    end = next(
+        (i for i in range(start + 1, len(lines)) if lines[i].startswith(("## ", "# "))),
+        len(lines),
+    )
+    tail = "".join(lines[end:])
+    return "".join(lines[:start]) + section + ("\n" + tail if tail else "")
+
+
+def write_markdown(path: Path, section: str) -> None:
+    old = path.read_text() if path.is_file() else ""
+    path.write_text(replace_section(old, section))
+    log.info("wrote section %r to %s", SECTION_TITLE, path)
+
+
+# ---- command line ---------------------------------------------------------------------------
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    keys = [d.key for d in DATASETS]
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--datasets",
+        default=",".join(keys),
+        help=f"comma-separated subset of {', '.join(keys)} (default: all)",
+    )
+    p.add_argument("--runs", type=int, default=3, help="sfm runs per engine (default 3)")
+    p.add_argument(
+        "--runs-known",
+        type=int,
+        default=1,
+        help="sfm runs per engine with the ground-truth intrinsics (default 1; 0 = skip)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=REPO_ROOT / "BENCHMARKS.md",
+        help="markdown file whose section is written (default: BENCHMARKS.md)",
+    )
+    p.add_argument("--keep", type=Path, help="keep the work folders in DIR (default: temp)")
+    args = p.parse_args(argv)
+    chosen = [k.strip() for k in args.datasets.split(",") if k.strip()]
+    unknown = sorted(set(chosen) - set(keys))
+    if unknown:
+        p.error(f"unknown dataset(s) {', '.join(unknown)}; known: {', '.join(keys)}")
+    args.datasets = [d for d in DATASETS if d.key in chosen]
+    if args.runs < 1:
+        p.error("--runs must be >= 1")
+    if args.runs_known < 0:
+        p.error("--runs-known must be >= 0")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S"
+    )
+    logging.getLogger("mvs_cli").setLevel(logging.WARNING)  # our progress lines only
+    args = parse_args(argv)
+    command = "python benchmarks/bench_sfm.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    log.info("machine: %s", bf.machine_info())
+
+    if args.keep:
+        args.keep.mkdir(parents=True, exist_ok=True)
+        work_root = args.keep
+    else:
+        work_root = Path(tempfile.mkdtemp(prefix="bench_sfm."))
+    t0 = time.perf_counter()
+    skipped: list[str] = []
+    results: list[VariantResult] = []
+    try:
+        for spec in args.datasets:
+            results += bench_dataset(spec, work_root, args.runs, args.runs_known, skipped)
+    finally:
+        if not args.keep:
+            shutil.rmtree(work_root, ignore_errors=True)
+    total_s = time.perf_counter() - t0
+
+    if not results:
+        print("no dataset found: nothing to report", file=sys.stderr)
+        return 1
+    ts = targets(results)
+    print()
+    print(bf.text_table(HEADER, table_rows(results)))
+    print()
+    print(bf.text_table(TARGET_HEADER, target_rows(ts)))
+    print()
+    print(bf.text_table(RUNS_HEADER, runs_rows(results)))
+    if skipped:
+        print("\nskipped:\n" + "\n".join(f"  {s}" for s in skipped))
+    section = markdown_section(
+        results, ts, skipped, args.runs, args.runs_known, command.strip(), total_s
+    )
+    write_markdown(args.out, section)
+    failed = [t for t in ts if not t.ok]
+    for t in failed:
+        log.error("target %d FAILED on %s: %s (%s)", t.number, t.where, t.text, t.measured)
+    log.info("total %.1f min: %s", total_s / 60, "FAIL" if failed else "PASS")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
