@@ -25,8 +25,8 @@ test: setup
 	$(BIN)/python -m pytest -q -ra
 
 lint: setup
-	$(BIN)/ruff check mvs_cli tests
-	$(BIN)/ruff format --check mvs_cli tests
+	$(BIN)/ruff check mvs_cli tests benchmarks
+	$(BIN)/ruff format --check mvs_cli tests benchmarks
 
 clean:
 	rm -rf $(VENV) work *.egg-info
