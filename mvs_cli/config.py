@@ -147,7 +147,7 @@ class SfmConfig:
         25, "local and intermediate bundle adjustments: most solver iterations, count"
     )
     intrinsics_min_images: int = _f(
-        4, "refine intrinsics only in models of at least this many images, count"
+        3, "refine intrinsics only in models of at least this many images, count"
     )
     ba_function_tolerance: float = _f(1e-6, "bundle adjustment: stop at this relative cost change")
     ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale, px")

@@ -206,32 +206,31 @@ class NativeMapper:
             self._timed("triangulate", t0)
             return 0
         idx = np.flatnonzero(obs)
-        tri_max_err = self.cfg.max_reproj_error_px
+        # work on the candidate tracks only, numbered 0 .. T - 1
+        tracks_used, local = np.unique(self.obs_track[idx], return_inverse=True)
+        T = len(tracks_used)
         keep = np.ones(len(idx), dtype=bool)
-        X = None
         for _ in range(2):  # triangulate, drop outlying rays, triangulate again
-            sub = idx[keep]
-            origins, dirs = self._rays(model, sub)
-            X_all, ok = triangulate_midpoint(self.obs_track[sub], origins, dirs, self.g.num_tracks)
-            X = X_all
-            err, depth = self._reproject(model, sub, np.nan_to_num(X_all[self.obs_track[sub]]))
-            good = (err <= tri_max_err) & (depth > 0) & ok[self.obs_track[sub]]
-            new_keep = np.zeros(len(idx), dtype=bool)
-            new_keep[np.flatnonzero(keep)[good]] = True
-            if (new_keep == keep).all():
+            s = np.flatnonzero(keep)
+            origins, dirs = self._rays(model, idx[s])
+            X, ok = triangulate_midpoint(local[s], origins, dirs, T)
+            err, depth = self._reproject(model, idx[s], np.nan_to_num(X[local[s]]))
+            good = (err <= self.cfg.max_reproj_error_px) & (depth > 0) & ok[local[s]]
+            if good.all():
                 break
-            keep = new_keep
-        sub = idx[keep]
-        tr = self.obs_track[sub]
-        n_ok = np.bincount(tr, minlength=self.g.num_tracks)
-        origins, _ = self._rays(model, sub)
-        angle = max_pair_angle(tr, origins, np.nan_to_num(X), self.g.num_tracks)
-        new = (n_ok >= 2) & (angle >= np.deg2rad(self.cfg.tri_min_angle_deg)) & cand
-        new &= np.isfinite(X).all(axis=1)
-        model.X[new] = X[new]
-        model.triangulated |= new
-        good_obs = sub[new[tr]]
+            keep[s[~good]] = False
+        s = np.flatnonzero(keep)
+        n_ok = np.bincount(local[s], minlength=T)
+        origins, _ = self._rays(model, idx[s])
+        angle = max_pair_angle(local[s], origins, np.nan_to_num(X), T)
+        new_local = (n_ok >= 2) & (angle >= np.deg2rad(self.cfg.tri_min_angle_deg))
+        new_local &= np.isfinite(X).all(axis=1)
+        tracks_new = tracks_used[new_local]
+        model.X[tracks_new] = X[new_local]
+        model.triangulated[tracks_new] = True
+        good_obs = idx[s][new_local[local[s]]]
         model.inlier[self.order[good_obs]] = True
+        new = new_local
         self._timed("triangulate", t0)
         return int(new.sum())
 
@@ -267,10 +266,12 @@ class NativeMapper:
         bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
         model.inlier[self.order[bad]] = False
         keep = idx[~np.isin(idx, bad)]
-        tr = self.obs_track[keep]
-        n_ok = np.bincount(tr, minlength=self.g.num_tracks)
+        tracks_used, local = np.unique(self.obs_track[keep], return_inverse=True)
+        n_ok = np.zeros(self.g.num_tracks, dtype=np.int64)
+        n_ok[tracks_used] = np.bincount(local, minlength=len(tracks_used))
         origins, _ = self._rays(model, keep)
-        angle = max_pair_angle(tr, origins, model.X, self.g.num_tracks)
+        angle = np.zeros(self.g.num_tracks)
+        angle[tracks_used] = max_pair_angle(local, origins, model.X[tracks_used], len(tracks_used))
         drop = considered & ((n_ok < 2) | (angle < np.deg2rad(self.cfg.tri_min_angle_deg)))
         model.triangulated &= ~drop
         gone = self._obs_in(model, registered_only=False) & drop[self.obs_track]
