@@ -76,7 +76,6 @@ from mvs_cli.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_features as bf  # the sibling script: tables, machine info, COLMAP logs
-import bench_sfm as bs  # replace_section with an explicit section title
 
 log = logging.getLogger("bench_ba")
 
@@ -851,12 +850,6 @@ def markdown_section(
     return "\n".join(parts)
 
 
-def write_markdown(path: Path, section: str) -> None:
-    old = path.read_text() if path.is_file() else ""
-    path.write_text(bs.replace_section(old, section, title=SECTION_TITLE))
-    log.info("wrote section %r to %s", SECTION_TITLE, path)
-
-
 # ---- command line --------------------------------------------------------------------------
 
 
@@ -932,7 +925,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = conclusion(problems)
     print(text)
     section = markdown_section(problems, args, cmd.strip(), time.perf_counter() - t0)
-    write_markdown(args.out, section)
+    bf.write_markdown(args.out, section, SECTION_TITLE)
     return 0
 
 

@@ -404,10 +404,10 @@ def markdown_section(results: Sequence[DatasetResult], runs: int, command: str) 
     return "\n".join(parts)
 
 
-def replace_section(text: str, section: str) -> str:
-    """``text`` with the section titled SECTION_TITLE replaced by ``section`` (or appended)."""
+def replace_section(text: str, section: str, title: str = SECTION_TITLE) -> str:
+    """``text`` with the section titled ``title`` replaced by ``section`` (or appended)."""
     lines = text.splitlines(keepends=True)
-    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == SECTION_TITLE), None)
+    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == title), None)
     if start is None:
         head = text.rstrip("\n")
         return (head + "\n\n" if head else "# Benchmarks\n\n") + section
@@ -419,10 +419,11 @@ def replace_section(text: str, section: str) -> str:
     return "".join(lines[:start]) + section + ("\n" + tail if tail else "")
 
 
-def write_markdown(path: Path, section: str) -> None:
+def write_markdown(path: Path, section: str, title: str = SECTION_TITLE) -> None:
+    """Write ``section`` (titled ``title``) into the markdown file ``path``, keeping the rest."""
     old = path.read_text() if path.is_file() else ""
-    path.write_text(replace_section(old, section))
-    log.info("wrote section %r to %s", SECTION_TITLE, path)
+    path.write_text(replace_section(old, section, title))
+    log.info("wrote section %r to %s", title, path)
 
 
 # ---- command line ---------------------------------------------------------------------------

@@ -586,27 +586,6 @@ def markdown_section(
     return "\n".join(parts)
 
 
-def replace_section(text: str, section: str, title: str = SECTION_TITLE) -> str:
-    """``text`` with the section titled ``title`` replaced by ``section`` (or appended)."""
-    lines = text.splitlines(keepends=True)
-    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == title), None)
-    if start is None:
-        head = text.rstrip("\n")
-        return (head + "\n\n" if head else "# Benchmarks\n\n") + section
-    end = next(
-        (i for i in range(start + 1, len(lines)) if lines[i].startswith(("## ", "# "))),
-        len(lines),
-    )
-    tail = "".join(lines[end:])
-    return "".join(lines[:start]) + section + ("\n" + tail if tail else "")
-
-
-def write_markdown(path: Path, section: str) -> None:
-    old = path.read_text() if path.is_file() else ""
-    path.write_text(replace_section(old, section))
-    log.info("wrote section %r to %s", SECTION_TITLE, path)
-
-
 # ---- command line ---------------------------------------------------------------------------
 
 
@@ -685,7 +664,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     section = markdown_section(
         results, ts, skipped, args.runs, args.runs_known, command.strip(), total_s
     )
-    write_markdown(args.out, section)
+    bf.write_markdown(args.out, section, SECTION_TITLE)
     failed = [t for t in ts if not t.ok]
     for t in failed:
         log.error("target %d FAILED on %s: %s (%s)", t.number, t.where, t.text, t.measured)
