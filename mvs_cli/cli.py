@@ -92,6 +92,14 @@ def _config_options(f):
     return f
 
 
+def _engine_option(f):
+    return click.option(
+        "--engine",
+        type=click.Choice([e.value for e in SfmEngine]),
+        help="SfM engine: native (ours, default) or pycolmap (COLMAP's mapper).",
+    )(f)
+
+
 def _force_option(f):
     return click.option("--force", is_flag=True, help="Redo the stage even if up to date.")(f)
 
@@ -236,11 +244,7 @@ def match(
 
 @cli.command(short_help="Orientation: camera poses, intrinsics and sparse points.")
 @click.argument("workspace", type=click.Path(path_type=Path))
-@click.option(
-    "--engine",
-    type=click.Choice([e.value for e in SfmEngine]),
-    help="native (ours, default) or pycolmap (COLMAP's mapper).",
-)
+@_engine_option
 @click.option(
     "--known-poses",
     type=click.Path(path_type=Path),
@@ -365,11 +369,7 @@ def sfm_eval(
 @click.argument("workspace", type=click.Path(path_type=Path))
 @_features_options
 @_match_options
-@click.option(
-    "--engine",
-    type=click.Choice([e.value for e in SfmEngine]),
-    help="SfM engine: native (default) or pycolmap.",
-)
+@_engine_option
 @_config_options
 @_force_option
 def run(
