@@ -10,6 +10,8 @@ from mvs_cli.sfm.data import MatchGraph
 from mvs_cli.sfm.geometry import to_rigid
 from mvs_cli.sfm.mapper import Model
 
+COLOR_SUBSAMPLE = 4  # point colours are read from images downscaled by this factor
+
 
 def to_reconstruction(
     graph: MatchGraph, model: Model, colors: dict[int, np.ndarray] | None = None
@@ -70,11 +72,15 @@ def track_colors(
         if info is None:
             continue
         try:
-            rgb = load_image(info, gray=False)
+            # a quarter of the size is plenty for a point's colour, and JPEGs decode at
+            # reduced resolution (several times faster)
+            side = max(info.width_px, info.height_px)
+            rgb = load_image(info, max(64, side // COLOR_SUBSAMPLE), gray=False)
         except UnreadableImageError:
             continue
         sel = graph.image_of[g_idx] == image_id
-        xy = graph.keypoints[int(image_id)][graph.kp_of[g_idx[sel]]]
+        scale = np.array([rgb.shape[1] / info.width_px, rgb.shape[0] / info.height_px])
+        xy = graph.keypoints[int(image_id)][graph.kp_of[g_idx[sel]]] * scale
         col = np.clip((xy - 0.5).round().astype(int), 0, [rgb.shape[1] - 1, rgb.shape[0] - 1])
         np.add.at(acc, tracks[sel], rgb[col[:, 1], col[:, 0]])
         np.add.at(cnt, tracks[sel], 1)
