@@ -11,9 +11,11 @@ two-view geometry, P3P/PnP RANSAC with refinement, Ceres bundle adjustment, came
 3. after each registration: track completion (observations of existing points in the new
    image), triangulation of the tracks it makes possible, local bundle adjustment of the image
    and its best-connected neighbours (the images sharing their points held constant), filtering;
-4. global bundle adjustment (refining focal length and distortion per camera, soft-L1 loss)
-   whenever the model has grown by ``global_ba_ratio``, followed by retriangulation of tracks
-   that failed before and filtering by reprojection error and triangulation angle;
+4. global bundle adjustment (refining focal length and distortion per camera) whenever the
+   model has grown by ``global_ba_ratio`` (and for the first five images), followed by
+   retriangulation of tracks that failed before and filtering by reprojection error and
+   triangulation angle; adjustments before the last use a plain loss on points seen three
+   times or more, the last one a soft-L1 loss and then every point;
 5. when no image can be added, a new model starts from the unused images (disconnected groups
    give several models).
 
@@ -25,14 +27,14 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
 
 from mvs_cli.config import SfmConfig
 from mvs_cli.errors import UserInputError
-from mvs_cli.sfm.data import MatchGraph
+from mvs_cli.sfm.data import MatchGraph, PairData
 from mvs_cli.sfm.geometry import (
     from_rigid,
     grid_coverage,
@@ -43,6 +45,8 @@ from mvs_cli.sfm.geometry import (
 )
 
 log = logging.getLogger(__name__)
+
+SMALL_BA_RESIDUALS = 50_000  # below this many residuals bundle adjustment runs on one thread
 
 
 class NoInitialPairError(UserInputError):
@@ -62,7 +66,6 @@ class Model:
     X: np.ndarray
     triangulated: np.ndarray
     inlier: np.ndarray
-    stats: dict[str, float] = field(default_factory=dict)
 
     @property
     def num_images(self) -> int:
@@ -230,9 +233,8 @@ class NativeMapper:
         model.triangulated[tracks_new] = True
         good_obs = idx[s][new_local[local[s]]]
         model.inlier[self.order[good_obs]] = True
-        new = new_local
         self._timed("triangulate", t0)
-        return int(new.sum())
+        return len(tracks_new)
 
     def complete_tracks(self, model: Model, images: list[int] | None = None) -> int:
         """Add observations of existing points in registered images (optionally only in
@@ -356,7 +358,9 @@ class NativeMapper:
             self.cfg.ba_max_iterations if final else self.cfg.ba_interim_max_iterations
         )
         opts.ceres.solver_options.function_tolerance = self.cfg.ba_function_tolerance
-        opts.ceres.solver_options.num_threads = self.cfg.num_threads
+        # small problems solve faster on one thread (no thread start-up per iteration)
+        small = 2 * len(idx) < SMALL_BA_RESIDUALS
+        opts.ceres.solver_options.num_threads = 1 if small else self.cfg.num_threads
         t_solve = time.perf_counter()
         summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
         self._timed("ba_solve", t_solve)
@@ -454,7 +458,7 @@ class NativeMapper:
             inlier=np.zeros(len(self.g.track_of), dtype=bool),
         )
 
-    def _pair_candidates(self, used: set[int]) -> list[tuple[float, object]]:
+    def _pair_candidates(self, used: set[int]) -> list[tuple[float, PairData]]:
         out = []
         for p in self.g.pairs:
             if p.image_id1 in used or p.image_id2 in used or not p.allows_pose:
@@ -470,7 +474,9 @@ class NativeMapper:
         out.sort(key=lambda x: -x[0])
         return out
 
-    def _try_initial_pair(self, pair, min_inliers: int, min_angle_deg: float) -> Model | None:
+    def _try_initial_pair(
+        self, pair: PairData, min_inliers: int, min_angle_deg: float
+    ) -> Model | None:
         g = self.g
         i, j = pair.image_id1, pair.image_id2
         if pair.num_inliers < min_inliers:

@@ -274,13 +274,8 @@ def run(
     engine = cfg.engine.value
     h_in = hash_items([ws.fingerprint("match") or "", _known_hash(known_poses)])
     h_cfg = config_hash(cfg)
-    rec = ws.stage_record(STAGE)
-    if (
-        not force
-        and rec is not None
-        and rec.get("engine") == engine
-        and ws.is_up_to_date(STAGE, h_in, h_cfg)
-    ):
+    if not force and ws.is_up_to_date(STAGE, h_in, h_cfg):  # the config hash holds the engine
+        rec = ws.stage_record(STAGE) or {}
         return StageResult(STAGE, True, 0.0, rec.get("counts", {}), (ws.sparse_dir(engine, 0),))
 
     graph = None
@@ -301,8 +296,8 @@ def run(
             stats = _run_native(ws, graph, cfg, out, infos)
         else:
             stats = _run_pycolmap(ws, cfg, out)
-    with_db = ws.stage_record("features") or {}
-    total = int(with_db.get("counts", {}).get("images", 0))
+    features_rec = ws.stage_record("features") or {}
+    total = int(features_rec.get("counts", {}).get("images", 0))
     counts = {
         "models": len(stats),
         "images": total,
