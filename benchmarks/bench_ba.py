@@ -854,13 +854,8 @@ def markdown_section(
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    keys = [p.key for p in PROBLEMS]
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument(
-        "--problems",
-        default=",".join(keys),
-        help=f"comma-separated subset of {', '.join(keys)} (default: all)",
-    )
+    bf.add_common_arguments(ap, [p.key for p in PROBLEMS], "problems")
     ap.add_argument(
         "--repeats", type=int, default=3, help="timed runs of each pycolmap solve (default 3)"
     )
@@ -871,19 +866,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="timed runs of each scipy solve (default 1: they take seconds)",
     )
     ap.add_argument("--seed", type=int, default=0, help="seed of the perturbation (default 0)")
-    ap.add_argument(
-        "--out",
-        type=Path,
-        default=REPO_ROOT / "BENCHMARKS.md",
-        help="markdown file whose section is written (default: BENCHMARKS.md)",
-    )
-    ap.add_argument("--keep", type=Path, help="keep the work folders in DIR (default: temp)")
     args = ap.parse_args(argv)
-    chosen = [k.strip() for k in args.problems.split(",") if k.strip()]
-    unknown = sorted(set(chosen) - set(keys))
-    if unknown:
-        ap.error(f"unknown problem(s) {', '.join(unknown)}; known: {', '.join(keys)}")
-    args.problems = [p for p in PROBLEMS if p.key in chosen]
+    args.problems = bf.chosen(ap, args.problems, PROBLEMS, "problem(s)")
     if args.repeats < 1 or args.scipy_repeats < 1:
         ap.error("--repeats and --scipy-repeats must be >= 1")
     return args

@@ -429,15 +429,14 @@ def write_markdown(path: Path, section: str, title: str = SECTION_TITLE) -> None
 # ---- command line ---------------------------------------------------------------------------
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    keys = [d.key for d in DATASETS]
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_common_arguments(p: argparse.ArgumentParser, keys: Sequence[str], what: str) -> None:
+    """``--<what>`` (a comma-separated subset of ``keys``), ``--out`` and ``--keep``: the
+    arguments every benchmark script takes."""
     p.add_argument(
-        "--datasets",
+        f"--{what}",
         default=",".join(keys),
         help=f"comma-separated subset of {', '.join(keys)} (default: all)",
     )
-    p.add_argument("--runs", type=int, default=3, help="mapping runs per database (default 3)")
     p.add_argument(
         "--out",
         type=Path,
@@ -445,12 +444,24 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="markdown file whose section is written (default: BENCHMARKS.md)",
     )
     p.add_argument("--keep", type=Path, help="keep the work folders in DIR (default: temp)")
-    args = p.parse_args(argv)
-    chosen = [k.strip() for k in args.datasets.split(",") if k.strip()]
-    unknown = sorted(set(chosen) - set(keys))
+
+
+def chosen(p: argparse.ArgumentParser, names: str, specs: Sequence, what: str) -> list:
+    """The specs (objects with a ``key``) named in the comma-separated ``names``."""
+    keys = [s.key for s in specs]
+    picked = [k.strip() for k in names.split(",") if k.strip()]
+    unknown = sorted(set(picked) - set(keys))
     if unknown:
-        p.error(f"unknown dataset(s) {', '.join(unknown)}; known: {', '.join(keys)}")
-    args.datasets = [d for d in DATASETS if d.key in chosen]
+        p.error(f"unknown {what} {', '.join(unknown)}; known: {', '.join(keys)}")
+    return [s for s in specs if s.key in picked]
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_common_arguments(p, [d.key for d in DATASETS], "datasets")
+    p.add_argument("--runs", type=int, default=3, help="mapping runs per database (default 3)")
+    args = p.parse_args(argv)
+    args.datasets = chosen(p, args.datasets, DATASETS, "dataset(s)")
     if args.runs < 0:
         p.error("--runs must be >= 0")
     return args

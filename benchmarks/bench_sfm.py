@@ -590,13 +590,8 @@ def markdown_section(
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    keys = [d.key for d in DATASETS]
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument(
-        "--datasets",
-        default=",".join(keys),
-        help=f"comma-separated subset of {', '.join(keys)} (default: all)",
-    )
+    bf.add_common_arguments(p, [d.key for d in DATASETS], "datasets")
     p.add_argument("--runs", type=int, default=3, help="sfm runs per engine (default 3)")
     p.add_argument(
         "--runs-known",
@@ -604,19 +599,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         default=1,
         help="sfm runs per engine with the ground-truth intrinsics (default 1; 0 = skip)",
     )
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=REPO_ROOT / "BENCHMARKS.md",
-        help="markdown file whose section is written (default: BENCHMARKS.md)",
-    )
-    p.add_argument("--keep", type=Path, help="keep the work folders in DIR (default: temp)")
     args = p.parse_args(argv)
-    chosen = [k.strip() for k in args.datasets.split(",") if k.strip()]
-    unknown = sorted(set(chosen) - set(keys))
-    if unknown:
-        p.error(f"unknown dataset(s) {', '.join(unknown)}; known: {', '.join(keys)}")
-    args.datasets = [d for d in DATASETS if d.key in chosen]
+    args.datasets = bf.chosen(p, args.datasets, DATASETS, "dataset(s)")
     if args.runs < 1:
         p.error("--runs must be >= 1")
     if args.runs_known < 0:
