@@ -66,7 +66,6 @@ class MatchGraph:
         track_of: (G,) track id of every global keypoint, -1 when it has no match.
         image_of: (G,) image id of every global keypoint.
         kp_of: (G,) keypoint index within its image.
-        usable: (G,) False for keypoints whose track has another keypoint in the same image.
         num_tracks: number of tracks (ids 0 .. num_tracks - 1).
     """
 
@@ -80,7 +79,6 @@ class MatchGraph:
     track_of: np.ndarray
     image_of: np.ndarray
     kp_of: np.ndarray
-    usable: np.ndarray
     num_tracks: int
 
     def global_index(self, image_id: int, kp: np.ndarray) -> np.ndarray:
@@ -203,7 +201,6 @@ def load_match_graph(db_path: Path, min_num_matches: int = 15) -> MatchGraph:
     pairs.sort(key=lambda p: (p.image_id1, p.image_id2))
 
     track_of = np.full(total, -1, dtype=np.int64)
-    usable = np.ones(total, dtype=bool)
     num_tracks = 0
     if edges_a:
         strength = np.concatenate(
@@ -218,13 +215,7 @@ def load_match_graph(db_path: Path, min_num_matches: int = 15) -> MatchGraph:
         uniq, track_ids = np.unique(labels[matched], return_inverse=True)
         track_of[matched] = track_ids
         num_tracks = len(uniq)
-    log.debug(
-        "match graph: %d images, %d pairs, %d tracks, %d conflicting observations",
-        len(image_ids),
-        len(pairs),
-        num_tracks,
-        int((~usable).sum()),
-    )
+    log.debug("match graph: %d images, %d pairs, %d tracks", len(image_ids), len(pairs), num_tracks)
     return MatchGraph(
         image_ids=image_ids,
         names={im.image_id: im.name for im in images},
@@ -236,6 +227,5 @@ def load_match_graph(db_path: Path, min_num_matches: int = 15) -> MatchGraph:
         track_of=track_of,
         image_of=image_of,
         kp_of=kp_of,
-        usable=usable,
         num_tracks=num_tracks,
     )

@@ -115,7 +115,6 @@ class NativeMapper:
             if len(self.order)
             else np.zeros((0, 2))
         )
-        self.obs_usable = graph.usable[self.order]
         camera_of = np.zeros(int(graph.image_ids.max()) + 1, dtype=np.int64)
         for i, cid in graph.camera_of.items():
             camera_of[i] = cid
@@ -135,10 +134,9 @@ class NativeMapper:
     def _refine_intrinsics(self, camera_id: int) -> bool:
         return camera_id not in self.fixed_intrinsics
 
-    def _obs_in(self, model: Model, registered_only: bool = True) -> np.ndarray:
-        """Mask over observations (sorted by track) whose image is registered and usable."""
-        reg = np.isin(self.obs_image, np.fromiter(model.poses, dtype=np.int64))
-        return reg & self.obs_usable if registered_only else self.obs_usable
+    def _obs_in(self, model: Model) -> np.ndarray:
+        """Mask over observations (sorted by track) whose image is registered."""
+        return np.isin(self.obs_image, np.fromiter(model.poses, dtype=np.int64))
 
     # ------------------------------------------------------------------ triangulation
     def _pose_arrays(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
@@ -195,7 +193,7 @@ class NativeMapper:
 
     def triangulate(self, model: Model, tracks: np.ndarray | None = None) -> int:
         """Triangulate untriangulated tracks (all, or those in ``tracks``) that have at least
-        two usable observations in registered images. Returns the number of new points."""
+        two observations in registered images. Returns the number of new points."""
         t0 = time.perf_counter()
         cand = ~model.triangulated
         if tracks is not None:
@@ -276,8 +274,7 @@ class NativeMapper:
         angle[tracks_used] = max_pair_angle(local, origins, model.X[tracks_used], len(tracks_used))
         drop = considered & ((n_ok < 2) | (angle < np.deg2rad(self.cfg.tri_min_angle_deg)))
         model.triangulated &= ~drop
-        gone = self._obs_in(model, registered_only=False) & drop[self.obs_track]
-        model.inlier[self.order[gone]] = False
+        model.inlier[self.order[drop[self.obs_track]]] = False
         self._timed("filter", t0)
         return len(bad), int(drop.sum())
 
@@ -539,7 +536,7 @@ class NativeMapper:
 
     # ------------------------------------------------------------------ registration
     def _next_images(self, model: Model, used: set[int]) -> list[tuple[float, int]]:
-        obs = self.obs_usable & model.triangulated[self.obs_track]
+        obs = model.triangulated[self.obs_track]
         scores = []
         for image_id in self.g.image_ids:
             i = int(image_id)
@@ -557,9 +554,7 @@ class NativeMapper:
     def register(self, model: Model, image_id: int) -> bool:
         """Estimate the pose of ``image_id`` from its 2D-3D correspondences."""
         t0 = time.perf_counter()
-        sel = np.flatnonzero(
-            self.obs_usable & model.triangulated[self.obs_track] & (self.obs_image == image_id)
-        )
+        sel = np.flatnonzero(model.triangulated[self.obs_track] & (self.obs_image == image_id))
         points2D = self.obs_xy[sel]
         points3D = model.X[self.obs_track[sel]]
         cid = self.g.camera_of[image_id]

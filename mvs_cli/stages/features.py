@@ -6,7 +6,6 @@ import contextlib
 import logging
 import multiprocessing
 import os
-import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -48,16 +47,17 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
 
 
 class _Extractor:
-    """One SIFT extractor per thread; returns keypoints [x, y, scale, angle_rad] (N x 4, in
-    pixels of the processed image, pixel centres at +0.5) and uint8 descriptors (N x 128)."""
+    """The SIFT extractor of one worker process, made on first use. Returns keypoints
+    [x, y, scale, angle_rad] (N x 4, in pixels of the processed image, pixel centres at +0.5)
+    and uint8 descriptors (N x 128)."""
 
     def __init__(self, cfg: FeaturesConfig):
         self.cfg = cfg
-        self._local = threading.local()
+        self._ex: pycolmap.FeatureExtractor | None = None
+        self._cv: cv2.SIFT | None = None
 
     def _pycolmap(self) -> pycolmap.FeatureExtractor:
-        ex = getattr(self._local, "ex", None)
-        if ex is None:
+        if self._ex is None:
             opts = pycolmap.FeatureExtractionOptions()
             opts.max_image_size = -1  # images arrive already downscaled
             opts.num_threads = 1
@@ -66,19 +66,16 @@ class _Extractor:
             opts.sift.normalization = (
                 pycolmap.Normalization.L1_ROOT if self.cfg.root_sift else pycolmap.Normalization.L2
             )
-            ex = pycolmap.FeatureExtractor.create(opts, pycolmap.Device.cpu)
-            self._local.ex = ex
-        return ex
+            self._ex = pycolmap.FeatureExtractor.create(opts, pycolmap.Device.cpu)
+        return self._ex
 
     def _opencv(self) -> cv2.SIFT:
-        ex = getattr(self._local, "cv", None)
-        if ex is None:
-            ex = cv2.SIFT_create(
+        if self._cv is None:
+            self._cv = cv2.SIFT_create(
                 nfeatures=self.cfg.max_num_features,
                 contrastThreshold=self.cfg.peak_threshold * 3.0,
             )
-            self._local.cv = ex
-        return ex
+        return self._cv
 
     def __call__(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.cfg.extractor is Extractor.PYCOLMAP:
