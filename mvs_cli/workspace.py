@@ -110,11 +110,6 @@ class Workspace:
         """Vocabulary tree built from this workspace's own descriptors (retrieval matching)."""
         return self.root / "vocab_tree.bin"
 
-    @property
-    def pairs_path(self) -> Path:
-        """The image pairs last matched, one ``name1 name2`` per line."""
-        return self.root / "pairs.txt"
-
     def sparse_dir(self, engine: str, k: int = 0) -> Path:
         return self.root / "sparse" / engine / str(k)
 
@@ -143,10 +138,6 @@ class Workspace:
 
     def log_path(self, stage: str) -> Path:
         return self.logs_dir / f"{stage}.log"
-
-    def display(self, path: Path | None = None) -> str:
-        """A path as the user typed the workspace, for messages."""
-        return str(self.root if path is None else path)
 
     # ---- checks --------------------------------------------------------------------------
     def ensure_writable(self) -> None:

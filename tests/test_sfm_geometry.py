@@ -6,16 +6,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mvs_cli.sfm.geometry import (
-    centre,
     from_rigid,
     grid_coverage,
     max_pair_angle,
-    project,
     pyramid_score,
-    rotation_angle,
     to_rigid,
     triangulate_midpoint,
-    world_rays,
 )
 
 CAM = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 500.0, 640, 480)
@@ -26,12 +22,15 @@ def _pose(rotvec, c) -> np.ndarray:
     return np.c_[R, -R @ np.asarray(c, float)]
 
 
+def _centre(pose: np.ndarray) -> np.ndarray:
+    return -pose[:, :3].T @ pose[:, 3]
+
+
 def test_pose_helpers_round_trip():
     pose = _pose([0.1, -0.2, 0.3], [1.0, 2.0, -3.0])
-    assert np.allclose(centre(pose), [1, 2, -3])
-    assert np.allclose(from_rigid(to_rigid(pose)), pose)
-    R = Rotation.from_rotvec([0, 0, 0.25]).as_matrix()
-    assert rotation_angle(R) == pytest.approx(0.25)
+    rigid = to_rigid(pose)
+    assert np.allclose(rigid.inverse().translation, [1, 2, -3])  # the camera centre
+    assert np.allclose(from_rigid(rigid), pose)
     assert np.allclose(pose[:, :3] @ pose[:, :3].T, np.eye(3))
 
 
@@ -41,15 +40,16 @@ def test_rays_reproject_and_midpoint_recovers_points():
     poses = [_pose([0, a, 0], [3 * np.sin(-a), 0, 6 - 6 * np.cos(a)]) for a in (0.0, 0.2, -0.3)]
     idx, orig, dirs = [], [], []
     for pose in poses:
-        xy, z = project(pose, CAM, X)
-        assert (z > 0).all()
-        d = world_rays(pose, CAM, xy)
+        Xc = X @ pose[:, :3].T + pose[:, 3]
+        assert (Xc[:, 2] > 0).all()
+        xy = CAM.img_from_cam(Xc)
+        d = CAM.cam_ray_from_img(xy) @ pose[:, :3]  # world ray directions R^T d
         assert np.allclose(np.linalg.norm(d, axis=1), 1)
         # the ray through a point's projection passes through the point
-        v = X - centre(pose)
+        v = X - _centre(pose)
         assert np.allclose(np.cross(d, v), 0, atol=1e-9)
         idx.append(np.arange(20))
-        orig.append(np.repeat(centre(pose)[None], 20, 0))
+        orig.append(np.repeat(_centre(pose)[None], 20, 0))
         dirs.append(d)
     idx, orig, dirs = np.concatenate(idx), np.concatenate(orig), np.concatenate(dirs)
     Xt, ok = triangulate_midpoint(idx, orig, dirs, 20)

@@ -81,13 +81,6 @@ class MatchGraph:
     kp_of: np.ndarray
     num_tracks: int
 
-    def global_index(self, image_id: int, kp: np.ndarray) -> np.ndarray:
-        return self.offset[image_id] + np.asarray(kp, dtype=np.int64)
-
-    def image_slice(self, image_id: int) -> slice:
-        start = self.offset[image_id]
-        return slice(start, start + len(self.keypoints[image_id]))
-
     def track_observations(self) -> tuple[np.ndarray, np.ndarray]:
         """(order, starts): global indices sorted by track, and where each track starts.
 

@@ -11,40 +11,12 @@ import numpy as np
 import pycolmap
 
 
-def centre(pose: np.ndarray) -> np.ndarray:
-    """Camera centre in world coordinates of a 3 x 4 ``cam_from_world``."""
-    return -pose[:, :3].T @ pose[:, 3]
-
-
 def to_rigid(pose: np.ndarray) -> pycolmap.Rigid3d:
     return pycolmap.Rigid3d(np.ascontiguousarray(pose, dtype=np.float64))
 
 
 def from_rigid(rigid: pycolmap.Rigid3d) -> np.ndarray:
     return np.asarray(rigid.matrix(), dtype=np.float64).copy()
-
-
-def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Angle (rad) of rotation matrices (..., 3, 3)."""
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
-
-
-def world_rays(pose: np.ndarray, camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
-    """Unit ray directions in world coordinates through pixels ``xy`` (N, 2) -> (N, 3)."""
-    rays_cam = camera.cam_ray_from_img(np.ascontiguousarray(xy, dtype=np.float64))
-    return rays_cam @ pose[:, :3]  # R^T d for each row
-
-
-def project(
-    pose: np.ndarray, camera: pycolmap.Camera, X: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Project world points (N, 3): (pixels (N, 2), depth z in the camera (N,))."""
-    Xc = X @ pose[:, :3].T + pose[:, 3]
-    z = Xc[:, 2]
-    safe = np.where(z[:, None] > 1e-12, Xc, np.array([0.0, 0.0, 1.0]))
-    xy = camera.img_from_cam(np.ascontiguousarray(safe), False)
-    return np.asarray(xy), z
 
 
 def triangulate_midpoint(
