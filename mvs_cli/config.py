@@ -90,7 +90,7 @@ class FeaturesConfig:
         None, "sensor width for EXIF FocalLength without a 35 mm equivalent, mm"
     )
     max_image_pixels: int = _f(400_000_000, "larger images are skipped as unreadable, pixels")
-    num_threads: int = _f(-1, "extraction threads, -1 = all cores")
+    num_threads: int = _f(-1, "extraction worker processes, -1 = all cores")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -10,7 +10,6 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -97,22 +96,22 @@ class _Extractor:
 
 
 ExtractResult = tuple[ImageInfo, np.ndarray, np.ndarray] | UnreadableImageError
-_worker: dict[str, Any] = {}
+_worker: dict[str, _Extractor] = {}  # this process's extractor
 
 
 def _init_worker(cfg: FeaturesConfig) -> None:
-    _worker["cfg"], _worker["extractor"] = cfg, _Extractor(cfg)
+    _worker["extractor"] = _Extractor(cfg)
 
 
 def _extract_one(info: ImageInfo) -> ExtractResult:
     """Decode one image at the processing size and extract its features; keypoints are
     returned in pixels of the image as displayed (original size)."""
-    cfg: FeaturesConfig = _worker["cfg"]
+    extractor = _worker["extractor"]
     try:
-        gray = load_image(info, cfg.max_image_size_px, gray=True)
+        gray = load_image(info, extractor.cfg.max_image_size_px, gray=True)
     except UnreadableImageError as e:
         return e
-    kp, desc = _worker["extractor"](gray)
+    kp, desc = extractor(gray)
     sx, sy = info.width_px / gray.shape[1], info.height_px / gray.shape[0]
     kp = kp.copy()
     kp[:, 0] *= sx
