@@ -66,6 +66,13 @@ class Model:
     X: np.ndarray
     triangulated: np.ndarray
     inlier: np.ndarray
+    # the bundle adjuster's pycolmap.Reconstruction, kept across adjustments and brought up
+    # to date before each one (see NativeMapper._sync): point id per track (-1: none),
+    # observations it holds (per global keypoint), tracks whose X changed outside it
+    rec: pycolmap.Reconstruction | None = None
+    rec_point: np.ndarray | None = None
+    rec_inlier: np.ndarray | None = None
+    moved: np.ndarray | None = None
 
     @property
     def num_images(self) -> int:
@@ -229,6 +236,8 @@ class NativeMapper:
         tracks_new = tracks_used[new_local]
         model.X[tracks_new] = X[new_local]
         model.triangulated[tracks_new] = True
+        if model.moved is not None:
+            model.moved[tracks_new] = True
         good_obs = idx[s][new_local[local[s]]]
         model.inlier[self.order[good_obs]] = True
         self._timed("triangulate", t0)
@@ -279,6 +288,73 @@ class NativeMapper:
         return len(bad), int(drop.sum())
 
     # ------------------------------------------------------------------ bundle adjustment
+    def _sync(self, model: Model) -> pycolmap.Reconstruction:
+        """Bring the model's pycolmap.Reconstruction up to date: cameras, registered images and
+        their poses, points (triangulated tracks with two or more inlier observations) with
+        their observations. Only what changed since the last call is touched."""
+        g = self.g
+        if model.rec is None:
+            model.rec = pycolmap.Reconstruction()
+            model.rec_point = np.full(g.num_tracks, -1, dtype=np.int64)
+            model.rec_inlier = np.zeros(len(g.track_of), dtype=bool)
+            model.moved = np.zeros(g.num_tracks, dtype=bool)
+        rec, pid = model.rec, model.rec_point
+        for i in sorted(model.poses):
+            cid = g.camera_of[i]
+            if not rec.exists_camera(cid):
+                rec.add_camera_with_trivial_rig(_copy_camera(model.cameras[cid]))
+            else:
+                rec.camera(cid).params = model.cameras[cid].params
+            if not rec.exists_image(i):
+                im = pycolmap.Image(
+                    name=g.names[i], keypoints=g.keypoints[i], camera_id=cid, image_id=i
+                )
+                rec.add_image_with_trivial_frame(im, to_rigid(model.poses[i]))
+            else:
+                rec.frame(rec.image(i).frame_id).rig_from_world = to_rigid(model.poses[i])
+
+        obs_inl = model.inlier[self.order]
+        n_inl = np.bincount(self.obs_track[obs_inl], minlength=g.num_tracks)
+        want = model.triangulated & (n_inl >= 2)
+        drop = (pid >= 0) & (~want | model.moved)
+        for t in np.flatnonzero(drop).tolist():
+            rec.delete_point3D(int(pid[t]))
+        if drop.any():
+            pid[drop] = -1
+            model.rec_inlier[self.order[drop[self.obs_track]]] = False
+        model.moved[:] = False
+        in_rec = model.rec_inlier[self.order]
+
+        # observations of kept points that came or went
+        kept = pid >= 0
+        sel = kept[self.obs_track]
+        img, kp = self.obs_image, g.kp_of[self.order]
+        for k in np.flatnonzero(sel & obs_inl & ~in_rec).tolist():
+            rec.add_observation(
+                int(pid[self.obs_track[k]]), pycolmap.TrackElement(int(img[k]), int(kp[k]))
+            )
+        for k in np.flatnonzero(sel & ~obs_inl & in_rec).tolist():
+            rec.delete_observation(int(img[k]), int(kp[k]))
+        model.rec_inlier[self.order[sel]] = obs_inl[sel]
+
+        # new points
+        idx = np.flatnonzero((want & ~kept)[self.obs_track] & obs_inl)
+        if len(idx):
+            tracks = self.obs_track[idx]
+            img_l, kp_l = img[idx].tolist(), kp[idx].tolist()
+            bounds = np.flatnonzero(np.diff(tracks)) + 1
+            starts = np.r_[0, bounds].tolist()
+            ends = np.r_[bounds, len(idx)].tolist()
+            X = model.X
+            for s, e in zip(starts, ends, strict=True):
+                track = pycolmap.Track()
+                for k in range(s, e):
+                    track.add_element(img_l[k], kp_l[k])
+                t = int(tracks[s])
+                pid[t] = rec.add_point3D(X[t], track)
+            model.rec_inlier[self.order[idx]] = True
+        return rec
+
     def bundle_adjust(
         self,
         model: Model,
@@ -288,62 +364,50 @@ class NativeMapper:
         robust: bool = True,
         min_track_length: int = 2,
         final: bool = False,
-    ) -> float:
-        """Refine the poses of ``variable`` images (``constant`` ones held fixed), the points
-        they observe (seen at least ``min_track_length`` times) and, optionally, free
-        intrinsics. Returns the final mean reprojection error in px."""
+    ) -> None:
+        """Refine the poses of ``variable`` images, the points they observe (seen at least
+        ``min_track_length`` times; every point of the ``constant`` images when nothing is
+        variable) and, optionally, free intrinsics. Observations in images that are not
+        variable enter with their poses held fixed."""
         t0 = time.perf_counter()
+        rec = self._sync(model)
+        pid = model.rec_point
         images = sorted(variable | constant)
-        obs = self._obs_in(model) & model.triangulated[self.obs_track]
-        obs &= model.inlier[self.order] & np.isin(self.obs_image, images)
-        # points must be seen by two images of the problem, one of them variable (when any is)
+        obs = model.rec_inlier[self.order]
         n = np.bincount(self.obs_track[obs], minlength=self.g.num_tracks)
-        use = n >= max(2, min_track_length)
-        if variable:
-            var_obs = obs & np.isin(self.obs_image, sorted(variable))
-            use &= np.bincount(self.obs_track[var_obs], minlength=self.g.num_tracks) > 0
-        obs &= use[self.obs_track]
-        idx = np.flatnonzero(obs)
-        if len(idx) == 0:
-            return float("nan")
-
-        rec = pycolmap.Reconstruction()
-        cam_ids = sorted({self.g.camera_of[i] for i in images})
-        for cid in cam_ids:
-            rec.add_camera_with_trivial_rig(model.cameras[cid])
-        for i in images:
-            im = pycolmap.Image(
-                name=self.g.names[i],
-                keypoints=self.g.keypoints[i],
-                camera_id=self.g.camera_of[i],
-                image_id=i,
-            )
-            rec.add_image_with_trivial_frame(im, to_rigid(model.poses[i]))
-        tracks = self.obs_track[idx]
-        kp = self.g.kp_of[self.order[idx]]
-        img = self.obs_image[idx]
-        bounds = np.flatnonzero(np.diff(tracks)) + 1
-        point_of_track = {}
-        for s, e in zip(np.r_[0, bounds], np.r_[bounds, len(idx)], strict=True):
-            track = pycolmap.Track()
-            for k in range(s, e):
-                track.add_element(int(img[k]), int(kp[k]))
-            t = int(tracks[s])
-            point_of_track[t] = rec.add_point3D(model.X[t], track)
+        use = (pid >= 0) & (n >= max(2, min_track_length))
+        reg = np.zeros(int(self.g.image_ids.max()) + 1, dtype=bool)
+        reg[sorted(variable) if variable else images] = True
+        seen = np.zeros(self.g.num_tracks, dtype=bool)
+        seen[self.obs_track[obs & reg[self.obs_image]]] = True
+        use &= seen
+        points = np.flatnonzero(use)
+        if len(points) == 0:
+            self._timed("bundle_adjust", t0)
+            return
 
         config = pycolmap.BundleAdjustmentConfig()
-        for i in images:
-            config.add_image(i)
-        for i in constant:
-            config.set_constant_rig_from_world_pose(rec.image(i).frame_id)
-        if variable and len(constant) < 2:
-            config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        if variable:
+            for i in sorted(variable):
+                config.add_image(i)
+            if constant:
+                # the points' observations in the other images, with those poses fixed
+                for p in pid[points].tolist():
+                    config.add_variable_point(p)
+            if len(constant) < 2:
+                config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        else:
+            for i in images:
+                config.add_image(i)
+                config.set_constant_rig_from_world_pose(rec.image(i).frame_id)
+        cam_ids = sorted({self.g.camera_of[i] for i in images})
         refine = {cid: refine_intrinsics and self._refine_intrinsics(cid) for cid in cam_ids}
         for cid, r in refine.items():
             if not r:
                 config.set_constant_cam_intrinsics(cid)
         opts = pycolmap.BundleAdjustmentOptions()
         opts.print_summary = False
+        opts.min_track_length = max(2, min_track_length)
         opts.refine_focal_length = self.cfg.refine_focal_length
         opts.refine_principal_point = self.cfg.refine_principal_point
         opts.refine_extra_params = self.cfg.refine_extra_params
@@ -356,7 +420,7 @@ class NativeMapper:
         )
         opts.ceres.solver_options.function_tolerance = self.cfg.ba_function_tolerance
         # small problems solve faster on one thread (no thread start-up per iteration)
-        small = 2 * len(idx) < SMALL_BA_RESIDUALS
+        small = 2 * int(n[points].sum()) < SMALL_BA_RESIDUALS
         opts.ceres.solver_options.num_threads = 1 if small else self.cfg.num_threads
         t_solve = time.perf_counter()
         summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
@@ -365,7 +429,7 @@ class NativeMapper:
             "BA %d+%d images, %d points: %s",
             len(variable),
             len(constant),
-            len(point_of_track),
+            len(points),
             getattr(summary, "brief_report", lambda: "")(),
         )
 
@@ -374,14 +438,12 @@ class NativeMapper:
         for cid, r in refine.items():
             if r:
                 model.cameras[cid].params = list(rec.camera(cid).params)
-        pts = rec.points3D
-        for t, pid in point_of_track.items():
-            model.X[t] = pts[pid].xyz
-        err = rec.compute_mean_reprojection_error()
+        X = model.X
+        for t, p in zip(points.tolist(), pid[points].tolist(), strict=True):
+            X[t] = rec.point3D(p).xyz
         self._timed("bundle_adjust", t0)
-        return float(err)
 
-    def global_ba(self, model: Model, final: bool = False) -> float:
+    def global_ba(self, model: Model, final: bool = False) -> None:
         """Adjust every image, points and free intrinsics; then filter, retriangulate and
         complete tracks.
 
@@ -392,7 +454,7 @@ class NativeMapper:
         cameras held fixed (independent per point, so cheap).
         """
         images = set(model.poses)
-        err = self.bundle_adjust(
+        self.bundle_adjust(
             model,
             images,
             set(),
@@ -405,11 +467,10 @@ class NativeMapper:
         self.triangulate(model)
         self.complete_tracks(model)
         if final:
-            err = self.bundle_adjust(model, set(), images, refine_intrinsics=False, final=True)
+            self.bundle_adjust(model, set(), images, refine_intrinsics=False, final=True)
         self.filter(model)
-        return err
 
-    def local_ba(self, model: Model, image_id: int) -> float:
+    def local_ba(self, model: Model, image_id: int) -> None:
         """Adjust ``image_id`` and the images sharing most points with it; the other images
         that observe those points are held constant."""
         obs = self._obs_in(model) & model.triangulated[self.obs_track]
@@ -428,7 +489,7 @@ class NativeMapper:
         if len(local) == len(model.poses):
             constant = set()
         self.filter(model, pts)  # drop the new image's PnP inliers above the threshold first
-        err = self.bundle_adjust(
+        self.bundle_adjust(
             model,
             local,
             constant,
@@ -437,7 +498,6 @@ class NativeMapper:
             min_track_length=self._interim_track_length(model),
         )
         self.filter(model, pts)  # only the local points moved
-        return err
 
     def _interim_track_length(self, model: Model) -> int:
         """Points that adjustments before the final one use: those seen three times or more
