@@ -132,12 +132,6 @@ class NativeMapper:
     def _timed(self, key: str, t0: float) -> None:
         self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
 
-    def _ransac(self, max_error: float) -> pycolmap.RANSACOptions:
-        o = pycolmap.RANSACOptions()
-        o.max_error = max_error
-        o.random_seed = int(self.rng.integers(2**31 - 1))
-        return o
-
     def _refine_intrinsics(self, camera_id: int) -> bool:
         return camera_id not in self.fixed_intrinsics
 
@@ -621,9 +615,12 @@ class NativeMapper:
         cam = model.cameras[cid]
         shared = any(self.g.camera_of[i] == cid for i in model.poses)
         refine = self._refine_intrinsics(cid) and not shared
+        # the estimator's own RANSAC defaults (100 to 10000 trials, confidence 0.99999);
+        # pycolmap.RANSACOptions() would start at 1000 trials, several times slower
         est = pycolmap.AbsolutePoseEstimationOptions()
-        est.ransac = self._ransac(self.cfg.abs_pose_max_error_px)
+        est.ransac.max_error = self.cfg.abs_pose_max_error_px
         est.ransac.min_inlier_ratio = 0.1
+        est.ransac.random_seed = int(self.rng.integers(2**31 - 1))
         ref = pycolmap.AbsolutePoseRefinementOptions()
         ref.refine_focal_length = refine and self.cfg.refine_focal_length
         ref.refine_extra_params = refine and self.cfg.refine_extra_params
@@ -640,6 +637,12 @@ class NativeMapper:
         model.poses[image_id] = from_rigid(res["cam_from_world"])
         model.inlier[self.order[sel[mask]]] = True
         return True
+
+    def _global_due(self, model: Model, last_global: int) -> bool:
+        """Whether the model (``last_global`` images at the last global adjustment) is due
+        one now."""
+        n = model.num_images
+        return n >= self.cfg.global_ba_ratio * last_global or n <= 5
 
     def grow(self, model: Model, used: set[int]) -> None:
         """Register images into ``model`` until none can be added."""
@@ -658,9 +661,7 @@ class NativeMapper:
                 self.complete_tracks(model, [image_id])
                 mine = np.unique(self.obs_track[self.obs_image == image_id])
                 self.triangulate(model, mine)
-                if model.num_images >= self.cfg.global_ba_ratio * last_global or (
-                    model.num_images <= 5
-                ):
+                if self._global_due(model, last_global):
                     self.global_ba(model)
                     last_global = model.num_images
                 else:
