@@ -358,11 +358,13 @@ class NativeMapper:
         robust: bool = True,
         min_track_length: int = 2,
         final: bool = False,
-    ) -> None:
+        only: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Refine the poses of ``variable`` images, the points they observe (seen at least
-        ``min_track_length`` times; every point of the ``constant`` images when nothing is
-        variable) and, optionally, free intrinsics. Observations in images that are not
-        variable enter with their poses held fixed."""
+        ``min_track_length`` times; when nothing is variable, the points of the ``constant``
+        images, or only those of them in the track mask ``only``) and, optionally, free
+        intrinsics. Observations in images that are not variable enter with their poses held
+        fixed. Returns the mask of tracks whose points were refined."""
         t0 = time.perf_counter()
         rec = self._sync(model)
         pid = model.rec_point
@@ -375,10 +377,12 @@ class NativeMapper:
         seen = np.zeros(self.g.num_tracks, dtype=bool)
         seen[self.obs_track[obs & reg[self.obs_image]]] = True
         use &= seen
+        if only is not None and not variable:
+            use &= only
         points = np.flatnonzero(use)
         if len(points) == 0:
             self._timed("bundle_adjust", t0)
-            return
+            return use
 
         config = pycolmap.BundleAdjustmentConfig()
         if variable:
@@ -391,9 +395,9 @@ class NativeMapper:
             if len(constant) < 2:
                 config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
         else:
-            for i in images:
-                config.add_image(i)
-                config.set_constant_rig_from_world_pose(rec.image(i).frame_id)
+            # points only: no image in the problem, so every pose and camera stays fixed
+            for p in pid[points].tolist():
+                config.add_variable_point(p)
         cam_ids = sorted({self.g.camera_of[i] for i in images})
         refine = {cid: refine_intrinsics and self._refine_intrinsics(cid) for cid in cam_ids}
         for cid, r in refine.items():
@@ -436,6 +440,7 @@ class NativeMapper:
         for t, p in zip(points.tolist(), pid[points].tolist(), strict=True):
             X[t] = rec.point3D(p).xyz
         self._timed("bundle_adjust", t0)
+        return use
 
     def global_ba(self, model: Model, final: bool = False) -> None:
         """Adjust every image, points and free intrinsics; then filter, retriangulate and
@@ -444,11 +449,11 @@ class NativeMapper:
         Intermediate adjustments use a plain least-squares loss (outliers were filtered at
         ``max_reproj_error_px``; it converges in a few iterations) and the points seen three
         times or more. The final one uses the robust soft-L1 loss on the same points for the
-        poses and intrinsics, then refines every point, two-view ones included, with the
-        cameras held fixed (independent per point, so cheap).
+        poses and intrinsics, then refines the other points (two-view ones) and those whose
+        observations changed since, with the cameras held fixed.
         """
         images = set(model.poses)
-        self.bundle_adjust(
+        refined = self.bundle_adjust(
             model,
             images,
             set(),
@@ -457,11 +462,19 @@ class NativeMapper:
             final=final,
             min_track_length=self._interim_track_length(model),
         )
+        inlier = model.inlier.copy()
         self.filter(model)
         self.triangulate(model)
         self.complete_tracks(model)
         if final:
-            self.bundle_adjust(model, set(), images, refine_intrinsics=False, final=True)
+            # the points the adjustment left out (two-view ones) or whose observations have
+            # changed since (new, completed, filtered)
+            changed = np.zeros(self.g.num_tracks, dtype=bool)
+            g = np.flatnonzero(model.inlier != inlier)
+            changed[self.g.track_of[g]] = True
+            self.bundle_adjust(
+                model, set(), images, refine_intrinsics=False, final=True, only=~refined | changed
+            )
         self.filter(model)
 
     def local_ba(self, model: Model, image_id: int) -> None:
