@@ -444,7 +444,7 @@ class NativeMapper:
 
     def global_ba(self, model: Model, final: bool = False) -> None:
         """Adjust every image, points and free intrinsics; then filter, retriangulate and
-        complete tracks.
+        complete tracks (new points and observations pass the filter's tests as they come).
 
         Intermediate adjustments use a plain least-squares loss (outliers were filtered at
         ``max_reproj_error_px``; it converges in a few iterations) and the points seen three
@@ -475,7 +475,7 @@ class NativeMapper:
             self.bundle_adjust(
                 model, set(), images, refine_intrinsics=False, final=True, only=~refined | changed
             )
-        self.filter(model)
+            self.filter(model)
 
     def local_ba(self, model: Model, image_id: int) -> None:
         """Adjust ``image_id`` and the images sharing most points with it; the other images
@@ -495,7 +495,7 @@ class NativeMapper:
         constant = others - local
         if len(local) == len(model.poses):
             constant = set()
-        self.filter(model, pts)  # drop the new image's PnP inliers above the threshold first
+        self._filter_image(model, image_id)  # its PnP inliers above the threshold go first
         self.bundle_adjust(
             model,
             local,
@@ -505,6 +505,16 @@ class NativeMapper:
             min_track_length=self._interim_track_length(model),
         )
         self.filter(model, pts)  # only the local points moved
+
+    def _filter_image(self, model: Model, image_id: int) -> int:
+        """Drop the observations in ``image_id`` above the reprojection threshold or behind the
+        camera (the points keep their other observations, two at least). Returns how many."""
+        obs = (self.obs_image == image_id) & model.triangulated[self.obs_track]
+        idx = np.flatnonzero(obs & model.inlier[self.order])
+        err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
+        bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
+        model.inlier[self.order[bad]] = False
+        return len(bad)
 
     def _interim_track_length(self, model: Model) -> int:
         """Points that adjustments before the final one use: those seen three times or more
