@@ -282,10 +282,11 @@ class NativeMapper:
         return len(bad), int(drop.sum())
 
     # ------------------------------------------------------------------ bundle adjustment
-    def _sync(self, model: Model) -> pycolmap.Reconstruction:
+    def _sync(self, model: Model, min_track_length: int = 2) -> pycolmap.Reconstruction:
         """Bring the model's pycolmap.Reconstruction up to date: cameras, registered images and
-        their poses, points (triangulated tracks with two or more inlier observations) with
-        their observations. Only what changed since the last call is touched."""
+        their poses, points (triangulated tracks with ``min_track_length`` or more inlier
+        observations, two at least) with their observations. Only what changed since the last
+        call is touched."""
         g = self.g
         if model.rec is None:
             model.rec = pycolmap.Reconstruction()
@@ -309,7 +310,7 @@ class NativeMapper:
 
         obs_inl = model.inlier[self.order]
         n_inl = np.bincount(self.obs_track[obs_inl], minlength=g.num_tracks)
-        want = model.triangulated & (n_inl >= 2)
+        want = model.triangulated & (n_inl >= max(2, min_track_length))
         drop = (pid >= 0) & (~want | model.moved)
         for t in np.flatnonzero(drop).tolist():
             rec.delete_point3D(int(pid[t]))
@@ -366,7 +367,7 @@ class NativeMapper:
         intrinsics. Observations in images that are not variable enter with their poses held
         fixed. Returns the mask of tracks whose points were refined."""
         t0 = time.perf_counter()
-        rec = self._sync(model)
+        rec = self._sync(model, min_track_length)
         pid = model.rec_point
         images = sorted(variable | constant)
         obs = model.rec_inlier[self.order]
