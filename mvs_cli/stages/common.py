@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mvs_cli.images import ExifCamera, ImageInfo
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -59,3 +60,18 @@ def progress_enabled() -> bool | None:
     if logging.getLogger("mvs_cli").getEffectiveLevel() > logging.INFO:
         return True
     return None if sys.stderr.isatty() else True
+
+
+def image_infos(ws: Workspace) -> dict[str, ImageInfo]:
+    """The images as `mvs features` read them (size and EXIF orientation), for point colours;
+    empty when the image folder has gone."""
+    rec = ws.stage_record("features") or {}
+    folder = Path(rec.get("image_dir", ""))
+    geometry = rec.get("image_geometry", {})
+    if not folder.is_dir():
+        return {}
+    return {
+        name: ImageInfo(name, folder / name, w, h, orientation, ExifCamera(), 0, 0)
+        for name, (w, h, orientation) in geometry.items()
+        if (folder / name).is_file()
+    }

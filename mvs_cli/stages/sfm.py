@@ -23,13 +23,19 @@ from tqdm import tqdm
 
 from mvs_cli.config import SfmConfig, SfmEngine, config_hash, to_plain
 from mvs_cli.errors import MissingInputError, UserInputError
-from mvs_cli.images import ExifCamera, ImageInfo
+from mvs_cli.images import ImageInfo
 from mvs_cli.sfm.data import MatchGraph, load_match_graph
 from mvs_cli.sfm.export import to_reconstruction, track_colors
 from mvs_cli.sfm.geometry import from_rigid
 from mvs_cli.sfm.mapper import NativeMapper
 from mvs_cli.sfm_eval import ModelComparison, compare_models, load_model
-from mvs_cli.stages.common import StageResult, colmap_log, hash_items, progress_enabled
+from mvs_cli.stages.common import (
+    StageResult,
+    colmap_log,
+    hash_items,
+    image_infos,
+    progress_enabled,
+)
 from mvs_cli.workspace import StageRecord, Workspace
 
 log = logging.getLogger(__name__)
@@ -52,21 +58,6 @@ def model_stats(rec: pycolmap.Reconstruction) -> dict[str, Any]:
         "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4)
         if n_points
         else 0.0,
-    }
-
-
-def _image_infos(ws: Workspace) -> dict[str, ImageInfo]:
-    """The images as `mvs features` read them (size and EXIF orientation), for point colours;
-    empty when the image folder has gone."""
-    rec = ws.stage_record("features") or {}
-    folder = Path(rec.get("image_dir", ""))
-    geometry = rec.get("image_geometry", {})
-    if not folder.is_dir():
-        return {}
-    return {
-        name: ImageInfo(name, folder / name, w, h, orientation, ExifCamera(), 0, 0)
-        for name, (w, h, orientation) in geometry.items()
-        if (folder / name).is_file()
     }
 
 
@@ -287,7 +278,7 @@ def run(
                 "verified matches: nothing to orient"
             )
     extra: dict[str, Any] = {"engine": engine}
-    infos = _image_infos(ws)
+    infos = image_infos(ws)
     with _model_dir(ws, engine) as out:
         if known_poses is not None:
             stats, more = _run_known(ws, graph, cfg, Path(known_poses), out, infos)
