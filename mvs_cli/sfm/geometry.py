@@ -19,6 +19,13 @@ def from_rigid(rigid: pycolmap.Rigid3d) -> np.ndarray:
     return np.asarray(rigid.matrix(), dtype=np.float64).copy()
 
 
+def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n, K) sums of the rows of ``values`` (M, K) grouped by ``index`` (faster than add.at)."""
+    return np.stack(
+        [np.bincount(index, values[:, k], minlength=n) for k in range(values.shape[1])], axis=1
+    )
+
+
 def triangulate_midpoint(
     track_index: np.ndarray, origins: np.ndarray, directions: np.ndarray, num_tracks: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -29,10 +36,8 @@ def triangulate_midpoint(
     """
     d = directions
     P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # (M, 3, 3)
-    A = np.zeros((num_tracks, 3, 3))
-    b = np.zeros((num_tracks, 3))
-    np.add.at(A, track_index, P)
-    np.add.at(b, track_index, np.einsum("mij,mj->mi", P, origins))
+    A = _sum_by(track_index, P.reshape(-1, 9), num_tracks).reshape(-1, 3, 3)
+    b = _sum_by(track_index, np.einsum("mij,mj->mi", P, origins), num_tracks)
     det = np.linalg.det(A)
     ok = det > 1e-12
     X = np.full((num_tracks, 3), np.nan)

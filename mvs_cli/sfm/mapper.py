@@ -47,6 +47,10 @@ from mvs_cli.sfm.geometry import (
 log = logging.getLogger(__name__)
 
 SMALL_BA_RESIDUALS = 50_000  # below this many residuals bundle adjustment runs on one thread
+# Interim (local and intermediate global) adjustments stop once an iteration lowers the cost by
+# less than this fraction: the next registrations need good poses, not the last 0.01 %, and the
+# final adjustment runs to ``ba_function_tolerance``. About 1.5x fewer solver iterations.
+INTERIM_FUNCTION_TOLERANCE = 1e-4
 
 
 class NoInitialPairError(UserInputError):
@@ -81,6 +85,14 @@ class Model:
     @property
     def num_points(self) -> int:
         return int(self.triangulated.sum())
+
+
+def _segments(sorted_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(sorted_ids, return_inverse=True)`` for a sorted array, without sorting."""
+    if len(sorted_ids) == 0:
+        return sorted_ids[:0], np.zeros(0, dtype=np.int64)
+    new = np.r_[True, sorted_ids[1:] != sorted_ids[:-1]]
+    return sorted_ids[new], np.cumsum(new) - 1
 
 
 def _copy_camera(cam: pycolmap.Camera) -> pycolmap.Camera:
@@ -126,6 +138,7 @@ class NativeMapper:
         for i, cid in graph.camera_of.items():
             camera_of[i] = cid
         self._obs_camera = camera_of[self.obs_image]
+        self._num_ids = int(graph.image_ids.max()) + 1
         self.timings: dict[str, float] = {}
 
     # ------------------------------------------------------------------ helpers
@@ -137,17 +150,24 @@ class NativeMapper:
 
     def _obs_in(self, model: Model) -> np.ndarray:
         """Mask over observations (sorted by track) whose image is registered."""
-        return np.isin(self.obs_image, np.fromiter(model.poses, dtype=np.int64))
+        reg = np.zeros(self._num_ids, dtype=bool)
+        reg[list(model.poses)] = True
+        return reg[self.obs_image]
 
     # ------------------------------------------------------------------ triangulation
     def _pose_arrays(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
         """(R, t) indexed by image id: (max_id + 1, 3, 3) and (max_id + 1, 3); identity for
         unregistered images."""
-        n = int(self.g.image_ids.max()) + 1
-        R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-        t = np.zeros((n, 3))
+        # every pose update stores a new array, so their ids tell whether the cache is current
+        key = tuple((i, id(p)) for i, p in model.poses.items())
+        cached = self.__dict__.get("_pose_cache")
+        if cached is not None and cached[0] is model and cached[1] == key:
+            return cached[2], cached[3]
+        R = np.broadcast_to(np.eye(3), (self._num_ids, 3, 3)).copy()
+        t = np.zeros((self._num_ids, 3))
         for i, pose in model.poses.items():
             R[i], t[i] = pose[:, :3], pose[:, 3]
+        self._pose_cache = (model, key, R, t, list(model.poses.values()))  # the arrays live on
         return R, t
 
     def _cam_rays(self, model: Model, idx: np.ndarray) -> np.ndarray:
@@ -209,7 +229,7 @@ class NativeMapper:
             return 0
         idx = np.flatnonzero(obs)
         # work on the candidate tracks only, numbered 0 .. T - 1
-        tracks_used, local = np.unique(self.obs_track[idx], return_inverse=True)
+        tracks_used, local = _segments(self.obs_track[idx])
         T = len(tracks_used)
         keep = np.ones(len(idx), dtype=bool)
         for _ in range(2):  # triangulate, drop outlying rays, triangulate again
@@ -268,8 +288,8 @@ class NativeMapper:
         err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
         bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
         model.inlier[self.order[bad]] = False
-        keep = idx[~np.isin(idx, bad)]
-        tracks_used, local = np.unique(self.obs_track[keep], return_inverse=True)
+        keep = idx[(err <= self.cfg.max_reproj_error_px) & (depth > 0)]
+        tracks_used, local = _segments(self.obs_track[keep])
         n_ok = np.zeros(self.g.num_tracks, dtype=np.int64)
         n_ok[tracks_used] = np.bincount(local, minlength=len(tracks_used))
         origins, _ = self._rays(model, keep)
@@ -417,7 +437,10 @@ class NativeMapper:
         opts.ceres.solver_options.max_num_iterations = (
             self.cfg.ba_max_iterations if final else self.cfg.ba_interim_max_iterations
         )
-        opts.ceres.solver_options.function_tolerance = self.cfg.ba_function_tolerance
+        tolerance = self.cfg.ba_function_tolerance
+        if variable and not final:
+            tolerance = max(tolerance, INTERIM_FUNCTION_TOLERANCE)
+        opts.ceres.solver_options.function_tolerance = tolerance
         # small problems solve faster on one thread (no thread start-up per iteration)
         small = 2 * int(n[points].sum()) < SMALL_BA_RESIDUALS
         opts.ceres.solver_options.num_threads = 1 if small else self.cfg.num_threads
