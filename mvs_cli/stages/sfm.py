@@ -14,7 +14,9 @@ import logging
 import os
 import shutil
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +27,7 @@ from mvs_cli.config import SfmConfig, SfmEngine, config_hash, to_plain
 from mvs_cli.errors import MissingInputError, UserInputError
 from mvs_cli.images import ImageInfo
 from mvs_cli.sfm.data import MatchGraph, load_match_graph
-from mvs_cli.sfm.export import to_reconstruction, track_colors
+from mvs_cli.sfm.export import keypoint_colors, to_reconstruction, track_colors
 from mvs_cli.sfm.geometry import from_rigid
 from mvs_cli.sfm.mapper import NativeMapper
 from mvs_cli.sfm_eval import ModelComparison, compare_models, load_model
@@ -97,12 +99,20 @@ def _run_native(
         bar.refresh()
 
     mapper = NativeMapper(graph, cfg, _fixed_cameras(ws, cfg), progress)
+    # point colours: the images are read while the mapper runs
+    cancel = threading.Event()
+    pool = ThreadPoolExecutor(1, thread_name_prefix="sfm-colors")
+    kp_colors = pool.submit(keypoint_colors, graph, infos, cancel)
     try:
         models = mapper.run()
+    except BaseException:
+        cancel.set()
+        raise
     finally:
         bar.close()
+        pool.shutdown(wait=False)
     log.debug("native timings: %s", {k: round(v, 2) for k, v in mapper.timings.items()})
-    colors = track_colors(graph, models, infos)
+    colors = track_colors(graph, models, infos, kp_colors.result())
     stats = []
     for k, model in enumerate(models):
         rec = to_reconstruction(graph, model, colors)
