@@ -692,7 +692,8 @@ class NativeMapper:
         return n >= self.cfg.global_ba_ratio * last_global or n <= 5
 
     def grow(self, model: Model, used: set[int]) -> None:
-        """Register images into ``model`` until none can be added."""
+        """Register images into ``model`` until none can be added, even after a global
+        adjustment with retriangulation."""
         trials: dict[int, int] = {}
         last_global = model.num_images
         total = len(self.g.image_ids)
@@ -718,7 +719,14 @@ class NativeMapper:
                 trials.clear()
                 break
             if not added:
-                break
+                left = set(self.g.image_ids.tolist()) - used - set(model.poses)
+                if not left or last_global == model.num_images:
+                    break
+                # stalled since the last global adjustment: adjust and retriangulate, which
+                # may give the remaining images enough points to register, and try again
+                self.global_ba(model)
+                last_global = model.num_images
+                trials.clear()
         self.global_ba(model, final=True)
 
     # ------------------------------------------------------------------ known poses
