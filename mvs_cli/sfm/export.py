@@ -10,7 +10,7 @@ import pycolmap
 from mvs_cli.images import ImageInfo, UnreadableImageError, load_image
 from mvs_cli.sfm.data import MatchGraph
 from mvs_cli.sfm.geometry import to_rigid
-from mvs_cli.sfm.mapper import Model
+from mvs_cli.sfm.mapper import Model, NativeMapper
 
 COLOR_SUBSAMPLE = 4  # point colours are read from images downscaled by this factor
 
@@ -50,6 +50,20 @@ def to_reconstruction(
             track.add_element(int(graph.image_of[g]), int(graph.kp_of[g]))
         t = int(tracks[s])
         rec.add_point3D(model.X[t], track, colors.get(t, np.full(3, 128, np.uint8)))
+    return rec
+
+
+def mapper_reconstruction(
+    mapper: NativeMapper, model: Model, colors: dict[int, np.ndarray] | None = None
+) -> pycolmap.Reconstruction:
+    """What :func:`to_reconstruction` gives, taken from the mapper's own reconstruction of
+    ``model`` (brought up to date, not rebuilt; point ids differ)."""
+    rec = mapper.reconstruction(model)
+    colors = colors or {}
+    grey = np.full(3, 128, np.uint8)
+    pid = model.rec_point
+    for t in np.flatnonzero(pid >= 0).tolist():
+        rec.point3D(int(pid[t])).color = colors.get(t, grey)
     return rec
 
 

@@ -370,6 +370,11 @@ class NativeMapper:
             model.rec_inlier[self.order[idx]] = True
         return rec
 
+    def reconstruction(self, model: Model) -> pycolmap.Reconstruction:
+        """The model as a pycolmap.Reconstruction: the adjuster's own, brought up to date with
+        every point (no copy; points without colour)."""
+        return self._sync(model, 2)
+
     def bundle_adjust(
         self,
         model: Model,

@@ -27,7 +27,7 @@ from mvs_cli.config import SfmConfig, SfmEngine, config_hash, to_plain
 from mvs_cli.errors import MissingInputError, UserInputError
 from mvs_cli.images import ImageInfo
 from mvs_cli.sfm.data import MatchGraph, load_match_graph
-from mvs_cli.sfm.export import keypoint_colors, to_reconstruction, track_colors
+from mvs_cli.sfm.export import keypoint_colors, mapper_reconstruction, track_colors
 from mvs_cli.sfm.geometry import from_rigid
 from mvs_cli.sfm.mapper import NativeMapper
 from mvs_cli.sfm_eval import ModelComparison, compare_models, load_model
@@ -115,7 +115,7 @@ def _run_native(
     colors = track_colors(graph, models, infos, kp_colors.result())
     stats = []
     for k, model in enumerate(models):
-        rec = to_reconstruction(graph, model, colors)
+        rec = mapper_reconstruction(mapper, model, colors)
         (out / str(k)).mkdir()
         rec.write_binary(str(out / str(k)))
         stats.append(model_stats(rec))
@@ -240,7 +240,7 @@ def _run_known(
         set(cameras),
     )
     model = mapper.triangulate_known(poses, cameras)
-    rec_out = to_reconstruction(graph, model, track_colors(graph, [model], infos))
+    rec_out = mapper_reconstruction(mapper, model, track_colors(graph, [model], infos))
     (out / "0").mkdir()
     rec_out.write_binary(str(out / "0"))
     return [model_stats(rec_out)], {
