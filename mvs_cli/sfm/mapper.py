@@ -155,20 +155,26 @@ class NativeMapper:
         return reg[self.obs_image]
 
     # ------------------------------------------------------------------ triangulation
-    def _pose_arrays(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
-        """(R, t) indexed by image id: (max_id + 1, 3, 3) and (max_id + 1, 3); identity for
-        unregistered images."""
+    def _pose_arrays(self, model: Model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(R, t, centres) indexed by image id: (max_id + 1, 3, 3), (max_id + 1, 3) and
+        (max_id + 1, 3); identity for unregistered images."""
         # every pose update stores a new array, so their ids tell whether the cache is current
         key = tuple((i, id(p)) for i, p in model.poses.items())
         cached = self.__dict__.get("_pose_cache")
         if cached is not None and cached[0] is model and cached[1] == key:
-            return cached[2], cached[3]
+            return cached[2]
         R = np.broadcast_to(np.eye(3), (self._num_ids, 3, 3)).copy()
         t = np.zeros((self._num_ids, 3))
         for i, pose in model.poses.items():
             R[i], t[i] = pose[:, :3], pose[:, 3]
-        self._pose_cache = (model, key, R, t, list(model.poses.values()))  # the arrays live on
-        return R, t
+        centres = -np.einsum("nji,nj->ni", R, t)  # c = -R^T t
+        # the pose arrays stay referenced, so that their ids are not reused
+        self._pose_cache = (model, key, (R, t, centres), list(model.poses.values()))
+        return R, t, centres
+
+    def _centres(self, model: Model, idx: np.ndarray) -> np.ndarray:
+        """Camera centres of observations ``idx``."""
+        return self._pose_arrays(model)[2][self.obs_image[idx]]
 
     def _cam_rays(self, model: Model, idx: np.ndarray) -> np.ndarray:
         """Unit rays in the camera frame of observations ``idx`` (cached per camera while its
@@ -187,18 +193,16 @@ class NativeMapper:
 
     def _rays(self, model: Model, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World rays (origins, unit directions) of observations ``idx``."""
-        R, t = self._pose_arrays(model)
+        R, _, centres = self._pose_arrays(model)
         img = self.obs_image[idx]
-        Ri = R[img]
-        origins = -np.einsum("mji,mj->mi", Ri, t[img])  # c = -R^T t
-        dirs = np.einsum("mji,mj->mi", Ri, self._cam_rays(model, idx))  # R^T d
-        return origins, dirs
+        dirs = np.einsum("mji,mj->mi", R[img], self._cam_rays(model, idx))  # R^T d
+        return centres[img], dirs
 
     def _reproject(
         self, model: Model, idx: np.ndarray, X: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Reprojection error (px) and depth of observations ``idx`` against points ``X``."""
-        R, t = self._pose_arrays(model)
+        R, t, _ = self._pose_arrays(model)
         img = self.obs_image[idx]
         Xc = np.einsum("mij,mj->mi", R[img], X) + t[img]
         depth = Xc[:, 2]
@@ -243,7 +247,7 @@ class NativeMapper:
             keep[s[~good]] = False
         s = np.flatnonzero(keep)
         n_ok = np.bincount(local[s], minlength=T)
-        origins, _ = self._rays(model, idx[s])
+        origins = self._centres(model, idx[s])
         angle = max_pair_angle(local[s], origins, np.nan_to_num(X), T)
         new_local = (n_ok >= 2) & (angle >= np.deg2rad(self.cfg.tri_min_angle_deg))
         new_local &= np.isfinite(X).all(axis=1)
@@ -292,7 +296,7 @@ class NativeMapper:
         tracks_used, local = _segments(self.obs_track[keep])
         n_ok = np.zeros(self.g.num_tracks, dtype=np.int64)
         n_ok[tracks_used] = np.bincount(local, minlength=len(tracks_used))
-        origins, _ = self._rays(model, keep)
+        origins = self._centres(model, keep)
         angle = np.zeros(self.g.num_tracks)
         angle[tracks_used] = max_pair_angle(local, origins, model.X[tracks_used], len(tracks_used))
         drop = considered & ((n_ok < 2) | (angle < np.deg2rad(self.cfg.tri_min_angle_deg)))
