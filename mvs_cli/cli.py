@@ -30,8 +30,8 @@ from mvs_cli.errors import UserInputError
 
 log = logging.getLogger("mvs_cli")
 
-# Stages that later issues add to `mvs run` after matching.
-NOT_YET = ("undistort", "depth", "fuse", "mesh")
+# Stages that later issues add to `mvs run` after the depth maps.
+NOT_YET = ("fuse", "mesh")
 
 
 class _Group(click.Group):
@@ -190,6 +190,12 @@ def _resolve(preset: str, config_file: Path | None, **flags: Any) -> PipelineCon
                 "sensor_width_mm": flags.get("sensor_width_mm"),
             },
             "sfm": {"engine": flags.get("engine"), "seed": flags.get("seed")},
+            "undistort": {"max_image_size_px": flags.get("dense_max_image_size")},
+            "depth": {
+                "num_sources": flags.get("num_sources"),
+                "num_workers": flags.get("workers"),
+                "seed": flags.get("depth_seed"),
+            },
             "match": {
                 "strategy": flags.get("strategy"),
                 "sequential_overlap": flags.get("overlap"),
@@ -364,6 +370,128 @@ def sfm_eval(
     )
 
 
+@cli.command(short_help="Undistort the registered images into WS/dense/.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@click.option(
+    "--max-image-size",
+    "dense_max_image_size",
+    type=click.IntRange(min=32),
+    help="Largest side of the undistorted images (and so of the depth maps), px.",
+)
+@_config_options
+@_force_option
+def undistort(
+    workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
+) -> None:
+    """Pinhole images of the largest model's views into WS/dense/ (images and model)."""
+    from mvs_cli.stages import undistort as stage
+    from mvs_cli.workspace import Workspace
+
+    cfg = _resolve(preset, config_file, **flags)
+    _report(stage.run(Workspace(workspace), cfg.undistort, force=force))
+
+
+def _depth_options(f):
+    opts = [
+        click.option("--num-sources", type=click.IntRange(1, 16), help="Source views per view."),
+        click.option(
+            "--workers",
+            type=int,
+            help="Views computed at once (processes); -1 = all cores.",
+        ),
+        click.option("--depth-seed", type=int, help="Random seed of PatchMatch."),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+@cli.command(short_help="Depth, normal and confidence maps by multi-view PatchMatch.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@_depth_options
+@click.option(
+    "--image",
+    "images",
+    multiple=True,
+    help="Only this view (repeatable); its sources are computed too.",
+)
+@_config_options
+@_force_option
+def depth(
+    workspace: Path,
+    images: tuple[str, ...],
+    preset: str,
+    config_file: Path | None,
+    force: bool,
+    **flags: Any,
+) -> None:
+    """Per-view depth maps into WS/depth/<image>.npz (+ preview PNG, COLMAP layout)."""
+    from mvs_cli.stages import depth as stage
+    from mvs_cli.workspace import Workspace
+
+    cfg = _resolve(preset, config_file, **flags)
+    _report(stage.run(Workspace(workspace), cfg.depth, force=force, names=list(images) or None))
+
+
+@cli.command("depth-eval", short_help="Score depth maps against ground-truth depth.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@click.option(
+    "--gt-depth",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Folder of ground-truth depth maps <image name>.npz (key 'depth').",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+def depth_eval(workspace: Path, gt_depth: Path, as_json: bool) -> None:
+    """Per view and mean: fraction of ground-truth pixels within 0.5/1/2 % of the truth,
+    completeness, accuracy of the estimated pixels, median relative error."""
+    import json
+
+    from mvs_cli.dense_eval import evaluate_workspace, format_scores, scores_to_dict
+    from mvs_cli.workspace import Workspace
+
+    scores = evaluate_workspace(Workspace(workspace).depth_dir, gt_depth)
+    if as_json:
+        click.echo(json.dumps(scores_to_dict(scores), indent=2))
+    else:
+        click.echo(format_scores(scores))
+
+
+@cli.command("stereo-eval", short_help="Score two-view depth on Middlebury 2014 pairs.")
+@click.argument("dataset_dir", type=click.Path(path_type=Path))
+@click.option(
+    "--work",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Folder for the workspaces, one per scene (DIR/<scene>/).",
+)
+@click.option("--scene", "scenes", multiple=True, help="Only this scene (repeatable).")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+@_config_options
+@_force_option
+def stereo_eval(
+    dataset_dir: Path,
+    work: Path,
+    scenes: tuple[str, ...],
+    as_json: bool,
+    preset: str,
+    config_file: Path | None,
+    force: bool,
+) -> None:
+    """Orient each pair from its gt_colmap, compute the depth of im0.png with im1.png as its
+    source, and score bad-2.0 (all pixels and non-occluded; missing counts as bad)."""
+    import json
+
+    from mvs_cli.stages import stereo_eval as stage
+
+    cfg = _resolve(preset, config_file)
+    results = stage.run(dataset_dir, work, cfg, scenes=list(scenes) or None, force=force)
+    if as_json:
+        click.echo(json.dumps([r.to_dict() for r in results], indent=2))
+    else:
+        click.echo(stage.format_results(results))
+
+
 @cli.command(short_help="Run the whole pipeline on an image folder.")
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("workspace", type=click.Path(path_type=Path))
@@ -375,10 +503,13 @@ def sfm_eval(
 def run(
     images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
 ) -> None:
-    """The whole pipeline on an image folder (so far: features, matching, orientation)."""
+    """The whole pipeline on an image folder (so far: features, matching, orientation,
+    undistortion, depth maps)."""
+    from mvs_cli.stages import depth as depth_stage
     from mvs_cli.stages import features as features_stage
     from mvs_cli.stages import match as match_stage
     from mvs_cli.stages import sfm as sfm_stage
+    from mvs_cli.stages import undistort as undistort_stage
     from mvs_cli.workspace import Workspace
 
     cfg = _resolve(preset, config_file, **flags)
@@ -386,9 +517,10 @@ def run(
     _report(features_stage.run(images, ws, cfg.features, force=force))
     _report(match_stage.run(ws, cfg.match, force=force))
     _report(sfm_stage.run(ws, cfg.sfm, force=force))
-    models = ws.sparse_dir(cfg.sfm.engine.value, 0).parent
+    _report(undistort_stage.run(ws, cfg.undistort, force=force))
+    _report(depth_stage.run(ws, cfg.depth, force=force))
     click.echo(
-        f"run: stopped after orientation (models in {models}); the stages after it "
+        f"run: stopped after the depth maps (in {ws.depth_dir}); the stages after them "
         f"({', '.join(NOT_YET)}) are not implemented yet"
     )
 

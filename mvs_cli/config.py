@@ -161,12 +161,60 @@ class SfmConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class UndistortConfig:
+    """Undistortion of the registered images into pinhole images for the dense stages."""
+
+    max_image_size_px: int = _f(1000, "largest side of the undistorted images (and depth maps), px")
+    min_scale: float = _f(0.2, "least scale of the undistorted image against the original")
+    max_scale: float = _f(2.0, "largest scale of the undistorted image against the original")
+    blank_pixels: float = _f(0.0, "fraction of blank (invalid) pixels allowed at the borders")
+    jpeg_quality: int = _f(95, "quality of undistorted JPEG images, 1-100")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DepthConfig:
+    """Per-view depth maps: multi-view PatchMatch stereo with slanted planes, then filtering."""
+
+    num_sources: int = _f(5, "source views per reference view, count")
+    min_source_points: int = _f(10, "source views share at least this many sparse points, count")
+    min_tri_angle_deg: float = _f(2.0, "source views: least triangulation angle of a point, deg")
+    max_tri_angle_deg: float = _f(60.0, "source views: largest triangulation angle, deg")
+    best_tri_angle_deg: float = _f(10.0, "source views: angles from here up count fully, deg")
+    max_scale_ratio: float = _f(2.0, "source views: largest ratio of point depths in the two")
+    depth_margin: float = _f(0.25, "depth range: sparse depths' 1-99 percentiles widened by this")
+    seed_from_points: bool = _f(True, "start the pixels of sparse points from their depth")
+    window_radius_px: int = _f(5, "matching window half size, px")
+    window_step_px: int = _f(2, "matching window: every this many pixels, px")
+    sigma_spatial_px: float = _f(5.0, "bilateral weights: spatial sigma, px")
+    sigma_color: float = _f(0.2, "bilateral weights: intensity sigma, intensity in [0, 1]")
+    top_k: int = _f(3, "cost: mean over the best this many source views, count")
+    num_levels: int = _f(2, "coarse-to-fine pyramid levels (each halves the size), count")
+    coarse_iterations: int = _f(3, "PatchMatch iterations at the coarsest level, count")
+    fine_iterations: int = _f(2, "PatchMatch iterations at each finer level, count")
+    coarse_refinements: int = _f(3, "random refinements per pixel and iteration, coarsest, count")
+    fine_refinements: int = _f(2, "random refinements per pixel and iteration, finer, count")
+    view_selection: bool = _f(True, "finer levels score on each pixel's best top_k sources only")
+    depth_perturbation: float = _f(0.05, "refinement: relative depth perturbation, halved each it.")
+    normal_perturbation: float = _f(0.3, "refinement: normal perturbation, halved each iteration")
+    max_cost: float = _f(0.8, "filter: largest matching cost (1 - NCC) kept")
+    min_consistent_views: int = _f(2, "filter: least source views agreeing geometrically, count")
+    geom_max_error_px: float = _f(1.0, "filter: largest forward-backward reprojection error, px")
+    geom_max_rel_depth: float = _f(0.01, "filter: largest relative depth disagreement")
+    min_region_px: int = _f(50, "filter: smaller connected depth regions are removed, px")
+    region_max_rel_step: float = _f(0.02, "filter: neighbours in one region differ less, relative")
+    seed: int = _f(0, "random seed of PatchMatch (deterministic runs)")
+    num_workers: int = _f(-1, "views computed at once (processes), -1 = all cores")
+
+
+@dataclass(frozen=True, kw_only=True)
 class PipelineConfig:
     """Every stage's configuration, one section per stage."""
 
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     sfm: SfmConfig = field(default_factory=SfmConfig)
+    undistort: UndistortConfig = field(default_factory=UndistortConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
 
 
 SECTIONS: dict[str, type] = typing.get_type_hints(PipelineConfig)
@@ -242,7 +290,7 @@ def _apply(cfg: PipelineConfig, overrides: dict[str, Any], source: str) -> Pipel
 
 
 def _validate(cfg: PipelineConfig, source: str) -> None:
-    f, m = cfg.features, cfg.match
+    f, m, u, d = cfg.features, cfg.match, cfg.undistort, cfg.depth
     checks = [
         (f.max_image_size_px >= 64, "features.max_image_size_px", f.max_image_size_px, ">= 64"),
         (f.max_num_features >= 16, "features.max_num_features", f.max_num_features, ">= 16"),
@@ -273,6 +321,33 @@ def _validate(cfg: PipelineConfig, source: str) -> None:
         (m.min_num_inliers >= 5, "match.min_num_inliers", m.min_num_inliers, ">= 5"),
         (m.max_error_px > 0, "match.max_error_px", m.max_error_px, "> 0"),
         (0 < m.ransac_confidence < 1, "match.ransac_confidence", m.ransac_confidence, "in (0, 1)"),
+        (u.max_image_size_px >= 32, "undistort.max_image_size_px", u.max_image_size_px, ">= 32"),
+        (1 <= u.jpeg_quality <= 100, "undistort.jpeg_quality", u.jpeg_quality, "in 1-100"),
+        (1 <= d.num_sources <= 16, "depth.num_sources", d.num_sources, "in 1-16"),
+        (d.top_k >= 1, "depth.top_k", d.top_k, ">= 1"),
+        (d.window_radius_px >= 1, "depth.window_radius_px", d.window_radius_px, ">= 1"),
+        (
+            1 <= d.window_step_px <= d.window_radius_px,
+            "depth.window_step_px",
+            d.window_step_px,
+            "in 1-window_radius_px",
+        ),
+        (1 <= d.num_levels <= 5, "depth.num_levels", d.num_levels, "in 1-5"),
+        (d.coarse_iterations >= 1, "depth.coarse_iterations", d.coarse_iterations, ">= 1"),
+        (d.fine_iterations >= 0, "depth.fine_iterations", d.fine_iterations, ">= 0"),
+        (0 <= d.coarse_refinements <= 4, "depth.coarse_refinements", d.coarse_refinements, "0-4"),
+        (0 <= d.fine_refinements <= 4, "depth.fine_refinements", d.fine_refinements, "0-4"),
+        (0 < d.max_cost <= 2, "depth.max_cost", d.max_cost, "in (0, 2]"),
+        (d.min_consistent_views >= 0, "depth.min_consistent_views", d.min_consistent_views, ">= 0"),
+        (d.geom_max_error_px > 0, "depth.geom_max_error_px", d.geom_max_error_px, "> 0"),
+        (d.geom_max_rel_depth > 0, "depth.geom_max_rel_depth", d.geom_max_rel_depth, "> 0"),
+        (d.depth_margin >= 0, "depth.depth_margin", d.depth_margin, ">= 0"),
+        (
+            0 <= d.min_tri_angle_deg < d.max_tri_angle_deg,
+            "depth.min_tri_angle_deg",
+            d.min_tri_angle_deg,
+            "in [0, max_tri_angle_deg)",
+        ),
     ]
     for ok, key, value, rule in checks:
         if not ok:

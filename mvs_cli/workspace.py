@@ -7,8 +7,11 @@ Layout (see README.md)::
     WS/logs/                 third-party logs (COLMAP's)
     WS/database.db           COLMAP database
     WS/sparse/<engine>/<k>/  COLMAP binary models
-    WS/dense/                undistorted images and their PINHOLE model
-    WS/depth/<image>.npz     per-view depth, normal, confidence (+ preview PNG)
+    WS/dense/images/         undistorted images
+    WS/dense/sparse/         their PINHOLE model
+    WS/dense/stereo/         COLMAP's layout of our depth and normal maps (for its fusion)
+    WS/depth/<image>.npz     per-view depth, normal, confidence, camera (+ preview PNG)
+    WS/depth/raw/            unfiltered PatchMatch results
     WS/fused/                TSDF volume and fused point cloud
     WS/mesh/mesh.ply         the mesh
     WS/report/               report.json and index.html
@@ -118,11 +121,40 @@ class Workspace:
         return self.root / "dense"
 
     @property
+    def dense_images_dir(self) -> Path:
+        """Undistorted images, named as the originals."""
+        return self.dense_dir / "images"
+
+    @property
+    def dense_sparse_dir(self) -> Path:
+        """The PINHOLE model of the undistorted images (COLMAP binary)."""
+        return self.dense_dir / "sparse"
+
+    @property
+    def stereo_dir(self) -> Path:
+        """COLMAP's dense layout: depth_maps/, normal_maps/, fusion.cfg, patch-match.cfg."""
+        return self.dense_dir / "stereo"
+
+    def colmap_depth_path(self, image_name: str) -> Path:
+        return self.stereo_dir / "depth_maps" / f"{image_name}.geometric.bin"
+
+    def colmap_normal_path(self, image_name: str) -> Path:
+        return self.stereo_dir / "normal_maps" / f"{image_name}.geometric.bin"
+
+    @property
     def depth_dir(self) -> Path:
         return self.root / "depth"
 
     def depth_path(self, image_name: str) -> Path:
+        """The filtered depth, normal and confidence maps of a view, with its camera."""
         return self.depth_dir / f"{image_name}.npz"
+
+    def depth_preview_path(self, image_name: str) -> Path:
+        return self.depth_dir / f"{image_name}.png"
+
+    def depth_raw_path(self, image_name: str) -> Path:
+        """The unfiltered PatchMatch result of a view (kept so filtering can be redone)."""
+        return self.depth_dir / "raw" / f"{image_name}.npz"
 
     @property
     def fused_dir(self) -> Path:

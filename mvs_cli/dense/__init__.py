@@ -1,0 +1,1 @@
+"""Dense reconstruction: PatchMatch depth maps, their filtering, and their files."""

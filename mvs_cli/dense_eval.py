@@ -1,0 +1,216 @@
+"""Scoring depth maps against ground truth: ``mvs depth-eval`` and ``mvs stereo-eval``.
+
+Depth maps (``mvs depth-eval``): per view, over the pixels with a ground-truth depth, the
+fraction whose estimate lies within 0.5 %, 1 % and 2 % of the truth (a missing estimate counts
+as a miss), the completeness (the fraction with any estimate), the same tolerances over the
+pixels that have an estimate (accuracy), and the median relative error. The workspace must be
+oriented in the ground truth's frame (``mvs sfm --known-poses``).
+
+Stereo pairs (``mvs stereo-eval``, Middlebury 2014): the depth of ``im0`` converted to
+disparity ``d = f * baseline / Z - doffs`` and scored as bad-2.0, the fraction of pixels with a
+finite ground truth whose error exceeds 2 px, a missing value counted as bad; over all pixels
+and over the non-occluded mask.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mvs_cli.errors import MissingInputError, UserInputError
+
+TOLERANCES = (0.005, 0.01, 0.02)
+
+
+class GroundTruthError(UserInputError):
+    """Ground truth missing or unreadable."""
+
+
+@dataclass(frozen=True)
+class DepthScore:
+    name: str
+    gt_pixels: int
+    completeness: float
+    within: dict[str, float]  # of ground-truth pixels, per tolerance
+    accuracy: dict[str, float]  # of pixels with an estimate and a truth, per tolerance
+    median_rel_error: float
+
+
+def _key(tol: float) -> str:
+    return f"{tol * 100:g}%"
+
+
+def score_depth(name: str, depth: np.ndarray, gt: np.ndarray) -> DepthScore:
+    """Scores of one depth map against its ground truth (resampled to it if sizes differ)."""
+    import cv2
+
+    if depth.shape != gt.shape:
+        depth = cv2.resize(depth, gt.shape[::-1], interpolation=cv2.INTER_NEAREST)
+    has_gt = np.isfinite(gt) & (gt > 0)
+    n_gt = int(has_gt.sum())
+    both = has_gt & (depth > 0)
+    rel = np.abs(depth[both] - gt[both]) / gt[both]
+    n_both = int(both.sum())
+    within = {_key(t): float((rel <= t).sum() / n_gt) if n_gt else 0.0 for t in TOLERANCES}
+    accuracy = {_key(t): float((rel <= t).mean()) if n_both else 0.0 for t in TOLERANCES}
+    return DepthScore(
+        name,
+        n_gt,
+        n_both / n_gt if n_gt else 0.0,
+        within,
+        accuracy,
+        float(np.median(rel)) if n_both else float("nan"),
+    )
+
+
+def load_gt_depth(path: Path) -> np.ndarray:
+    """A ground-truth depth map: ``.npz`` (key ``depth``), ``.npy``, or a PFM file."""
+    path = Path(path)
+    try:
+        if path.suffix == ".npz":
+            with np.load(path) as f:
+                return np.asarray(f["depth"], dtype=np.float64)
+        if path.suffix == ".npy":
+            return np.load(path).astype(np.float64)
+        if path.suffix == ".pfm":
+            return read_pfm(path)
+    except (OSError, KeyError, ValueError) as e:
+        raise GroundTruthError(f"cannot read ground-truth depth {path}: {e}") from None
+    raise GroundTruthError(f"ground-truth depth {path}: unknown format (npz, npy or pfm)")
+
+
+def _gt_file(gt_dir: Path, name: str) -> Path | None:
+    for candidate in (f"{name}.npz", f"{name}.npy", f"{Path(name).stem}.npz", f"{name}.pfm"):
+        if (gt_dir / candidate).is_file():
+            return gt_dir / candidate
+    return None
+
+
+def evaluate_workspace(depth_dir: Path, gt_dir: Path) -> list[DepthScore]:
+    """Scores of every depth map in ``depth_dir`` with a ground truth in ``gt_dir``."""
+    depth_dir, gt_dir = Path(depth_dir), Path(gt_dir)
+    if not gt_dir.is_dir():
+        raise GroundTruthError(f"--gt-depth: {gt_dir} is not a folder")
+    files = sorted(depth_dir.glob("*.npz")) if depth_dir.is_dir() else []
+    if not files:
+        raise MissingInputError(f"no depth maps in {depth_dir}: run `mvs depth` first")
+    scores = []
+    for path in files:
+        name = path.name[: -len(".npz")]
+        gt_path = _gt_file(gt_dir, name)
+        if gt_path is None:
+            continue
+        with np.load(path) as f:
+            depth = f["depth"]
+        scores.append(score_depth(name, depth, load_gt_depth(gt_path)))
+    if not scores:
+        raise GroundTruthError(
+            f"--gt-depth: none of the {len(files)} depth maps has a ground truth in {gt_dir} "
+            f"(looked for <image name>.npz, e.g. {files[0].name})"
+        )
+    return scores
+
+
+def summarise(scores: list[DepthScore]) -> dict[str, Any]:
+    """Means over the views (each view counts once)."""
+    keys = list(scores[0].within)
+    return {
+        "views": len(scores),
+        "completeness": float(np.mean([s.completeness for s in scores])),
+        "within": {k: float(np.mean([s.within[k] for s in scores])) for k in keys},
+        "accuracy": {k: float(np.mean([s.accuracy[k] for s in scores])) for k in keys},
+        "median_rel_error": float(np.nanmedian([s.median_rel_error for s in scores])),
+    }
+
+
+def scores_to_dict(scores: list[DepthScore]) -> dict[str, Any]:
+    return {"mean": summarise(scores), "views": [asdict(s) for s in scores]}
+
+
+def format_scores(scores: list[DepthScore]) -> str:
+    keys = list(scores[0].within)
+    head = ["view", "complete"] + [f"within {k}" for k in keys] + [f"acc {k}" for k in keys]
+    head.append("med rel err")
+    rows = [head]
+    for s in scores:
+        rows.append(
+            [s.name, f"{s.completeness:.3f}"]
+            + [f"{s.within[k]:.3f}" for k in keys]
+            + [f"{s.accuracy[k]:.3f}" for k in keys]
+            + [f"{s.median_rel_error:.4f}"]
+        )
+    m = summarise(scores)
+    rows.append(
+        ["mean", f"{m['completeness']:.3f}"]
+        + [f"{m['within'][k]:.3f}" for k in keys]
+        + [f"{m['accuracy'][k]:.3f}" for k in keys]
+        + [f"{m['median_rel_error']:.4f}"]
+    )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
+
+
+# ---- Middlebury 2014 stereo ----------------------------------------------------------------
+def read_pfm(path: Path) -> np.ndarray:
+    """A PFM image as float64, top row first (PFM stores the bottom row first)."""
+    with open(path, "rb") as f:
+        kind = f.readline().strip()
+        if kind not in (b"Pf", b"PF"):
+            raise ValueError(f"{path} is not a PFM file")
+        w, h = (int(x) for x in f.readline().split())
+        scale = float(f.readline())
+        data = np.fromfile(f, dtype="<f4" if scale < 0 else ">f4")
+    channels = 3 if kind == b"PF" else 1
+    img = data.reshape(h, w, channels) if channels == 3 else data.reshape(h, w)
+    return np.flipud(img).astype(np.float64)
+
+
+@dataclass(frozen=True)
+class StereoCalib:
+    f_px: float
+    baseline: float
+    doffs: float
+    ndisp: int
+    width_px: int
+    height_px: int
+
+
+def read_calib(path: Path) -> StereoCalib:
+    """Middlebury 2014 ``calib.txt``."""
+    text = Path(path).read_text()
+    values = dict(re.findall(r"(\w+)\s*=\s*([^\n]+)", text))
+    try:
+        f_px = float(values["cam0"].strip(" []").split()[0])
+        return StereoCalib(
+            f_px,
+            float(values["baseline"]),
+            float(values["doffs"]),
+            int(float(values["ndisp"])),
+            int(values["width"]),
+            int(values["height"]),
+        )
+    except (KeyError, ValueError, IndexError) as e:
+        raise GroundTruthError(f"{path}: not a Middlebury calib.txt ({e})") from None
+
+
+def depth_to_disparity(depth: np.ndarray, calib: StereoCalib) -> np.ndarray:
+    """d = f * baseline / Z - doffs; NaN where there is no depth."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(depth > 0, calib.f_px * calib.baseline / depth - calib.doffs, np.nan)
+
+
+def bad_pixels(
+    disparity: np.ndarray, gt: np.ndarray, mask: np.ndarray | None, threshold_px: float = 2.0
+) -> float:
+    """Fraction of pixels with a finite ground truth (within ``mask``) whose disparity error
+    exceeds ``threshold_px``; a missing (NaN) disparity counts as bad."""
+    valid = np.isfinite(gt)
+    if mask is not None:
+        valid &= mask
+    err = np.abs(disparity - gt)
+    bad = ~np.isfinite(err) | (err > threshold_px)
+    return float(bad[valid].mean()) if valid.any() else float("nan")
