@@ -177,18 +177,23 @@ class NativeMapper:
         return self._pose_arrays(model)[2][self.obs_image[idx]]
 
     def _cam_rays(self, model: Model, idx: np.ndarray) -> np.ndarray:
-        """Unit rays in the camera frame of observations ``idx`` (cached per camera while its
-        parameters stay the same)."""
+        """Unit rays in the camera frame of observations ``idx`` (computed when first asked
+        for, cached while their camera's parameters stay the same)."""
         cache = self.__dict__.setdefault("_ray_cache", {})
         rays = self.__dict__.setdefault("_rays_cam", np.zeros((len(self.order), 3)))
+        valid = self.__dict__.setdefault("_rays_valid", np.zeros(len(self.order), dtype=bool))
         cams = self._obs_camera[idx]
-        for cid in np.unique(cams):
-            cam = model.cameras[int(cid)]
-            key = tuple(cam.params)
-            if cache.get(int(cid)) != key:
-                sel = self._obs_camera == cid
-                rays[sel] = cam.cam_ray_from_img(np.ascontiguousarray(self.obs_xy[sel]))
-                cache[int(cid)] = key
+        for cid in np.unique(cams).tolist():
+            key = tuple(model.cameras[cid].params)
+            if cache.get(cid) != key:
+                valid[self._obs_camera == cid] = False
+                cache[cid] = key
+        todo = idx[~valid[idx]]
+        for cid in np.unique(self._obs_camera[todo]).tolist():
+            sel = todo[self._obs_camera[todo] == cid]
+            xy = np.ascontiguousarray(self.obs_xy[sel])
+            rays[sel] = model.cameras[cid].cam_ray_from_img(xy)
+            valid[sel] = True
         return rays[idx]
 
     def _rays(self, model: Model, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
