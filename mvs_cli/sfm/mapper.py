@@ -15,11 +15,14 @@ two-view geometry, P3P/PnP RANSAC with refinement, Ceres bundle adjustment, came
    model has grown by ``global_ba_ratio`` (and for the first five images), followed by
    retriangulation of tracks that failed before and filtering by reprojection error and
    triangulation angle; adjustments before the last use a plain loss on points seen three
-   times or more, the last one a soft-L1 loss and then every point;
-5. when no image can be added, a new model starts from the unused images (disconnected groups
-   give several models).
+   times or more and stop at a 1e-4 relative cost change, the last one a soft-L1 loss, then
+   the points it left out (two-view) or whose observations changed with the cameras fixed;
+5. when no image can be added, one global adjustment with retriangulation and another try;
+   then a new model starts from the unused images (disconnected groups give several models).
 
-Tracks come from :mod:`mvs_cli.sfm.data` (connected components of all verified matches).
+Tracks come from :mod:`mvs_cli.sfm.data` (connected components of all verified matches). Each
+model keeps one pycolmap.Reconstruction for the bundle adjuster, brought up to date before each
+adjustment (only what changed), and written out at the end.
 """
 
 from __future__ import annotations
