@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba
+.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth
 
 setup: $(STAMP)
 
@@ -31,7 +31,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) work *.egg-info
 
-bench: bench-features bench-sfm bench-ba
+bench: bench-features bench-sfm bench-ba bench-depth
 
 bench-features: setup
 	$(BIN)/python benchmarks/bench_features.py
@@ -41,3 +41,6 @@ bench-sfm: setup
 
 bench-ba: setup
 	$(BIN)/python benchmarks/bench_ba.py
+
+bench-depth: setup
+	$(BIN)/python benchmarks/bench_depth.py

@@ -1,0 +1,365 @@
+"""Depth maps: ``mvs depth`` on Middlebury 2014 pairs against OpenCV's StereoSGBM, and on
+multi-view scenes with ground-truth cameras.
+
+1. Middlebury 2014 (``../shared/datasets/middlebury_stereo_2014_trainingQ``, 15 pairs):
+   ``mvs_cli.stages.stereo_eval`` (features, matching, ``sfm --known-poses gt_colmap``,
+   undistort, depth of both views with the two-view settings) against ``cv2.StereoSGBM``
+   (blockSize 5, numDisparities from ``ndisp``, MODE_HH, uniqueness 10, speckle window 100)
+   on the same pair in the same run: bad-2.0 over all pixels with a finite ground truth (a
+   missing value counts as bad) and over ``mask0nocc.png``; seconds per pair (ours: the depth
+   stage; SGBM: its compute call).
+2. Multi-view, on ground-truth cameras (``sfm --known-poses``): the sample scene (ground-truth
+   depth: within 1 % of the truth, completeness, accuracy of the estimated pixels) and
+   ``middlebury_mview_templeSparseRing`` (no depth ground truth: valid fraction only); seconds
+   per view (throughput of the depth stage on all cores) and per megapixel; plus one view of
+   the sample scene alone (all cores on one view) for the 640x480, 5-source time.
+
+Targets (PASS/FAIL; exit 1 when one fails): mean bad-2.0 (all pixels) over the pairs at most
+0.7 x SGBM's; sample scene >= 90 % of the estimated pixels within 1 % at completeness >= 80 %;
+one 640x480 view with 5 sources in under 10 s.
+
+Writes the section ``## Depth maps`` of ``BENCHMARKS.md``.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_depth.py [--parts stereo,sample,temple] [--scenes A,B]
+        [--out BENCHMARKS.md] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mvs_cli.config import CameraMode, load_config
+from mvs_cli.dense_eval import (
+    bad_pixels,
+    evaluate_workspace,
+    read_calib,
+    read_pfm,
+    summarise,
+)
+from mvs_cli.sample import DEFAULT_SCENE, write_scene
+from mvs_cli.stages import depth, features, match, sfm, stereo_eval, undistort
+from mvs_cli.workspace import Workspace
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+
+log = logging.getLogger("bench_depth")
+
+SECTION_TITLE = "## Depth maps"
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DATASETS = REPO_ROOT.parent / "shared" / "datasets"
+STEREO = DATASETS / "middlebury_stereo_2014_trainingQ"
+TEMPLE = DATASETS / "middlebury_mview_templeSparseRing"
+
+
+@dataclass(frozen=True)
+class Part:
+    key: str
+
+
+PARTS = [Part("stereo"), Part("sample"), Part("temple")]
+
+
+@dataclass
+class PairRow:
+    scene: str
+    ours_all: float
+    ours_nonocc: float
+    ours_s: float
+    sgbm_all: float
+    sgbm_nonocc: float
+    sgbm_s: float
+
+
+def sgbm(scene: Path) -> tuple[float, float, float]:
+    """OpenCV's StereoSGBM as the issue sets it: (bad-2.0 all, non-occluded, seconds)."""
+    calib = read_calib(scene / "calib.txt")
+    left = cv2.imread(str(scene / "im0.png"), cv2.IMREAD_GRAYSCALE)
+    right = cv2.imread(str(scene / "im1.png"), cv2.IMREAD_GRAYSCALE)
+    num = int(np.ceil(calib.ndisp / 16) * 16)
+    block = 5
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=num,
+        blockSize=block,
+        P1=8 * block * block,
+        P2=32 * block * block,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=2,
+        mode=cv2.STEREO_SGBM_MODE_HH,
+    )
+    t0 = time.perf_counter()
+    disp = matcher.compute(left, right).astype(np.float32) / 16.0
+    seconds = time.perf_counter() - t0
+    disp[disp < 0] = np.nan  # SGBM's invalid pixels
+    gt = read_pfm(scene / "disp0GT.pfm")
+    mask = cv2.imread(str(scene / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE) == 255
+    return bad_pixels(disp, gt, None), bad_pixels(disp, gt, mask), seconds
+
+
+def bench_stereo(work: Path, scenes: list[str] | None) -> list[PairRow]:
+    cfg = load_config()
+    rows = []
+    for scene in stereo_eval.find_scenes(STEREO, scenes):
+        ours = stereo_eval.evaluate_scene(scene, work / "stereo", cfg, force=True)
+        s_all, s_nonocc, s_s = sgbm(scene)
+        rows.append(
+            PairRow(
+                scene.name,
+                ours.bad2_all,
+                ours.bad2_nonocc,
+                ours.depth_seconds,
+                s_all,
+                s_nonocc,
+                s_s,
+            )
+        )
+        log.info(
+            "%s: ours %.3f / %.3f, SGBM %.3f / %.3f",
+            scene.name,
+            ours.bad2_all,
+            ours.bad2_nonocc,
+            s_all,
+            s_nonocc,
+        )
+    return rows
+
+
+@dataclass
+class MultiRow:
+    dataset: str
+    views: int
+    size: str
+    within_1: float | None
+    accuracy_1: float | None
+    completeness: float | None
+    valid: float
+    s_per_view: float
+    s_per_mpix: float
+
+
+def _oriented(images: Path, gt_model: Path, root: Path):
+    """A workspace on the ground-truth cameras (one database camera per image, since the
+    ground truth's intrinsics differ per image), undistorted."""
+    cfg = load_config()
+    ws = Workspace(root)
+    features.run(images, ws, dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE))
+    match.run(ws, cfg.match)
+    sfm.run(ws, cfg.sfm, known_poses=gt_model)
+    undistort.run(ws, cfg.undistort)
+    return ws, cfg
+
+
+def bench_multi(name: str, ws: Workspace, cfg, gt_depth: Path | None) -> MultiRow:
+    res = depth.run(ws, cfg.depth, force=True)
+    c = res.counts
+    with np.load(next(iter(sorted(ws.depth_dir.glob("*.npz"))))) as f:
+        w, h = (int(x) for x in f["size"])
+    row = MultiRow(
+        name,
+        c["views"],
+        f"{w}x{h}",
+        None,
+        None,
+        None,
+        c["mean_valid_fraction"],
+        c["s_per_view"],
+        c["s_per_view_mpix"],
+    )
+    if gt_depth is not None:
+        m = summarise(evaluate_workspace(ws.depth_dir, gt_depth))
+        row.within_1 = m["within"]["1%"]
+        row.accuracy_1 = m["accuracy"]["1%"]
+        row.completeness = m["completeness"]
+    return row
+
+
+def one_view_seconds(ws: Workspace, cfg) -> float:
+    """One 640x480 view with 5 sources, all cores on it (its sources' raw maps exist)."""
+    plan_cfg = dataclasses.replace(cfg.depth, num_sources=5)
+    name = "view_003.png"
+    t0 = time.perf_counter()
+    depth.run(ws, plan_cfg, force=True, names=[name])
+    return time.perf_counter() - t0
+
+
+def _f(x: float | None, digits: int = 3) -> str:
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    bf.add_common_arguments(p, [x.key for x in PARTS], "parts")
+    p.add_argument("--scenes", help="comma-separated Middlebury scenes (default: all 15)")
+    args = p.parse_args(argv)
+    parts = {x.key for x in bf.chosen(p, args.parts, PARTS, "part(s)")}
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    for name in ("mvs_cli",):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    work = args.keep or Path(tempfile.mkdtemp(prefix="bench_depth."))
+    work.mkdir(parents=True, exist_ok=True)
+    verdicts = []
+    sections = [
+        SECTION_TITLE,
+        "",
+        f"`{' '.join(['make bench-depth'] + (argv or sys.argv[1:]))}`"
+        " — see `benchmarks/bench_depth.py` for the protocol.",
+        "",
+        f"Machine: {bf.machine_info()}.",
+        "",
+    ]
+    try:
+        with bf.quiet_colmap(work / "logs"):
+            if "stereo" in parts and STEREO.is_dir():
+                scenes = args.scenes.split(",") if args.scenes else None
+                rows = bench_stereo(work, scenes)
+                header = [
+                    "pair",
+                    "ours all",
+                    "ours nonocc",
+                    "ours s",
+                    "SGBM all",
+                    "SGBM nonocc",
+                    "SGBM s",
+                ]
+                table = [
+                    [
+                        r.scene,
+                        _f(r.ours_all),
+                        _f(r.ours_nonocc),
+                        _f(r.ours_s, 1),
+                        _f(r.sgbm_all),
+                        _f(r.sgbm_nonocc),
+                        _f(r.sgbm_s, 2),
+                    ]
+                    for r in rows
+                ]
+                m = {
+                    k: float(np.mean([getattr(r, k) for r in rows]))
+                    for k in (
+                        "ours_all",
+                        "ours_nonocc",
+                        "ours_s",
+                        "sgbm_all",
+                        "sgbm_nonocc",
+                        "sgbm_s",
+                    )
+                }
+                table.append(
+                    [
+                        "**mean**",
+                        _f(m["ours_all"]),
+                        _f(m["ours_nonocc"]),
+                        _f(m["ours_s"], 1),
+                        _f(m["sgbm_all"]),
+                        _f(m["sgbm_nonocc"]),
+                        _f(m["sgbm_s"], 2),
+                    ]
+                )
+                print(bf.text_table(header, table))
+                ratio = m["ours_all"] / m["sgbm_all"]
+                verdicts.append(
+                    (
+                        "mean bad-2.0 (all) <= 0.7 x SGBM's",
+                        f"{m['ours_all']:.3f} vs {m['sgbm_all']:.3f} (x{ratio:.2f})",
+                        ratio <= 0.7,
+                    )
+                )
+                sections += [
+                    "### Middlebury 2014 pairs (bad-2.0, missing counted bad)",
+                    "",
+                    bf.md_table(header, table),
+                    "",
+                ]
+            elif "stereo" in parts:
+                log.warning("skipping stereo: %s is absent", STEREO)
+            multi = []
+            one_view = None
+            if "sample" in parts:
+                scene = write_scene(DEFAULT_SCENE, work / "sample_scene")
+                ws, cfg = _oriented(
+                    scene.out_dir / "images", scene.out_dir / "gt" / "sparse", work / "sample_ws"
+                )
+                row = bench_multi("sample", ws, cfg, scene.out_dir / "gt" / "depth")
+                multi.append(row)
+                one_view = one_view_seconds(ws, cfg)
+                ok = row.accuracy_1 >= 0.9 and row.completeness >= 0.8
+                verdicts.append(
+                    (
+                        "sample: >= 90 % within 1 % at completeness >= 80 %",
+                        f"{row.accuracy_1:.3f} at {row.completeness:.3f}",
+                        ok,
+                    )
+                )
+                verdicts.append(
+                    ("one 640x480 view, 5 sources, < 10 s", f"{one_view:.1f} s", one_view < 10)
+                )
+            if "temple" in parts and TEMPLE.is_dir():
+                ws, cfg = _oriented(TEMPLE, TEMPLE / "gt_colmap", work / "temple_ws")
+                multi.append(bench_multi("temple", ws, cfg, None))
+            if multi:
+                header = [
+                    "dataset",
+                    "views",
+                    "size",
+                    "within 1 %",
+                    "accuracy 1 %",
+                    "completeness",
+                    "valid px",
+                    "s / view",
+                    "s / view / MP",
+                ]
+                table = [
+                    [
+                        r.dataset,
+                        str(r.views),
+                        r.size,
+                        _f(r.within_1),
+                        _f(r.accuracy_1),
+                        _f(r.completeness),
+                        _f(r.valid),
+                        _f(r.s_per_view, 1),
+                        _f(r.s_per_mpix, 1),
+                    ]
+                    for r in multi
+                ]
+                print(bf.text_table(header, table))
+                sections += [
+                    "### Multi-view, ground-truth cameras",
+                    "",
+                    bf.md_table(header, table),
+                    "",
+                ]
+                if one_view is not None:
+                    sections += [
+                        f"One sample view (640x480, 5 sources) alone on all cores: "
+                        f"{one_view:.1f} s.",
+                        "",
+                    ]
+    finally:
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+    vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in verdicts]
+    print(bf.text_table(["target", "measured", "verdict"], vt))
+    sections += ["Targets:", "", bf.md_table(["target", "measured", "verdict"], vt), ""]
+    bf.write_markdown(args.out, "\n".join(sections), SECTION_TITLE)
+    return 0 if all(ok for _, _, ok in verdicts) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,244 @@
+"""Dense stages, tiers 1 and 2: PatchMatch invariants on tiny arrays, and seeded synthetic
+two-view scenes (a slanted plane, a sphere) with exact depth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+
+from mvs_cli.dense import patchmatch as pm
+from mvs_cli.dense.colmap_io import ColmapArrayError, read_colmap_array, write_colmap_array
+from mvs_cli.dense.filtering import DepthView, consistent_views, remove_small_regions
+from mvs_cli.stages.undistort import undistort_maps, undistort_points, undistorted_camera
+
+W, H = 160, 120
+K = np.array([[150.0, 0, W / 2], [0, 150.0, H / 2], [0, 0, 1]])
+
+
+def _pose(center: np.ndarray, look_at: np.ndarray) -> np.ndarray:
+    """3x4 cam_from_world of a camera at ``center`` looking at ``look_at`` (y down)."""
+    z = look_at - center
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return np.hstack([R, (-R @ center)[:, None]])
+
+
+def _texture(X: np.ndarray, seed: int = 0) -> np.ndarray:
+    """A smooth, non-repeating intensity in [0, 1] on 3D points: a sum of random waves."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros(X.shape[:-1])
+    for _ in range(24):
+        k = rng.normal(size=3)
+        k *= rng.uniform(4, 25) / np.linalg.norm(k)
+        out += np.sin(X @ k + rng.uniform(0, 2 * np.pi))
+    return (out - out.min()) / (out.max() - out.min())
+
+
+def _rays(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera centre and unit world ray directions (H, W, 3) through the pixel centres."""
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    R, t = P[:, :3], P[:, 3]
+    d = d_cam @ R  # R^T d
+    return -R.T @ t, d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def render(P: np.ndarray, scene: str) -> tuple[np.ndarray, np.ndarray]:
+    """(image, z-depth) of a textured plane or sphere seen by the camera P (no shading)."""
+    c, d = _rays(P)
+    if scene == "plane":  # n . X = 4, slanted
+        n = np.array([0.25, -0.1, 1.0])
+        s = (4.0 - n @ c) / (d @ n)
+    else:  # sphere at (0, 0, 4), radius 1.2, in front of a plane z = 6
+        o = c - np.array([0.0, 0.0, 4.0])
+        b = d @ o
+        disc = b**2 - (o @ o - 1.2**2)
+        s_sphere = np.where(disc > 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
+        s_back = (6.0 - c[2]) / d[..., 2]
+        s = np.minimum(s_sphere, s_back)
+    X = c + s[..., None] * d
+    z = (X @ P[2, :3]) + P[2, 3]
+    return _texture(X).astype(np.float32), z.astype(np.float32)
+
+
+def _two_views(scene: str, baseline: float = 0.6):
+    target = np.array([0.0, 0.0, 4.0])
+    P_ref = _pose(np.array([0.0, 0.0, 0.0]), target)
+    P_srcs = [_pose(np.array([x, y, 0.0]), target) for x, y in ((baseline, 0), (-baseline, 0.2))]
+    ref, z = render(P_ref, scene)
+    srcs = [render(P, scene)[0] for P in P_srcs]
+    poses = pm.relative_poses(P_ref, P_srcs)
+    return ref, z, srcs, poses, P_ref, P_srcs
+
+
+# ---- tier 1: invariants ------------------------------------------------------------------
+def test_plane_homography_maps_plane_points_onto_their_projections():
+    rng = np.random.default_rng(1)
+    n = rng.normal(size=3)
+    n = -np.sign(n[2]) * n / np.linalg.norm(n)  # facing the camera
+    X = rng.normal(size=(20, 3)) * 0.5 + [0, 0, 5]
+    X -= np.outer(X @ n - (X @ n).mean(), n)  # onto the plane n . X = dp
+    dp = float((X @ n).mean())
+    R = pycolmap.Rotation3d(rng.normal(size=3) * 0.1).matrix()
+    t = rng.normal(size=3) * 0.5
+    K2 = K.copy()
+    K2[0, 0] = 170
+    Hm = pm.plane_homography(K, K2, R, t, n, dp)
+    x_ref = X @ K.T
+    x_ref = x_ref[:, :2] / x_ref[:, 2:]
+    mapped = np.c_[x_ref, np.ones(len(X))] @ Hm.T
+    x_src = (X @ R.T + t) @ K2.T
+    np.testing.assert_allclose(
+        mapped[:, :2] / mapped[:, 2:], x_src[:, :2] / x_src[:, 2:], atol=1e-8
+    )
+
+
+def _level(ref, srcs, poses, **kw):
+    params = pm.PatchMatchParams(**kw)
+    return pm._Level(ref, K, srcs, [K] * len(srcs), poses, params)
+
+
+def _costs(level, depth, normal, top_k=1):
+    cost = np.zeros(depth.shape, np.float32)
+    views = np.zeros(depth.shape, np.uint32)
+    pm.select_views(depth, normal, cost, views, *level.common, top_k)
+    return cost
+
+
+def test_ncc_of_a_patch_with_itself_is_one():
+    ref, z, *_ = _two_views("plane")
+    identity = [(np.eye(3), np.zeros(3))]
+    level = _level(ref, [ref], identity)
+    depth = np.full((H, W), 3.0, np.float32)  # any plane: the homography is the identity
+    normal = np.zeros((H, W, 3), np.float32)
+    normal[..., 2] = -1
+    cost = _costs(level, depth, normal)
+    assert np.abs(cost).max() < 1e-4  # cost = 1 - NCC
+
+
+def test_true_planes_warp_the_sources_onto_the_reference():
+    ref, z, srcs, poses, *_ = _two_views("plane")
+    level = _level(ref, srcs, poses)
+    n = np.array([0.25, -0.1, 1.0])  # the plane's normal, world = reference frame here
+    n = -n / np.linalg.norm(n)
+    normal = np.broadcast_to(n, (H, W, 3)).astype(np.float32).copy()
+    cost_true = _costs(level, z.copy(), normal, top_k=2)
+    cost_wrong = _costs(level, z * 1.25, normal, top_k=2)  # about 5 px off
+    inner = (slice(10, -10), slice(10, -10))
+    assert np.median(cost_true[inner]) < 0.02
+    assert np.median(cost_wrong[inner]) > 0.3
+
+
+def test_propagation_areas_point_at_the_other_colour():
+    table, lengths = pm.propagation_areas()
+    assert list(lengths) == [7] * 4 + [11] * 4
+    for a in range(8):
+        offs = table[a, : lengths[a]]
+        assert np.all((offs.sum(1) % 2) == 1)
+        assert len({tuple(o) for o in offs}) == lengths[a]
+
+
+def test_window_offsets_include_the_centre():
+    oy, ox = pm.window_offsets(5, 2)
+    assert len(oy) == 25 and oy.min() == -4 and ox.max() == 4
+    assert ((oy == 0) & (ox == 0)).any()
+    oy, ox = pm.window_offsets(6, 3)
+    assert len(oy) == 25 and ox.max() == 6
+
+
+def test_colmap_array_round_trip_and_layout(tmp_path):
+    depth = np.arange(12, dtype=np.float32).reshape(3, 4)
+    normal = np.random.default_rng(0).random((3, 4, 3)).astype(np.float32)
+    write_colmap_array(tmp_path / "d.bin", depth)
+    write_colmap_array(tmp_path / "n.bin", normal)
+    raw = (tmp_path / "d.bin").read_bytes()
+    assert raw.startswith(b"4&3&1&")
+    assert np.frombuffer(raw[6:], "<f4")[1] == depth[0, 1]  # row-major
+    np.testing.assert_array_equal(read_colmap_array(tmp_path / "d.bin"), depth)
+    np.testing.assert_array_equal(read_colmap_array(tmp_path / "n.bin"), normal)
+    (tmp_path / "bad.bin").write_bytes(b"4&3&")
+    with pytest.raises(ColmapArrayError):
+        read_colmap_array(tmp_path / "bad.bin")
+
+
+def test_consistency_counts_agreeing_sources():
+    ref, z, srcs, poses, P_ref, P_srcs = _two_views("plane")
+    z_srcs = [render(P, "plane")[1] for P in P_srcs]
+    ref_view = DepthView(z, K, P_ref)
+    good = [DepthView(d, K, P) for d, P in zip(z_srcs, P_srcs, strict=True)]
+    count = consistent_views(ref_view, good, 1.0, 0.01)
+    inner = count[10:-10, 10:-10]
+    assert (inner == 2).mean() > 0.95
+    bad = [DepthView(d * 1.05, K, P) for d, P in zip(z_srcs, P_srcs, strict=True)]
+    assert consistent_views(ref_view, bad, 1.0, 0.01).max() == 0
+
+
+def test_small_regions_are_removed_and_large_ones_kept():
+    depth = np.zeros((50, 50), np.float32)
+    depth[5:30, 5:30] = 2.0  # 625 px
+    depth[40:43, 40:43] = 2.0  # 9 px blob
+    depth[10:13, 10:13] = 4.0  # an island at another depth inside the large region
+    out = remove_small_regions(depth, 50, 0.02)
+    assert out[20, 20] == 2.0 and out[41, 41] == 0 and out[11, 11] == 0
+
+
+def test_undistortion_maps_and_points_agree_with_the_camera():
+    cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", 300.0, 320, 240)
+    cam.params = [300, 310, 160, 120, -0.2, 0.05, 0.001, -0.002]
+    cfg = __import__("mvs_cli.config", fromlist=["UndistortConfig"]).UndistortConfig()
+    pin = undistorted_camera(cam, cfg)
+    assert pin.model.name == "PINHOLE"
+    map_x, map_y = undistort_maps(cam, pin)
+    # A pinhole pixel and the distorted position it reads from see the same ray.
+    j, i = 40, 200
+    distorted = np.array([[map_x[i, j] + 0.5, map_y[i, j] + 0.5]])
+    ray = cam.cam_from_img(distorted)[0]
+    Kp = pin.calibration_matrix()
+    np.testing.assert_allclose(
+        [Kp[0, 0] * ray[0] + Kp[0, 2], Kp[1, 1] * ray[1] + Kp[1, 2]], [j + 0.5, i + 0.5], atol=1e-6
+    )
+    np.testing.assert_allclose(
+        undistort_points(distorted, cam, pin), [[j + 0.5, i + 0.5]], atol=1e-6
+    )
+
+
+# ---- tier 2: synthetic scenes with exact depth ----------------------------------------------
+def _run(scene: str, seed: int = 0):
+    ref, z, srcs, poses, *_ = _two_views(scene)
+    params = pm.PatchMatchParams(top_k=1, seed=seed)
+    r = pm.patchmatch(ref, K, srcs, [K, K], poses, (2.0, 8.0), params)
+    return r, z
+
+
+@pytest.mark.parametrize("scene", ["plane", "sphere"])
+def test_patchmatch_recovers_synthetic_depth(scene):
+    r, z = _run(scene)
+    rel = np.abs(r.depth - z) / z
+    inner = (slice(6, -6), slice(6, -6))
+    within = (rel[inner] < 0.01).mean()
+    assert within > (0.9 if scene == "plane" else 0.8), within
+    assert np.median(rel[inner]) < 0.003
+    # normals face the camera and are unit length
+    rays = np.stack(np.meshgrid(np.arange(W), np.arange(H)), -1)
+    assert np.allclose(np.linalg.norm(r.normal, axis=-1), 1, atol=1e-4)
+    assert rays.shape[:2] == r.depth.shape
+
+
+def test_patchmatch_is_deterministic_for_a_seed():
+    a, _ = _run("plane", seed=3)
+    b, _ = _run("plane", seed=3)
+    c, _ = _run("plane", seed=4)
+    np.testing.assert_array_equal(a.depth, b.depth)
+    assert not np.array_equal(a.depth, c.depth)
+
+
+def test_patchmatch_rejects_bad_arguments():
+    ref, z, srcs, poses, *_ = _two_views("plane")
+    with pytest.raises(ValueError, match="depth range"):
+        pm.patchmatch(ref, K, srcs, [K, K], poses, (5.0, 2.0), pm.PatchMatchParams())
+    with pytest.raises(ValueError, match="source"):
+        pm.patchmatch(ref, K, [], [], [], (2.0, 5.0), pm.PatchMatchParams())

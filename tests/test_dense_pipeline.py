@@ -1,0 +1,144 @@
+"""Dense stages end to end: the sample scene on its true cameras (undistort, depth, scores,
+COLMAP's fusion of our maps, reruns), bad input through the CLI, one Middlebury pair."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from click.testing import CliRunner
+
+from mvs_cli.cli import cli
+from mvs_cli.config import load_config
+from mvs_cli.dense.colmap_io import read_colmap_array
+from mvs_cli.dense_eval import evaluate_workspace, summarise
+from mvs_cli.errors import MissingInputError
+from mvs_cli.stages import depth, sfm, undistort
+from mvs_cli.stages.depth import NoDepthViewsError
+from mvs_cli.workspace import Workspace
+
+from conftest import dataset
+
+VIEWS = ["view_003.png", "view_004.png", "view_005.png", "view_006.png", "view_007.png"]
+
+
+@pytest.fixture(scope="module")
+def dense_ws(still_life: Path, still_life_ws: Workspace, tmp_path_factory) -> Workspace:
+    """A copy of the sample workspace on its true cameras, undistorted, with depth maps of
+    five neighbouring views (three sources each)."""
+    root = tmp_path_factory.mktemp("dense") / "ws"
+    shutil.copytree(still_life_ws.root, root)
+    ws = Workspace(root)
+    cfg = load_config()
+    sfm.run(ws, cfg.sfm, known_poses=still_life / "gt" / "sparse")
+    undistort.run(ws, cfg.undistort)
+    depth.run(ws, dataclasses.replace(cfg.depth, num_sources=3), names=VIEWS)
+    return ws
+
+
+def test_undistort_writes_pinhole_images_and_model(dense_ws: Workspace):
+    rec = pycolmap.Reconstruction(str(dense_ws.dense_sparse_dir))
+    assert rec.num_reg_images() == 20
+    assert {c.model.name for c in rec.cameras.values()} == {"PINHOLE"}
+    assert len(list(dense_ws.dense_images_dir.glob("*.png"))) == 20
+
+
+def test_depth_maps_of_the_sample_scene_meet_the_accuracy_target(dense_ws, still_life):
+    scores = evaluate_workspace(dense_ws.depth_dir, still_life / "gt" / "depth")
+    assert sorted(s.name for s in scores) == VIEWS
+    mean = summarise(scores)
+    # The issue's target (>= 90 % within 1 % at >= 80 % completeness) is for all 20 views with
+    # 5 sources each (make bench-depth: 0.99 at 0.82). Here only five views are computed, so
+    # a view's sources outside them cannot confirm its depths: completeness is lower.
+    assert mean["accuracy"]["1%"] >= 0.95, mean
+    assert mean["completeness"] >= 0.55, mean
+
+
+def test_depth_files_hold_maps_camera_preview_and_colmap_layout(dense_ws: Workspace):
+    name = VIEWS[1]
+    with np.load(dense_ws.depth_path(name)) as f:
+        d, n, c = f["depth"], f["normal"], f["confidence"]
+        assert d.shape == (480, 640) and d.dtype == np.float32
+        assert n.shape == (480, 640, 3) and c.shape == d.shape
+        assert list(f["size"]) == [640, 480]
+        assert f["K"].shape == (3, 3) and f["cam_from_world"].shape == (3, 4)
+    valid = d > 0
+    assert np.allclose(np.linalg.norm(n[valid], axis=1), 1, atol=1e-3)
+    assert (n[valid][:, 2] < 0).mean() > 0.99  # facing the camera
+    assert ((c > 0) == valid).all() and c.max() <= 1
+    assert dense_ws.depth_preview_path(name).is_file()
+    np.testing.assert_array_equal(read_colmap_array(dense_ws.colmap_depth_path(name)), d)
+    cfg = (dense_ws.stereo_dir / "fusion.cfg").read_text().split()
+    assert cfg == VIEWS
+
+
+def test_colmap_fusion_reads_our_depth_maps(dense_ws: Workspace, tmp_path: Path):
+    out = tmp_path / "fused.ply"
+    pycolmap.stereo_fusion(
+        str(out),
+        str(dense_ws.dense_dir),
+        workspace_format="COLMAP",
+        input_type="geometric",
+        output_type="PLY",
+    )
+    import trimesh
+
+    cloud = trimesh.load(out)
+    assert len(cloud.vertices) > 10_000
+
+
+def test_rerun_skips_and_a_filter_change_keeps_the_patchmatch_results(dense_ws: Workspace):
+    cfg = dataclasses.replace(load_config().depth, num_sources=3)
+    res = depth.run(dense_ws, cfg, names=VIEWS)
+    assert res.skipped
+    raw = dense_ws.depth_raw_path(VIEWS[0])
+    before = raw.stat().st_mtime_ns
+    res = depth.run(dense_ws, dataclasses.replace(cfg, max_cost=0.6), names=VIEWS)
+    assert not res.skipped and res.counts["computed"] == 0
+    assert raw.stat().st_mtime_ns == before
+    depth.run(dense_ws, cfg, names=VIEWS)  # back to the fixture's maps for other tests
+
+
+def test_no_overlap_is_a_clear_error(dense_ws: Workspace):
+    cfg = dataclasses.replace(load_config().depth, min_source_points=10**6)
+    with pytest.raises(NoDepthViewsError, match="no source view shares"):
+        depth.run(dense_ws, cfg, names=VIEWS[:1])
+
+
+def test_cli_bad_input(tmp_path: Path, still_life_ws: Workspace):
+    runner = CliRunner()
+    ws = tmp_path / "copy"
+    shutil.copytree(still_life_ws.root, ws)
+    shutil.rmtree(ws / "sparse", ignore_errors=True)
+    Workspace(ws).invalidate("sfm")
+    r = runner.invoke(cli, ["undistort", str(ws)])
+    assert r.exit_code == 2 and "mvs sfm" in r.output and "Traceback" not in r.output
+    r = runner.invoke(cli, ["depth", str(ws)])
+    assert r.exit_code == 2 and "mvs undistort" in r.output
+    r = runner.invoke(cli, ["depth-eval", str(ws), "--gt-depth", str(tmp_path / "none")])
+    assert r.exit_code == 2 and "--gt-depth" in r.output
+    with pytest.raises(MissingInputError):
+        depth.run(Workspace(tmp_path / "empty"), load_config().depth)
+
+
+def test_cli_depth_eval_reports_means(dense_ws: Workspace, still_life: Path):
+    r = CliRunner().invoke(
+        cli, ["depth-eval", str(dense_ws.root), "--gt-depth", str(still_life / "gt" / "depth")]
+    )
+    assert r.exit_code == 0, r.output
+    assert r.output.splitlines()[-1].startswith("mean")
+
+
+@pytest.mark.real
+def test_middlebury_pair_beats_a_bound(tmp_path: Path):
+    from mvs_cli.stages import stereo_eval
+
+    data = dataset("middlebury_stereo_2014_trainingQ")
+    (result,) = stereo_eval.run(data, tmp_path, load_config(), scenes=["Adirondack"])
+    # OpenCV's StereoSGBM gives 0.22 here (all pixels, missing counted bad).
+    assert result.bad2_all < 0.25, result
+    assert result.bad2_nonocc < 0.2, result
