@@ -2,3 +2,5 @@
 features: {}
 match: {}
 sfm: {}
+undistort: {}
+depth: {}

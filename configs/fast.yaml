@@ -4,3 +4,9 @@ features:
   max_num_features: 4096
 match:
   max_num_matches: 8192
+undistort:
+  max_image_size_px: 640
+depth:
+  num_sources: 4
+  coarse_iterations: 2
+  fine_iterations: 1

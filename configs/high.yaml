@@ -4,3 +4,9 @@ features:
   max_num_features: 16384
 match:
   guided_matching: true
+undistort:
+  max_image_size_px: 1600
+depth:
+  num_sources: 8
+  coarse_iterations: 4
+  fine_iterations: 3

@@ -492,19 +492,35 @@ def stereo_eval(
         click.echo(stage.format_results(results))
 
 
+RUN_STAGES = ("features", "match", "sfm", "undistort", "depth")
+
+
 @cli.command(short_help="Run the whole pipeline on an image folder.")
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("workspace", type=click.Path(path_type=Path))
 @_features_options
 @_match_options
 @_engine_option
+@click.option(
+    "--until",
+    type=click.Choice(RUN_STAGES),
+    default=RUN_STAGES[-1],
+    show_default=True,
+    help="Last stage to run.",
+)
 @_config_options
 @_force_option
 def run(
-    images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
+    images: Path,
+    workspace: Path,
+    until: str,
+    preset: str,
+    config_file: Path | None,
+    force: bool,
+    **flags: Any,
 ) -> None:
     """The whole pipeline on an image folder (so far: features, matching, orientation,
-    undistortion, depth maps)."""
+    undistortion, depth maps), each stage skipped when up to date."""
     from mvs_cli.stages import depth as depth_stage
     from mvs_cli.stages import features as features_stage
     from mvs_cli.stages import match as match_stage
@@ -514,15 +530,20 @@ def run(
 
     cfg = _resolve(preset, config_file, **flags)
     ws = Workspace(workspace)
-    _report(features_stage.run(images, ws, cfg.features, force=force))
-    _report(match_stage.run(ws, cfg.match, force=force))
-    _report(sfm_stage.run(ws, cfg.sfm, force=force))
-    _report(undistort_stage.run(ws, cfg.undistort, force=force))
-    _report(depth_stage.run(ws, cfg.depth, force=force))
-    click.echo(
-        f"run: stopped after the depth maps (in {ws.depth_dir}); the stages after them "
-        f"({', '.join(NOT_YET)}) are not implemented yet"
-    )
+    steps = {
+        "features": lambda: features_stage.run(images, ws, cfg.features, force=force),
+        "match": lambda: match_stage.run(ws, cfg.match, force=force),
+        "sfm": lambda: sfm_stage.run(ws, cfg.sfm, force=force),
+        "undistort": lambda: undistort_stage.run(ws, cfg.undistort, force=force),
+        "depth": lambda: depth_stage.run(ws, cfg.depth, force=force),
+    }
+    for name in RUN_STAGES[: RUN_STAGES.index(until) + 1]:
+        _report(steps[name]())
+    if until == RUN_STAGES[-1]:
+        click.echo(
+            f"run: stopped after the depth maps (in {ws.depth_dir}); the stages after them "
+            f"({', '.join(NOT_YET)}) are not implemented yet"
+        )
 
 
 @cli.command(short_help="Write a synthetic sample scene with ground truth.")

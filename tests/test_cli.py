@@ -24,7 +24,7 @@ def error_line(result) -> str:
 def test_help_lists_commands_with_descriptions():
     res = invoke("--help")
     assert res.exit_code == 0
-    for name in ("features", "match", "run", "sample", "config"):
+    for name in ("features", "match", "run", "sample", "config", "undistort", "depth"):
         line = next(ln for ln in res.output.splitlines() if ln.strip().startswith(name + " "))
         assert len(line.split(None, 1)[1]) > 10 and "..." not in line
 
@@ -34,15 +34,18 @@ SMALL = ("--preset", "fast", "--max-image-size", "400", "--max-features", "1500"
 
 def test_run_the_pipeline(tmp_path: Path, still_life: Path):
     ws = tmp_path / "ws"
-    res = invoke("run", still_life / "images", ws, *SMALL)
+    small_dense = tmp_path / "small.yaml"  # small depth maps: this tests the chain, not quality
+    small_dense.write_text("undistort:\n  max_image_size_px: 240\n")
+    res = invoke("run", still_life / "images", ws, *SMALL, "--config", small_dense)
     assert res.exit_code == 0, res.output
-    assert "stopped after orientation" in res.output
+    assert "stopped after the depth maps" in res.output
     assert "registered_images 20" in res.output
     assert (ws / "database.db").is_file() and (ws / "workspace.json").is_file()
     assert (ws / "sparse" / "native" / "0" / "images.bin").is_file()
+    assert len(list((ws / "depth").glob("*.npz"))) == 20
     assert "max_image_size_px: 400" in (ws / "config.yaml").read_text()
-    again = invoke("run", still_life / "images", ws, *SMALL)
-    assert again.output.count("up to date") == 3
+    again = invoke("run", still_life / "images", ws, *SMALL, "--config", small_dense)
+    assert again.output.count("up to date") == 5
 
 
 @pytest.fixture
@@ -154,11 +157,11 @@ def test_verbose_shows_traceback(tmp_path: Path):
 
 def test_nothing_computed_is_lost_on_bad_rerun(tmp_path: Path, still_life: Path):
     ws = tmp_path / "ws"
-    assert invoke("run", still_life / "images", ws, *SMALL).exit_code == 0
+    assert invoke("run", still_life / "images", ws, *SMALL, "--until", "sfm").exit_code == 0
     before = (ws / "database.db").read_bytes()
     model = (ws / "sparse" / "native" / "0" / "images.bin").read_bytes()
     (tmp_path / "empty").mkdir()
-    res = invoke("run", tmp_path / "empty", ws, *SMALL)
+    res = invoke("run", tmp_path / "empty", ws, *SMALL, "--until", "sfm")
     assert res.exit_code == 2
     assert (ws / "database.db").read_bytes() == before
     assert (ws / "sparse" / "native" / "0" / "images.bin").read_bytes() == model

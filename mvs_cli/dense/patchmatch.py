@@ -34,6 +34,13 @@ MAX_SOURCES = 16
 COST_MAX = 2.0  # 1 - NCC of anti-correlated patches; also the cost of an unusable source
 
 
+def use_threading_layer() -> None:
+    """Pick numba's threading layer without probing TBB (an old TBB in the environment makes
+    numba warn on every run); OpenMP, else numba's own work queue."""
+    if nb.config.THREADING_LAYER == "default":
+        nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
+
 def index_intrinsics(K: np.ndarray) -> np.ndarray:
     """(fx, fy, cx, cy) for array-index pixel coordinates, from a COLMAP pinhole K."""
     K = np.asarray(K, dtype=np.float64)
@@ -636,6 +643,7 @@ def patchmatch(
     best of all sources; each finer level starts from the planes of the level above and, with
     ``view_selection``, scores candidates on the ``top_k`` sources that fit each pixel best.
     """
+    use_threading_layer()
     if not srcs:
         raise ValueError("patchmatch needs at least one source view")
     if len(srcs) > MAX_SOURCES:

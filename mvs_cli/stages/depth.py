@@ -194,6 +194,9 @@ def compute_filtered(task: FilterTask) -> tuple[str, float]:
 def _init_worker(threads: int) -> None:
     import numba
 
+    from mvs_cli.dense.patchmatch import use_threading_layer
+
+    use_threading_layer()
     numba.set_num_threads(max(1, threads))
 
 
@@ -226,8 +229,9 @@ def _run_pool(fn, tasks: list, workers: int, threads: int, desc: str) -> list:
                 bar.update()
             return results
         ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                    initargs=(threads,)) as pool:  # fmt: skip
+        with cf.ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)
+        ) as pool:
             futures = [pool.submit(fn, t) for t in tasks]
             try:
                 for fut in cf.as_completed(futures):
@@ -253,8 +257,13 @@ def _cores() -> int:
 def _raw_fingerprint(plan: ViewPlan, image_dir: Path, params: PatchMatchParams) -> str:
     def cam(v: ViewCamera):
         st = (image_dir / v.name).stat()
-        return (v.name, v.K.round(9).tolist(), v.cam_from_world.round(12).tolist(),
-                st.st_size, st.st_mtime_ns)  # fmt: skip
+        return (
+            v.name,
+            v.K.round(9).tolist(),
+            v.cam_from_world.round(12).tolist(),
+            st.st_size,
+            st.st_mtime_ns,
+        )
 
     seeds = plan.seeds_cam
     return hash_items(

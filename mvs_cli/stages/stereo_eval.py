@@ -40,9 +40,27 @@ REQUIRED = ("im0.png", "im1.png", "calib.txt", "disp0GT.pfm", "gt_colmap")
 
 
 def two_view_config(cfg: DepthConfig) -> DepthConfig:
-    """The depth settings for a stereo pair: one source, so the cost is that source's and the
-    geometric filter is the left-right check with it."""
-    return dataclasses.replace(cfg, num_sources=1, top_k=1, min_consistent_views=1)
+    """The depth settings for a stereo pair.
+
+    One source, so the cost is that source's and the geometric filter is the left-right check
+    with it, at 2 px and without the multi-view depth tolerance (a stereo pair's depth error
+    grows with depth squared). With a single view to match, wide textureless areas decide the
+    score: one more pyramid level, a wider window (13 px, still 25 samples) and sharper
+    bilateral weights (chosen on Adirondack, then fixed for all 15 pairs).
+    """
+    return dataclasses.replace(
+        cfg,
+        num_sources=1,
+        top_k=1,
+        min_consistent_views=1,
+        geom_max_error_px=2.0,
+        geom_max_rel_depth=0.1,
+        max_cost=2.0,
+        num_levels=3,
+        window_radius_px=6,
+        window_step_px=3,
+        sigma_color=0.1,
+    )
 
 
 @dataclass(frozen=True)

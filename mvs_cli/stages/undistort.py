@@ -118,7 +118,10 @@ def undistort_image(
         max_side = max(int(round(max(camera.width, camera.height) * scale * 1.25)), 32)
     rgb = load_image(info, max_size_px=max_side, gray=False)
     if (rgb.shape[1], rgb.shape[0]) != (camera.width, camera.height):
-        src_camera = pycolmap.Camera(camera)
+        src_camera = pycolmap.Camera.create_from_model_name(
+            camera.camera_id, camera.model.name, 1.0, camera.width, camera.height
+        )
+        src_camera.params = camera.params
         src_camera.rescale(rgb.shape[1], rgb.shape[0])
     map_x, map_y = undistort_maps(src_camera, pinhole)
     return cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
