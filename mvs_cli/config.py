@@ -19,6 +19,7 @@ import dataclasses
 import enum
 import hashlib
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -202,8 +203,57 @@ class DepthConfig:
     geom_max_rel_depth: float = _f(0.01, "filter: largest relative depth disagreement")
     min_region_px: int = _f(50, "filter: smaller connected depth regions are removed, px")
     region_max_rel_step: float = _f(0.02, "filter: neighbours in one region differ less, relative")
+    fill_holes: bool = _f(
+        False, "fill rejected pixels along rows with the farther neighbour (stereo pairs)"
+    )
     seed: int = _f(0, "random seed of PatchMatch (deterministic runs)")
     num_workers: int = _f(-1, "views computed at once (processes), -1 = all cores")
+
+
+class FuseEngine(enum.StrEnum):
+    TSDF = "tsdf"  # ours: open3d's tensor voxel block grid, confidence-weighted
+    COLMAP = "colmap"  # pycolmap.stereo_fusion of the same maps, compared with ours
+
+
+class MeshFormat(enum.StrEnum):
+    PLY = "ply"
+    OBJ = "obj"
+    GLB = "glb"
+
+
+@dataclass(frozen=True, kw_only=True)
+class FuseConfig:
+    """Fusion of the depth maps into a truncated signed distance volume (TSDF)."""
+
+    voxel_size: float = _f(0.0, "voxel edge, model units; 0 = automatic (voxel_factor_px)")
+    voxel_factor_px: float = _f(1.5, "automatic voxel: this many pixel footprints at median depth")
+    trunc_voxels: float = _f(4.0, "truncation distance of the signed distance, voxels")
+    block_resolution: int = _f(8, "voxels along each edge of a hashed block, count")
+    bbox: tuple[float, ...] = _f(
+        (), "region 'xmin,ymin,zmin,xmax,ymax,zmax', model units; empty = from the sparse points"
+    )
+    bbox_percentile: float = _f(1.0, "automatic region: sparse points' p..100-p percentiles, %")
+    bbox_margin: float = _f(0.15, "automatic region: widened by this fraction of its extent")
+    min_confidence: float = _f(0.0, "depths of lower confidence are not integrated, 0..1")
+    max_memory_mb: float = _f(4096.0, "refuse volumes whose estimated peak memory exceeds this, MB")
+    chunk_voxels: int = _f(4_000_000, "voxels updated at once per view (bounds temporaries), count")
+    point_min_weight: float = _f(1.0, "fused.ply: voxels of less total confidence weight left out")
+    engine: FuseEngine = _f(FuseEngine.TSDF, "tsdf (ours) or colmap (pycolmap's fusion, compared)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class MeshConfig:
+    """Marching cubes on the fused volume, cleanup and export."""
+
+    min_weight: float = _f(1.0, "marching cubes: voxels of less total confidence weight skipped")
+    min_component_fraction: float = _f(
+        0.05, "cleanup: drop components with fewer faces than this fraction of the largest's"
+    )
+    smooth_iterations: int = _f(0, "Taubin smoothing iterations, 0 = none")
+    target_faces: int = _f(0, "quadric decimation to this many faces, 0 = none")
+    formats: tuple[MeshFormat, ...] = _f(
+        (MeshFormat.PLY,), "files written: ply (always), obj, glb"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -215,6 +265,8 @@ class PipelineConfig:
     sfm: SfmConfig = field(default_factory=SfmConfig)
     undistort: UndistortConfig = field(default_factory=UndistortConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
+    fuse: FuseConfig = field(default_factory=FuseConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
 
 
 SECTIONS: dict[str, type] = typing.get_type_hints(PipelineConfig)
@@ -289,8 +341,17 @@ def _apply(cfg: PipelineConfig, overrides: dict[str, Any], source: str) -> Pipel
     return cfg
 
 
+def _bbox_ok(bbox: tuple[float, ...]) -> bool:
+    if not bbox:
+        return True
+    return len(bbox) == 6 and all(math.isfinite(v) for v in bbox) and all(
+        bbox[i] < bbox[i + 3] for i in range(3)
+    )
+
+
 def _validate(cfg: PipelineConfig, source: str) -> None:
     f, m, u, d = cfg.features, cfg.match, cfg.undistort, cfg.depth
+    fu, me = cfg.fuse, cfg.mesh
     checks = [
         (f.max_image_size_px >= 64, "features.max_image_size_px", f.max_image_size_px, ">= 64"),
         (f.max_num_features >= 16, "features.max_num_features", f.max_num_features, ">= 16"),
@@ -347,6 +408,36 @@ def _validate(cfg: PipelineConfig, source: str) -> None:
             "depth.min_tri_angle_deg",
             d.min_tri_angle_deg,
             "in [0, max_tri_angle_deg)",
+        ),
+        (fu.voxel_size >= 0, "fuse.voxel_size", fu.voxel_size, ">= 0 (0 = automatic)"),
+        (fu.voxel_factor_px > 0, "fuse.voxel_factor_px", fu.voxel_factor_px, "> 0"),
+        (fu.trunc_voxels >= 1, "fuse.trunc_voxels", fu.trunc_voxels, ">= 1"),
+        (
+            fu.block_resolution in (4, 8, 16, 32),
+            "fuse.block_resolution",
+            fu.block_resolution,
+            "one of 4, 8, 16, 32",
+        ),
+        (_bbox_ok(fu.bbox), "fuse.bbox", fu.bbox, "6 numbers xmin,ymin,zmin,xmax,ymax,zmax, min<max"),
+        (0 <= fu.bbox_percentile < 50, "fuse.bbox_percentile", fu.bbox_percentile, "in [0, 50)"),
+        (fu.bbox_margin >= 0, "fuse.bbox_margin", fu.bbox_margin, ">= 0"),
+        (0 <= fu.min_confidence < 1, "fuse.min_confidence", fu.min_confidence, "in [0, 1)"),
+        (fu.max_memory_mb > 0, "fuse.max_memory_mb", fu.max_memory_mb, "> 0"),
+        (fu.chunk_voxels >= 4096, "fuse.chunk_voxels", fu.chunk_voxels, ">= 4096"),
+        (fu.point_min_weight >= 0, "fuse.point_min_weight", fu.point_min_weight, ">= 0"),
+        (me.min_weight >= 0, "mesh.min_weight", me.min_weight, ">= 0"),
+        (
+            0 <= me.min_component_fraction <= 1,
+            "mesh.min_component_fraction",
+            me.min_component_fraction,
+            "in [0, 1]",
+        ),
+        (me.smooth_iterations >= 0, "mesh.smooth_iterations", me.smooth_iterations, ">= 0"),
+        (
+            me.target_faces == 0 or me.target_faces >= 4,
+            "mesh.target_faces",
+            me.target_faces,
+            "0 (none) or >= 4",
         ),
     ]
     for ok, key, value, rule in checks:

@@ -242,3 +242,29 @@ def test_patchmatch_rejects_bad_arguments():
         pm.patchmatch(ref, K, srcs, [K, K], poses, (5.0, 2.0), pm.PatchMatchParams())
     with pytest.raises(ValueError, match="source"):
         pm.patchmatch(ref, K, [], [], [], (2.0, 5.0), pm.PatchMatchParams())
+
+
+def test_fill_along_rows_takes_the_farther_neighbour():
+    from mvs_cli.dense.filtering import fill_along_rows
+
+    depth = np.array([[2.0, 0, 0, 5.0, 0], [0, 0, 0, 0, 0], [0, 3.0, 0, 0, 0]], np.float32)
+    out = fill_along_rows(depth)
+    np.testing.assert_array_equal(out[0], [2, 5, 5, 5, 5])
+    assert (out[1] == 0).all()  # nothing to fill from
+    np.testing.assert_array_equal(out[2], [3, 3, 3, 3, 3])
+
+
+def test_depth_range_of_a_view_without_its_own_sparse_points():
+    from mvs_cli.dense.views import ViewCamera, depth_range_of
+
+    P = _pose(np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 4.0]))
+    view = ViewCamera("v", K, P, W, H)
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-1, 1, (200, 2)), rng.uniform(3, 5, 200)]
+    lo, hi = depth_range_of(view, pts, pts, 0.25)
+    assert 2.2 < lo < 3.0 and 5.0 < hi < 6.3
+    # It sees none of them itself: the model's points that project into it give the range.
+    lo2, hi2 = depth_range_of(view, np.zeros((0, 3)), pts, 0.25)
+    assert (lo2, hi2) == pytest.approx((lo, hi), rel=0.05)
+    behind = pts * [1, 1, -1]
+    assert depth_range_of(view, np.zeros((0, 3)), behind, 0.25) is None

@@ -139,6 +139,6 @@ def test_middlebury_pair_beats_a_bound(tmp_path: Path):
 
     data = dataset("middlebury_stereo_2014_trainingQ")
     (result,) = stereo_eval.run(data, tmp_path, load_config(), scenes=["Adirondack"])
-    # OpenCV's StereoSGBM gives 0.22 here (all pixels, missing counted bad).
-    assert result.bad2_all < 0.25, result
-    assert result.bad2_nonocc < 0.2, result
+    # OpenCV's StereoSGBM gives 0.224 / 0.158 here (missing counted bad); we gave 0.09.
+    assert result.bad2_all < 0.15, result
+    assert result.bad2_nonocc < 0.12, result

@@ -112,6 +112,23 @@ class FilterSettings:
     max_rel_depth: float
     min_region_px: int
     region_max_rel_step: float
+    fill_holes: bool = False
+
+
+def fill_along_rows(depth: np.ndarray) -> np.ndarray:
+    """Each pixel without depth takes the farther of the nearest depths to its left and right
+    on its row. For a rectified stereo pair the rows are the epipolar lines and the pixels a
+    left-right check rejects are mostly occluded, so they see the background: the farther
+    neighbour (as in classic stereo post-processing)."""
+    H, W = depth.shape
+    valid = depth > 0
+    cols = np.arange(W)[None, :]
+    left = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
+    right = np.minimum.accumulate(np.where(valid, cols, W)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(H)[:, None]
+    d_left = np.where(left >= 0, depth[rows, np.clip(left, 0, W - 1)], 0)
+    d_right = np.where(right < W, depth[rows, np.clip(right, 0, W - 1)], 0)
+    return np.where(valid, depth, np.maximum(d_left, d_right)).astype(depth.dtype)
 
 
 def filter_depth(
@@ -121,7 +138,9 @@ def filter_depth(
     s: FilterSettings,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The filtered depth (0 where rejected) and a confidence in [0, 1]: the fraction of
-    sources that agree, times the mean NCC mapped to [0, 1] (``1 - cost / 2``)."""
+    sources that agree, times the mean NCC mapped to [0, 1] (``1 - cost / 2``). With
+    ``fill_holes`` the rejected pixels are filled along rows (:func:`fill_along_rows`) and
+    get confidence 0, so that fusion can leave them out."""
     depth = np.where(cost <= s.max_cost, ref.depth, 0).astype(np.float32)
     need = min(s.min_consistent_views, len(sources))
     if sources and need > 0:
@@ -134,4 +153,6 @@ def filter_depth(
         agree = np.ones(depth.shape)
     depth = remove_small_regions(depth, s.min_region_px, s.region_max_rel_step)
     confidence = np.where(depth > 0, agree * np.clip(1 - cost / 2, 0, 1), 0).astype(np.float32)
+    if s.fill_holes:
+        depth = fill_along_rows(depth)
     return depth, confidence

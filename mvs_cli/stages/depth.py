@@ -60,6 +60,7 @@ def _filter_settings(cfg: DepthConfig):
         cfg.geom_max_rel_depth,
         cfg.min_region_px,
         cfg.region_max_rel_step,
+        cfg.fill_holes,
     )
 
 

@@ -46,7 +46,9 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
     with it, at 2 px and without the multi-view depth tolerance (a stereo pair's depth error
     grows with depth squared). With a single view to match, wide textureless areas decide the
     score: one more pyramid level, a wider window (13 px, still 25 samples) and sharper
-    bilateral weights (chosen on Adirondack, then fixed for all 15 pairs).
+    bilateral weights (chosen on Adirondack, then fixed for all 15 pairs). The pixels the
+    left-right check rejects are filled from their farther row neighbour (mostly occlusions,
+    which see the background), with confidence 0.
     """
     return dataclasses.replace(
         cfg,
@@ -60,6 +62,7 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
         window_radius_px=6,
         window_step_px=3,
         sigma_color=0.1,
+        fill_holes=True,
     )
 
 
