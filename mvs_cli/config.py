@@ -233,7 +233,7 @@ class FuseConfig:
         (), "region 'xmin,ymin,zmin,xmax,ymax,zmax', model units; empty = from the sparse points"
     )
     bbox_percentile: float = _f(1.0, "automatic region: sparse points' p..100-p percentiles, %")
-    bbox_margin: float = _f(0.15, "automatic region: widened by this fraction of its extent")
+    bbox_margin: float = _f(0.5, "automatic region: widened by this fraction of its extent")
     min_confidence: float = _f(0.0, "depths of lower confidence are not integrated, 0..1")
     max_memory_mb: float = _f(4096.0, "refuse volumes whose estimated peak memory exceeds this, MB")
     chunk_voxels: int = _f(4_000_000, "voxels updated at once per view (bounds temporaries), count")
@@ -245,15 +245,13 @@ class FuseConfig:
 class MeshConfig:
     """Marching cubes on the fused volume, cleanup and export."""
 
-    min_weight: float = _f(1.0, "marching cubes: voxels of less total confidence weight skipped")
+    min_weight: float = _f(0.25, "marching cubes: voxels of less total confidence weight skipped")
     min_component_fraction: float = _f(
-        0.05, "cleanup: drop components with fewer faces than this fraction of the largest's"
+        0.005, "cleanup: drop components with fewer faces than this fraction of the largest's"
     )
     smooth_iterations: int = _f(0, "Taubin smoothing iterations, 0 = none")
     target_faces: int = _f(0, "quadric decimation to this many faces, 0 = none")
-    formats: tuple[MeshFormat, ...] = _f(
-        (MeshFormat.PLY,), "files written: ply (always), obj, glb"
-    )
+    formats: tuple[MeshFormat, ...] = _f((MeshFormat.PLY,), "files written: ply (always), obj, glb")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -344,8 +342,10 @@ def _apply(cfg: PipelineConfig, overrides: dict[str, Any], source: str) -> Pipel
 def _bbox_ok(bbox: tuple[float, ...]) -> bool:
     if not bbox:
         return True
-    return len(bbox) == 6 and all(math.isfinite(v) for v in bbox) and all(
-        bbox[i] < bbox[i + 3] for i in range(3)
+    return (
+        len(bbox) == 6
+        and all(math.isfinite(v) for v in bbox)
+        and all(bbox[i] < bbox[i + 3] for i in range(3))
     )
 
 
@@ -418,7 +418,12 @@ def _validate(cfg: PipelineConfig, source: str) -> None:
             fu.block_resolution,
             "one of 4, 8, 16, 32",
         ),
-        (_bbox_ok(fu.bbox), "fuse.bbox", fu.bbox, "6 numbers xmin,ymin,zmin,xmax,ymax,zmax, min<max"),
+        (
+            _bbox_ok(fu.bbox),
+            "fuse.bbox",
+            fu.bbox,
+            "6 numbers xmin,ymin,zmin,xmax,ymax,zmax, min<max",
+        ),
         (0 <= fu.bbox_percentile < 50, "fuse.bbox_percentile", fu.bbox_percentile, "in [0, 50)"),
         (fu.bbox_margin >= 0, "fuse.bbox_margin", fu.bbox_margin, ">= 0"),
         (0 <= fu.min_confidence < 1, "fuse.min_confidence", fu.min_confidence, "in [0, 1)"),

@@ -12,8 +12,8 @@ Layout (see README.md)::
     WS/dense/stereo/         COLMAP's layout of our depth and normal maps (for its fusion)
     WS/depth/<image>.npz     per-view depth, normal, confidence, camera (+ preview PNG)
     WS/depth/raw/            unfiltered PatchMatch results
-    WS/fused/                TSDF volume and fused point cloud
-    WS/mesh/mesh.ply         the mesh
+    WS/fused/                TSDF volume (volume.npz, volume.json), fused.ply, colmap_fused.ply
+    WS/mesh/mesh.ply         the mesh (+ mesh.obj, mesh.glb on request)
     WS/report/               report.json and index.html
 
 Stages never build paths themselves: they ask the Workspace.
@@ -60,15 +60,17 @@ class StageRecord:
 
 
 @contextlib.contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
+def atomic_path(path: Path, keep_suffix: bool = False) -> Iterator[Path]:
     """Yield a temporary sibling of ``path``; rename it onto ``path`` only on success.
 
     The temporary file is removed when the block raises, so an interrupted write leaves no
-    half-written artifact and the previous ``path`` (if any) untouched.
+    half-written artifact and the previous ``path`` (if any) untouched. ``keep_suffix``: the
+    temporary name ends as ``path`` does (for writers that choose the format by suffix).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    suffix = path.suffix if keep_suffix else ".tmp"
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -158,11 +160,30 @@ class Workspace:
 
     @property
     def fused_dir(self) -> Path:
+        """The TSDF volume (volume.npz + volume.json) and the fused point clouds."""
         return self.root / "fused"
 
     @property
+    def fused_cloud_path(self) -> Path:
+        """Surface points of our TSDF volume, coloured (PLY)."""
+        return self.fused_dir / "fused.ply"
+
+    @property
+    def colmap_fused_path(self) -> Path:
+        """pycolmap.stereo_fusion of the same depth maps (``mvs fuse --engine colmap``)."""
+        return self.fused_dir / "colmap_fused.ply"
+
+    @property
+    def mesh_dir(self) -> Path:
+        return self.root / "mesh"
+
+    @property
     def mesh_path(self) -> Path:
-        return self.root / "mesh" / "mesh.ply"
+        return self.mesh_dir / "mesh.ply"
+
+    def mesh_export_path(self, fmt: str) -> Path:
+        """``WS/mesh/mesh.<fmt>`` (ply, obj, glb)."""
+        return self.mesh_dir / f"mesh.{fmt}"
 
     @property
     def report_dir(self) -> Path:

@@ -1,0 +1,56 @@
+"""A workspace whose depth maps are ground truth (for measuring the fusion's own error).
+
+Writes ``WS/depth/<name>.npz`` from ground-truth depth maps (``<name>.npz``, key ``depth``)
+and the ground truth's PINHOLE cameras, with confidence 1 wherever there is depth, and links
+or copies the images into ``WS/dense/images``: everything ``mvs fuse`` reads.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from mvs_cli.errors import UserInputError
+from mvs_cli.workspace import Workspace, atomic_path
+
+
+def write_ground_truth_views(
+    ws: Workspace,
+    gt_model: Path,
+    gt_depth_dir: Path,
+    images_dir: Path,
+    names: list[str] | None = None,
+) -> list[str]:
+    """The views of ``gt_model`` (COLMAP, PINHOLE) that have a depth map; returns their
+    names."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(gt_model))
+    ws.depth_dir.mkdir(parents=True, exist_ok=True)
+    ws.dense_images_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for image in sorted(rec.images.values(), key=lambda im: im.name):
+        if names is not None and image.name not in names:
+            continue
+        gt_file = Path(gt_depth_dir) / f"{image.name}.npz"
+        if not gt_file.is_file():
+            continue
+        cam = rec.cameras[image.camera_id]
+        if cam.model.name not in ("PINHOLE", "SIMPLE_PINHOLE"):
+            raise UserInputError(f"{gt_model}: camera of {image.name} is {cam.model.name}")
+        with np.load(gt_file) as f:
+            depth = np.asarray(f["depth"], dtype=np.float32)
+        with atomic_path(ws.depth_path(image.name)) as tmp, open(tmp, "wb") as out:
+            np.savez(
+                out,
+                depth=depth,
+                confidence=(depth > 0).astype(np.float32),
+                K=cam.calibration_matrix(),
+                cam_from_world=image.cam_from_world().matrix(),
+                size=np.array([depth.shape[1], depth.shape[0]]),
+            )
+        shutil.copyfile(Path(images_dir) / image.name, ws.dense_images_dir / image.name)
+        written.append(image.name)
+    return written

@@ -1,0 +1,259 @@
+"""The TSDF volume: open3d's tensor ``VoxelBlockGrid`` on the CPU, updated by our own
+confidence-weighted, chunked integration, one view at a time.
+
+open3d holds the hashed blocks (``tsdf``, ``weight``, ``color`` per voxel), saves and loads
+them, and extracts the zero level set (marching cubes) and the surface points. The update of
+a view is ours (numpy on the voxels of the blocks its truncation band touches, in chunks of
+``chunk_voxels``): each voxel is projected into the view, the z-depth of its pixel read, and
+the signed distance ``depth - z`` (truncated to ``trunc`` and divided by it) averaged in with
+the pixel's confidence as weight; voxels more than ``trunc`` behind the surface are left as
+they are. Colours are averaged with the same weights (0-255, as open3d's extraction expects).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mvs_cli.fusion.plan import BlockGrid, DepthView, Region
+from mvs_cli.o3d import open3d
+
+VOLUME_FILE = "volume.npz"
+SPEC_FILE = "volume.json"
+FORMAT_VERSION = 1
+
+
+class VolumeFileError(Exception):
+    """A saved volume cannot be read (the stage turns it into a MissingInputError)."""
+
+
+@dataclass(frozen=True)
+class VolumeSpec:
+    """What a volume was built with: voxel size (world units), block resolution (voxels),
+    truncation (voxels), the region and the block lattice over it, and the block count."""
+
+    voxel_size: float
+    block_resolution: int
+    trunc_voxels: float
+    region: dict[str, Any]
+    key_lo: tuple[int, int, int]
+    key_hi: tuple[int, int, int]
+    num_blocks: int
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def trunc(self) -> float:
+        return self.trunc_voxels * self.voxel_size
+
+    @property
+    def grid(self) -> BlockGrid:
+        return BlockGrid(self.voxel_size, self.block_resolution, self.key_lo, self.key_hi)
+
+    @classmethod
+    def of(cls, grid: BlockGrid, region: Region, trunc_voxels: float, num_blocks: int):
+        return cls(
+            grid.voxel_size,
+            grid.block_resolution,
+            trunc_voxels,
+            region.to_dict(),
+            grid.key_lo,
+            grid.key_hi,
+            num_blocks,
+        )
+
+
+def _local_voxels(res: int) -> tuple[np.ndarray, np.ndarray]:
+    """(res^3, 3) voxel offsets inside a block and their flat index in open3d's layout
+    (x fastest: ``i + res * (j + res * k)``)."""
+    k, j, i = np.meshgrid(np.arange(res), np.arange(res), np.arange(res), indexing="ij")
+    offsets = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1)
+    return offsets, offsets[:, 0] + res * (offsets[:, 1] + res * offsets[:, 2])
+
+
+class TsdfVolume:
+    """A hashed TSDF volume whose blocks are all allocated up front (from the plan)."""
+
+    def __init__(self, grid: Any, spec: VolumeSpec):
+        self._grid = grid
+        self.spec = spec
+        self._offsets, self._flat = _local_voxels(spec.block_resolution)
+
+    # ---- construction ----------------------------------------------------------------------
+    @classmethod
+    def create(cls, spec: VolumeSpec, codes: np.ndarray) -> TsdfVolume:
+        """A volume with the blocks of ``codes`` (from :meth:`BlockGrid.codes_of`) allocated,
+        every voxel at tsdf 1, weight 0, colour 0."""
+        o3d = open3d()
+        o3c = o3d.core
+        grid = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_channels=((1), (1), (3)),
+            voxel_size=float(spec.voxel_size),
+            block_resolution=int(spec.block_resolution),
+            block_count=max(int(len(codes)), 1),
+            device=o3c.Device("CPU:0"),
+        )
+        keys = spec.grid.keys_of(np.asarray(codes, dtype=np.int64))
+        if len(keys):
+            grid.hashmap().activate(o3c.Tensor(keys))
+        vol = cls(grid, spec)
+        vol._attr("tsdf")[...] = 1.0
+        vol._attr("weight")[...] = 0.0
+        vol._attr("color")[...] = 0.0
+        return vol
+
+    def _attr(self, name: str) -> np.ndarray:
+        """A numpy view (shared memory) of an attribute: (capacity, res, res, res, C)."""
+        return self._grid.attribute(name).numpy()
+
+    @property
+    def num_blocks(self) -> int:
+        return int(self._grid.hashmap().size())
+
+    @property
+    def nbytes(self) -> int:
+        return sum(self._attr(n).nbytes for n in ("tsdf", "weight", "color"))
+
+    # ---- integration ------------------------------------------------------------------------
+    def _buffer_indices(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(block keys, buffer indices) of the allocated blocks among ``codes``."""
+        o3c = open3d().core
+        keys = self.spec.grid.keys_of(codes)
+        if len(keys) == 0:
+            return keys, np.zeros(0, np.int64)
+        buf, found = self._grid.hashmap().find(o3c.Tensor(keys))
+        found = found.numpy().astype(bool)
+        return keys[found], buf.numpy()[found].astype(np.int64)
+
+    def integrate(
+        self,
+        view: DepthView,
+        codes: np.ndarray,
+        colour: np.ndarray | None,
+        chunk_voxels: int = 4_000_000,
+    ) -> int:
+        """Fuse one view into the blocks of ``codes``; ``colour``: (H, W, 3) uint8 or None.
+        Returns the number of voxel updates."""
+        keys, buf = self._buffer_indices(np.asarray(codes, dtype=np.int64))
+        res = self.spec.block_resolution
+        nvox = res**3
+        vs = np.float32(self.spec.voxel_size)
+        trunc = np.float32(self.spec.trunc)
+        tsdf = self._attr("tsdf").reshape(-1)
+        weight = self._attr("weight").reshape(-1)
+        rgb = self._attr("color").reshape(-1, 3)
+        R = view.cam_from_world[:, :3].astype(np.float32)
+        t = view.cam_from_world[:, 3].astype(np.float32)
+        K = view.K
+        fx, fy, cx, cy = (np.float32(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        H, W = view.shape
+        depth, conf = view.depth, view.confidence
+        col_img = None if colour is None else colour.reshape(-1, 3)
+        offsets = self._offsets.astype(np.int64)
+        updates = 0
+        per_chunk = max(1, chunk_voxels // nvox)
+        for start in range(0, len(keys), per_chunk):
+            kb = keys[start : start + per_chunk].astype(np.int64)
+            bb = buf[start : start + per_chunk]
+            ijk = (kb[:, None, :] * res + offsets[None]).reshape(-1, 3)
+            world = ijk.astype(np.float32) * vs
+            flat = (bb[:, None] * nvox + self._flat[None]).reshape(-1)
+            cam = world @ R.T + t
+            z = cam[:, 2]
+            front = z > 1e-6
+            zf = np.where(front, z, 1)
+            col = np.floor(fx * cam[:, 0] / zf + cx).astype(np.int64)
+            row = np.floor(fy * cam[:, 1] / zf + cy).astype(np.int64)
+            sel = np.nonzero(front & (col >= 0) & (col < W) & (row >= 0) & (row < H))[0]
+            pix = row[sel] * W + col[sel]
+            d = depth.reshape(-1)[pix]
+            sdf = d - z[sel]
+            good = (d > 0) & (sdf >= -trunc)
+            sel, pix, sdf = sel[good], pix[good], sdf[good]
+            w_obs = conf.reshape(-1)[pix]
+            keep = w_obs > 0
+            sel, pix, sdf, w_obs = sel[keep], pix[keep], sdf[keep], w_obs[keep]
+            idx = flat[sel]
+            obs = np.minimum(sdf / trunc, 1.0)
+            w_old = weight[idx]
+            w_new = w_old + w_obs
+            tsdf[idx] = (tsdf[idx] * w_old + obs * w_obs) / w_new
+            if col_img is not None:
+                c_obs = col_img[pix].astype(np.float32)
+                rgb[idx] = (rgb[idx] * w_old[:, None] + c_obs * w_obs[:, None]) / w_new[:, None]
+            weight[idx] = w_new
+            updates += len(idx)
+        return updates
+
+    # ---- extraction -------------------------------------------------------------------------
+    def extract_points(self, min_weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Surface points of the zero crossings: (N, 3) positions, (N, 3) uint8 colours,
+        (N, 3) normals."""
+        pcd = self._grid.extract_point_cloud(float(min_weight))
+        if "positions" not in pcd.point or len(pcd.point.positions) == 0:
+            z = np.zeros((0, 3))
+            return z, z.astype(np.uint8), z
+        xyz = pcd.point.positions.numpy().astype(np.float64)
+        rgb = _colours(pcd.point.colors.numpy() if "colors" in pcd.point else None, len(xyz))
+        nrm = pcd.point.normals.numpy() if "normals" in pcd.point else np.zeros_like(xyz)
+        return xyz, rgb, nrm.astype(np.float64)
+
+    def extract_mesh(self, min_weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Marching cubes: (V, 3) vertices, (F, 3) int64 faces, (V, 3) uint8 colours."""
+        mesh = self._grid.extract_triangle_mesh(float(min_weight))
+        if "positions" not in mesh.vertex or len(mesh.vertex.positions) == 0:
+            return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8)
+        v = mesh.vertex.positions.numpy().astype(np.float64)
+        f = mesh.triangle.indices.numpy().astype(np.int64)
+        c = _colours(mesh.vertex.colors.numpy() if "colors" in mesh.vertex else None, len(v))
+        return v, f, c
+
+    # ---- files ------------------------------------------------------------------------------
+    def save(self, folder: Path) -> None:
+        """``folder/volume.npz`` (open3d's format) and ``folder/volume.json`` (the spec), each
+        written under a temporary name and renamed."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".volume.", suffix=".npz", dir=folder)
+        os.close(fd)
+        try:
+            self._grid.save(tmp)
+            os.replace(tmp, folder / VOLUME_FILE)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        fd, tmp = tempfile.mkstemp(prefix=".volume.", suffix=".json", dir=folder)
+        with os.fdopen(fd, "w") as f:
+            json.dump(asdict(self.spec), f, indent=2)
+        os.replace(tmp, folder / SPEC_FILE)
+
+    @classmethod
+    def load(cls, folder: Path) -> TsdfVolume:
+        folder = Path(folder)
+        try:
+            data = json.loads((folder / SPEC_FILE).read_text())
+            data["key_lo"], data["key_hi"] = tuple(data["key_lo"]), tuple(data["key_hi"])
+            spec = VolumeSpec(**data)
+        except (OSError, ValueError, TypeError) as e:
+            raise VolumeFileError(f"cannot read {folder / SPEC_FILE}: {e}") from None
+        if not (folder / VOLUME_FILE).is_file():
+            raise VolumeFileError(f"{folder / VOLUME_FILE} does not exist")
+        try:
+            grid = open3d().t.geometry.VoxelBlockGrid.load(str(folder / VOLUME_FILE))
+        except RuntimeError as e:
+            raise VolumeFileError(f"cannot read {folder / VOLUME_FILE}: {e}") from None
+        return cls(grid, spec)
+
+
+def _colours(values: np.ndarray | None, n: int) -> np.ndarray:
+    """open3d's extracted colours (0..1) as uint8; mid grey without colours."""
+    if values is None:
+        return np.full((n, 3), 128, np.uint8)
+    return np.clip(np.round(values * 255), 0, 255).astype(np.uint8)
