@@ -9,4 +9,3 @@ undistort:
 depth:
   num_sources: 4
   coarse_iterations: 2
-  fine_iterations: 1

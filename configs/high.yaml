@@ -9,4 +9,4 @@ undistort:
 depth:
   num_sources: 8
   coarse_iterations: 4
-  fine_iterations: 3
+  fine_iterations: 2

@@ -191,7 +191,7 @@ class DepthConfig:
     top_k: int = _f(3, "cost: mean over the best this many source views, count")
     num_levels: int = _f(2, "coarse-to-fine pyramid levels (each halves the size), count")
     coarse_iterations: int = _f(3, "PatchMatch iterations at the coarsest level, count")
-    fine_iterations: int = _f(2, "PatchMatch iterations at each finer level, count")
+    fine_iterations: int = _f(1, "PatchMatch iterations at each finer level, count")
     coarse_refinements: int = _f(3, "random refinements per pixel and iteration, coarsest, count")
     fine_refinements: int = _f(2, "random refinements per pixel and iteration, finer, count")
     view_selection: bool = _f(True, "finer levels score on each pixel's best top_k sources only")

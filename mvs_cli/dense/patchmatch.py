@@ -100,7 +100,7 @@ class PatchMatchParams:
     top_k: int = 3
     num_levels: int = 2
     coarse_iterations: int = 3
-    fine_iterations: int = 2
+    fine_iterations: int = 1
     coarse_refinements: int = 4
     fine_refinements: int = 2
     view_selection: bool = True

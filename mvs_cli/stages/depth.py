@@ -374,8 +374,15 @@ def run(
     # Views of earlier runs that are not views any more must not be fused.
     if names is None:
         for path in ws.depth_dir.glob("*.npz") if ws.depth_dir.is_dir() else []:
-            if path.name[: -len(".npz")] not in planned:
-                path.unlink()
+            name = path.name[: -len(".npz")]
+            if name not in planned:
+                for stale in (
+                    path,
+                    ws.depth_preview_path(name),
+                    ws.colmap_depth_path(name),
+                    ws.colmap_normal_path(name),
+                ):
+                    stale.unlink(missing_ok=True)
     _write_colmap_configs(ws, plans)
 
     valid = []
