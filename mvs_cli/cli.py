@@ -20,18 +20,17 @@ from mvs_cli.config import (
     PRESET_NAMES,
     CameraMode,
     Extractor,
+    FuseEngine,
     MatchStrategy,
+    MeshFormat,
     PipelineConfig,
     SfmEngine,
     describe,
     load_config,
 )
-from mvs_cli.errors import UserInputError
+from mvs_cli.errors import ConfigError, UserInputError
 
 log = logging.getLogger("mvs_cli")
-
-# Stages that later issues add to `mvs run` after the depth maps.
-NOT_YET = ("fuse", "mesh")
 
 
 class _Group(click.Group):
@@ -195,6 +194,20 @@ def _resolve(preset: str, config_file: Path | None, **flags: Any) -> PipelineCon
                 "num_sources": flags.get("num_sources"),
                 "num_workers": flags.get("workers"),
                 "seed": flags.get("depth_seed"),
+            },
+            "fuse": {
+                "voxel_size": flags.get("voxel_size"),
+                "trunc_voxels": flags.get("trunc_voxels"),
+                "bbox": flags.get("bbox"),
+                "max_memory_mb": flags.get("max_memory_mb"),
+                "engine": flags.get("fuse_engine"),
+            },
+            "mesh": {
+                "min_weight": flags.get("min_weight"),
+                "min_component_fraction": flags.get("min_component_fraction"),
+                "smooth_iterations": flags.get("smooth"),
+                "target_faces": flags.get("target_faces"),
+                "formats": list(flags["formats"]) if flags.get("formats") else None,
             },
             "match": {
                 "strategy": flags.get("strategy"),
@@ -492,7 +505,168 @@ def stereo_eval(
         click.echo(stage.format_results(results))
 
 
-RUN_STAGES = ("features", "match", "sfm", "undistort", "depth")
+def _fuse_options(f):
+    opts = [
+        click.option(
+            "--voxel-size",
+            type=float,
+            help="Voxel edge, model units (default: automatic from the median depth).",
+        ),
+        click.option("--trunc-voxels", type=float, help="Truncation distance, voxels."),
+        click.option(
+            "--bbox",
+            help="Region 'xmin,ymin,zmin,xmax,ymax,zmax', model units (default: from the "
+            "sparse points).",
+        ),
+        click.option("--max-memory-mb", type=float, help="Refuse volumes needing more memory, MB."),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def _mesh_options(f):
+    opts = [
+        click.option(
+            "--min-weight", type=float, help="Marching cubes skips voxels of less weight."
+        ),
+        click.option(
+            "--min-component-fraction",
+            type=float,
+            help="Drop components smaller than this fraction of the largest (faces).",
+        ),
+        click.option("--smooth", type=int, help="Taubin smoothing iterations."),
+        click.option("--target-faces", type=int, help="Quadric decimation to this many faces."),
+        click.option(
+            "--format",
+            "formats",
+            multiple=True,
+            type=click.Choice([m.value for m in MeshFormat]),
+            help="Also write WS/mesh/mesh.<format> (repeatable; ply is always written).",
+        ),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def _check_voxel_size(flags: dict[str, Any]) -> None:
+    v = flags.get("voxel_size")
+    if v is not None and not v > 0:
+        raise ConfigError(f"--voxel-size: {v} must be positive")
+
+
+@cli.command(short_help="Fuse the depth maps into a TSDF volume and a coloured point cloud.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@_fuse_options
+@click.option(
+    "--engine",
+    "fuse_engine",
+    type=click.Choice([e.value for e in FuseEngine]),
+    help="tsdf (ours) or colmap (also pycolmap's fusion, compared with ours).",
+)
+@_config_options
+@_force_option
+def fuse(workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any) -> None:
+    """TSDF fusion of WS/depth into WS/fused/ (volume.npz, fused.ply); with --engine colmap
+    also pycolmap's fusion (colmap_fused.ply) and the distances between the two."""
+    from mvs_cli.stages import fuse as stage
+    from mvs_cli.workspace import Workspace
+
+    _check_voxel_size(flags)
+    cfg = _resolve(preset, config_file, **flags)
+    ws = Workspace(workspace)
+    if cfg.fuse.engine is FuseEngine.COLMAP:
+        res = stage.run_colmap(ws, cfg.fuse, force=force)
+        _report(res)
+        c = res.counts
+        if "ours_to_colmap_median" in c:
+            click.echo(
+                f"fuse: our surface to COLMAP's points: median {c['ours_to_colmap_median']:.4g} "
+                f"({c['ours_to_colmap_median_voxels']:.2f} voxels), 90 % within "
+                f"{c['ours_to_colmap_p90']:.4g}; COLMAP's points to ours: median "
+                f"{c.get('colmap_to_ours_median', float('nan')):.4g}"
+            )
+        return
+    _report(stage.run(ws, cfg.fuse, force=force))
+
+
+@cli.command(short_help="Marching-cubes mesh of the fused volume, cleaned and exported.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@_mesh_options
+@_config_options
+@_force_option
+def mesh(workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any) -> None:
+    """Mesh WS/fused/ into WS/mesh/mesh.ply (vertex colours; --format obj/glb also)."""
+    from mvs_cli.stages import mesh as stage
+    from mvs_cli.workspace import Workspace
+
+    cfg = _resolve(preset, config_file, **flags)
+    _report(stage.run(Workspace(workspace), cfg.mesh, force=force))
+
+
+@cli.command("mesh-eval", short_help="Score a mesh against a ground-truth mesh.")
+@click.argument("mesh_file", metavar="MESH", type=click.Path(path_type=Path))
+@click.option("--gt", "gt_mesh", required=True, type=click.Path(path_type=Path))
+@click.option(
+    "--tau",
+    "taus",
+    multiple=True,
+    help="Tolerance: absolute (model units) or 'N%' of the ground truth's bounding-box "
+    "diagonal (repeatable; default 0.5% and 1%).",
+)
+@click.option(
+    "--gt-cameras",
+    type=click.Path(path_type=Path),
+    help="COLMAP model of the ground truth's cameras: completeness only where they see.",
+)
+@click.option(
+    "--align",
+    type=click.Path(path_type=Path),
+    help="COLMAP model the mesh was made in: align its cameras to --gt-cameras first.",
+)
+@click.option("--samples", type=click.IntRange(min=100), default=200_000, show_default=True)
+@click.option(
+    "--error-ply",
+    type=click.Path(path_type=Path),
+    help="Mesh coloured by its distance to the truth (default: MESH with .error.ply).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+def mesh_eval(
+    mesh_file: Path,
+    gt_mesh: Path,
+    taus: tuple[str, ...],
+    gt_cameras: Path | None,
+    align: Path | None,
+    samples: int,
+    error_ply: Path | None,
+    as_json: bool,
+) -> None:
+    """Accuracy, completeness (mean, median), Chamfer, and precision / recall / F-score at
+    each tolerance, from points sampled uniformly on both surfaces."""
+    import json
+
+    from mvs_cli.mesh_eval import DEFAULT_TAUS, evaluate_mesh, format_scores
+
+    if error_ply is None:
+        error_ply = mesh_file.with_name(mesh_file.stem + ".error.ply")
+    scores = evaluate_mesh(
+        mesh_file,
+        gt_mesh,
+        taus or DEFAULT_TAUS,
+        samples,
+        gt_cameras=gt_cameras,
+        align=align,
+        error_ply=error_ply,
+    )
+    if as_json:
+        click.echo(json.dumps(scores.to_dict(), indent=2))
+    else:
+        click.echo(format_scores(scores))
+        click.echo(f"error-coloured mesh: {error_ply}")
+
+
+RUN_STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")
 
 
 @cli.command(short_help="Run the whole pipeline on an image folder.")
@@ -519,11 +693,13 @@ def run(
     force: bool,
     **flags: Any,
 ) -> None:
-    """The whole pipeline on an image folder (so far: features, matching, orientation,
-    undistortion, depth maps), each stage skipped when up to date."""
+    """The whole pipeline on an image folder: features, matching, orientation,
+    undistortion, depth maps, fusion and mesh, each stage skipped when up to date."""
     from mvs_cli.stages import depth as depth_stage
     from mvs_cli.stages import features as features_stage
+    from mvs_cli.stages import fuse as fuse_stage
     from mvs_cli.stages import match as match_stage
+    from mvs_cli.stages import mesh as mesh_stage
     from mvs_cli.stages import sfm as sfm_stage
     from mvs_cli.stages import undistort as undistort_stage
     from mvs_cli.workspace import Workspace
@@ -536,14 +712,13 @@ def run(
         "sfm": lambda: sfm_stage.run(ws, cfg.sfm, force=force),
         "undistort": lambda: undistort_stage.run(ws, cfg.undistort, force=force),
         "depth": lambda: depth_stage.run(ws, cfg.depth, force=force),
+        "fuse": lambda: fuse_stage.run(ws, cfg.fuse, force=force),
+        "mesh": lambda: mesh_stage.run(ws, cfg.mesh, force=force),
     }
     for name in RUN_STAGES[: RUN_STAGES.index(until) + 1]:
         _report(steps[name]())
     if until == RUN_STAGES[-1]:
-        click.echo(
-            f"run: stopped after the depth maps (in {ws.depth_dir}); the stages after them "
-            f"({', '.join(NOT_YET)}) are not implemented yet"
-        )
+        click.echo(f"run: mesh in {ws.mesh_path}")
 
 
 @cli.command(short_help="Write a synthetic sample scene with ground truth.")

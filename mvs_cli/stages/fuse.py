@@ -32,6 +32,7 @@ from tqdm import tqdm
 from mvs_cli.config import FuseConfig, FuseEngine, config_hash, to_plain
 from mvs_cli.errors import MissingInputError
 from mvs_cli.fusion.plan import (
+    CHUNK_BYTES_PER_VOXEL,
     BlockGrid,
     DepthView,
     Region,
@@ -67,6 +68,7 @@ class VolumePlan:
     view_codes: dict[str, np.ndarray]
     codes: np.ndarray
     peak_bytes: int
+    chunk_voxels: int
 
 
 def sparse_points(ws: Workspace) -> np.ndarray | None:
@@ -145,13 +147,15 @@ def plan_volume(
             )
         voxel, source = cfg.voxel_factor_px * footprint, f"{cfg.voxel_factor_px} px footprints"
     budget = memory_budget_bytes(cfg.max_memory_mb) if budget_bytes is None else budget_bytes
+    # Integration chunks take at most a quarter of the budget.
+    chunk = int(min(cfg.chunk_voxels, max(4096, budget // (4 * CHUNK_BYTES_PER_VOXEL))))
 
     def fits(v: float) -> tuple[bool, BlockGrid, Any, int]:
         grid = BlockGrid.over(region, v, cfg.block_resolution)
-        fixed = peak_bytes(0, cfg.block_resolution, cfg.chunk_voxels)
+        fixed = peak_bytes(0, cfg.block_resolution, chunk)
         limit = max(0, (budget - fixed) // (peak_bytes(1, cfg.block_resolution, 0)))
         per_view, union, stopped = _block_codes(files, cfg, grid, limit)
-        need = peak_bytes(len(union), cfg.block_resolution, cfg.chunk_voxels)
+        need = peak_bytes(len(union), cfg.block_resolution, chunk)
         return (not stopped and need <= budget), grid, (per_view, union), need
 
     try:
@@ -159,22 +163,27 @@ def plan_volume(
     except VolumeTooLargeError:
         ok, need, grid = False, None, None
     if ok:
-        return VolumePlan(region, grid, source, per_view, union, need)
+        return VolumePlan(region, grid, source, per_view, union, need, chunk)
     # Find a voxel size that fits: blocks of a surface grow as 1 / voxel^2.
-    suggestion = voxel
-    for _ in range(8):
+    suggestion, found = voxel, False
+    for _ in range(12):
         suggestion *= 2.0 if need is None else max(1.2, 1.1 * np.sqrt(need / max(budget, 1)))
         try:
             ok2, _, _, need = fits(suggestion)
         except VolumeTooLargeError:
             ok2, need = False, None
         if ok2:
+            found = True
             break
-    needed = "more than the budget" if need is None or not ok else f"{need / 1e6:.0f} MB"
+    hint = (
+        f"--voxel-size {float(f'{suggestion:.3g}') * 1.01:.3g} would fit"
+        if found
+        else f"no voxel size up to {suggestion:.3g} fits"
+    )
     raise VolumeTooLargeError(
-        f"the volume at voxel size {voxel:.4g} ({source}) needs {needed}, over the "
+        f"the volume at voxel size {voxel:.4g} ({source}) needs more than the "
         f"{budget / 1e6:.0f} MB allowed (fuse.max_memory_mb or available memory); "
-        f"--voxel-size {suggestion:.3g} would fit (or give a smaller --bbox)"
+        f"{hint} (or give a smaller --bbox)"
     )
 
 
@@ -252,7 +261,7 @@ def run(
     updates = 0
     for view in _views(files, cfg, desc="fuse"):
         colour = _colour_image(ws, view)
-        updates += volume.integrate(view, plan.view_codes[view.name], colour, cfg.chunk_voxels)
+        updates += volume.integrate(view, plan.view_codes[view.name], colour, plan.chunk_voxels)
     t_integrate = time.perf_counter() - t1
 
     ws.fused_dir.mkdir(parents=True, exist_ok=True)

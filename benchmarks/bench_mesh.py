@@ -1,0 +1,272 @@
+"""Fusion and meshing: ``mvs fuse`` + ``mvs mesh`` scored by ``mesh-eval`` against ground truth.
+
+1. sample scene, ground-truth depth maps (``mvs_cli.fusion.ground_truth``) on the true
+   cameras: the fusion's own error;
+2. sample scene, the whole pipeline from the images (features, match, native sfm, undistort,
+   depth, fuse, mesh, default preset); the mesh is moved into the ground truth's frame by the
+   similarity aligning its cameras to the true ones (``mesh-eval --align``);
+3. peak memory of ``fuse`` (a fresh process per run, its ``ru_maxrss``) on the ground-truth
+   depth maps of the first 5, 10 and 20 views, at one voxel size and region;
+4. the same chain on ``middlebury_mview_templeSparseRing`` and ``strecha_fountain-P11``
+   (images at 1000 px, undistorted at 640 px): vertices, faces and times (no ground-truth mesh).
+
+Scores: F-score at tau = 0.5 % and 1 % of the diagonal of the visible ground truth's bounding
+box, accuracy and completeness (means, % of the diagonal), completeness only where the true
+cameras see. Targets (PASS/FAIL; exit 1 when one fails): ground-truth depth F@0.5 % >= 0.97;
+ours F@1 % >= 0.90 and accuracy <= 1 % of the diagonal.
+
+Writes the section ``## Fusion and meshing`` of ``BENCHMARKS.md``.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_mesh.py [--parts gt,ours,memory,temple,fountain]
+        [--out BENCHMARKS.md] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from mvs_cli.config import CameraMode, load_config
+from mvs_cli.fusion.ground_truth import write_ground_truth_views
+from mvs_cli.mesh_eval import evaluate_mesh
+from mvs_cli.sample import DEFAULT_SCENE, write_scene
+from mvs_cli.stages import depth, features, fuse, match, mesh, sfm, undistort
+from mvs_cli.workspace import Workspace
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+
+log = logging.getLogger("bench_mesh")
+
+SECTION_TITLE = "## Fusion and meshing"
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DATASETS = REPO_ROOT.parent / "shared" / "datasets"
+TEMPLE = DATASETS / "middlebury_mview_templeSparseRing"
+FOUNTAIN = DATASETS / "strecha_fountain-P11"
+
+
+@dataclass(frozen=True)
+class Part:
+    key: str
+
+
+PARTS = [Part("gt"), Part("ours"), Part("memory"), Part("temple"), Part("fountain")]
+
+
+@dataclass
+class Row:
+    name: str
+    f05: float | None
+    f1: float | None
+    acc: float | None
+    comp: float | None
+    vertices: int
+    faces: int
+    times: dict[str, float]
+
+
+def _timed(stage: str, times: dict[str, float], fn):
+    t0 = time.perf_counter()
+    res = fn()
+    times[stage] = time.perf_counter() - t0
+    return res
+
+
+def _score(row: Row, mesh_path: Path, scene: Path, align: Path | None) -> Row:
+    s = evaluate_mesh(
+        mesh_path,
+        scene / "gt" / "mesh.ply",
+        ("0.5%", "1%"),
+        gt_cameras=scene / "gt" / "sparse",
+        align=align,
+    )
+    row.f05, row.f1 = s.tolerances[0].fscore, s.tolerances[1].fscore
+    row.acc = 100 * s.accuracy_mean / s.gt_diagonal
+    row.comp = 100 * s.completeness_mean / s.gt_diagonal
+    return row
+
+
+def bench_gt(scene: Path, work: Path) -> Row:
+    cfg = load_config()
+    ws = Workspace(work / "gt_ws")
+    write_ground_truth_views(ws, scene / "gt" / "sparse", scene / "gt" / "depth", scene / "images")
+    times: dict[str, float] = {}
+    _timed("fuse", times, lambda: fuse.run(ws, cfg.fuse, force=True))
+    res = _timed("mesh", times, lambda: mesh.run(ws, cfg.mesh, force=True))
+    row = Row("sample, ground-truth depth", None, None, None, None, 0, 0, times)
+    row.vertices, row.faces = res.counts["vertices"], res.counts["faces"]
+    return _score(row, ws.mesh_path, scene, None)
+
+
+def chain(images: Path, ws: Workspace, cfg, per_image: bool = False) -> tuple[dict, dict]:
+    times: dict[str, float] = {}
+    fcfg = cfg.features
+    if per_image:
+        fcfg = dataclasses.replace(fcfg, camera_mode=CameraMode.PER_IMAGE)
+    _timed("features", times, lambda: features.run(images, ws, fcfg, force=True))
+    _timed("match", times, lambda: match.run(ws, cfg.match, force=True))
+    _timed("sfm", times, lambda: sfm.run(ws, cfg.sfm, force=True))
+    _timed("undistort", times, lambda: undistort.run(ws, cfg.undistort, force=True))
+    _timed("depth", times, lambda: depth.run(ws, cfg.depth, force=True))
+    _timed("fuse", times, lambda: fuse.run(ws, cfg.fuse, force=True))
+    res = _timed("mesh", times, lambda: mesh.run(ws, cfg.mesh, force=True))
+    return times, res.counts
+
+
+def bench_ours(scene: Path, work: Path) -> Row:
+    ws = Workspace(work / "ours_ws")
+    times, counts = chain(scene / "images", ws, load_config())
+    row = Row("sample, our depth maps", None, None, None, None, 0, 0, times)
+    row.vertices, row.faces = counts["vertices"], counts["faces"]
+    return _score(row, ws.mesh_path, scene, ws.dense_sparse_dir)
+
+
+def bench_real(name: str, images: Path, work: Path) -> Row:
+    cfg = load_config(
+        overrides={"features": {"max_image_size_px": 1000}, "undistort": {"max_image_size_px": 640}}
+    )
+    times, counts = chain(images, Workspace(work / f"{name}_ws"), cfg)
+    return Row(name, None, None, None, None, counts["vertices"], counts["faces"], times)
+
+
+CHILD = """
+import json, resource, sys
+import mvs_cli
+from mvs_cli.config import load_config
+from mvs_cli.stages import fuse
+from mvs_cli.workspace import Workspace
+ws, names, bbox, voxel = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3], float(sys.argv[4])
+cfg = load_config(overrides={"fuse": {"bbox": bbox, "voxel_size": voxel}}).fuse
+res = fuse.run(Workspace(ws), cfg, force=True, names=names)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps({"peak_mb": peak, "volume_mb": res.counts["volume_mb"], "s": res.wall_time_s}))
+"""
+
+
+def bench_memory(scene: Path, work: Path) -> list[tuple[int, float, float, float]]:
+    ws = Workspace(work / "mem_ws")
+    names = write_ground_truth_views(
+        ws, scene / "gt" / "sparse", scene / "gt" / "depth", scene / "images"
+    )
+    rows = []
+    for n in (5, 10, 20):
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                CHILD,
+                str(ws.root),
+                json.dumps(names[:n]),
+                "-2.3,-2.3,-0.2,2.3,2.3,1.1",
+                "0.0075",
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append((n, r["peak_mb"], r["volume_mb"], r["s"]))
+        log.info("memory: %d views: peak %.0f MB, volume %.0f MB", n, r["peak_mb"], r["volume_mb"])
+    return rows
+
+
+def _f(x: float | None, digits: int = 3) -> str:
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    bf.add_common_arguments(p, [x.key for x in PARTS], "parts")
+    args = p.parse_args(argv)
+    parts = {x.key for x in bf.chosen(p, args.parts, PARTS, "part(s)")}
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    logging.getLogger("mvs_cli").setLevel(logging.WARNING)
+    work = args.keep or Path(tempfile.mkdtemp(prefix="bench_mesh."))
+    work.mkdir(parents=True, exist_ok=True)
+    verdicts = []
+    rows: list[Row] = []
+    memory = []
+    try:
+        with bf.quiet_colmap(work / "logs"):
+            scene = None
+            if parts & {"gt", "ours", "memory"}:
+                scene = write_scene(DEFAULT_SCENE, work / "sample_scene").out_dir
+            if "gt" in parts:
+                r = bench_gt(scene, work)
+                rows.append(r)
+                verdicts.append(("ground-truth depth: F@0.5 % >= 0.97", _f(r.f05), r.f05 >= 0.97))
+            if "ours" in parts:
+                r = bench_ours(scene, work)
+                rows.append(r)
+                verdicts.append(("our depth: F@1 % >= 0.90", _f(r.f1), r.f1 >= 0.90))
+                verdicts.append(
+                    ("our depth: accuracy <= 1 % of the diagonal", f"{r.acc:.3f} %", r.acc <= 1)
+                )
+            if "memory" in parts:
+                memory = bench_memory(scene, work)
+            for key, name, images in (
+                ("temple", "templeSparseRing", TEMPLE),
+                ("fountain", "fountain-P11", FOUNTAIN / "images"),
+            ):
+                if key in parts and images.is_dir():
+                    rows.append(bench_real(name, images, work))
+                elif key in parts:
+                    log.warning("skipping %s: %s is absent", key, images)
+    finally:
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+    header = ["run", "F@0.5 %", "F@1 %", "accuracy % diag", "completeness % diag", "vertices"]
+    header += ["faces"] + [f"{s} s" for s in STAGES]
+    table = [
+        [r.name, _f(r.f05), _f(r.f1), _f(r.acc), _f(r.comp), str(r.vertices), str(r.faces)]
+        + [_f(r.times.get(s), 1) if s in r.times else "–" for s in STAGES]
+        for r in rows
+    ]
+    sections = [
+        SECTION_TITLE,
+        "",
+        f"`{' '.join(['make bench-mesh'] + list(argv or sys.argv[1:]))}`"
+        " — see `benchmarks/bench_mesh.py` for the protocol.",
+        "",
+        f"Machine: {bf.machine_info()}.",
+        "",
+    ]
+    if table:
+        print(bf.text_table(header, table))
+        sections += [bf.md_table(header, table), ""]
+    if memory:
+        mh = ["views", "peak RSS MB", "volume MB", "fuse s"]
+        mt = [[str(n), f"{pk:.0f}", f"{vol:.0f}", f"{s:.1f}"] for n, pk, vol, s in memory]
+        print(bf.text_table(mh, mt))
+        sections += [
+            "Peak memory of `fuse` (fresh process; ground-truth depth, voxel 0.0075, fixed "
+            "region) against the number of views:",
+            "",
+            bf.md_table(mh, mt),
+            "",
+        ]
+    vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in verdicts]
+    if vt:
+        print(bf.text_table(["target", "measured", "verdict"], vt))
+        sections += ["Targets:", "", bf.md_table(["target", "measured", "verdict"], vt), ""]
+    bf.write_markdown(args.out, "\n".join(sections), SECTION_TITLE)
+    return 0 if all(ok for _, _, ok in verdicts) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
