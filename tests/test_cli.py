@@ -24,7 +24,8 @@ def error_line(result) -> str:
 def test_help_lists_commands_with_descriptions():
     res = invoke("--help")
     assert res.exit_code == 0
-    for name in ("features", "match", "run", "sample", "config", "undistort", "depth"):
+    commands = ("features", "match", "run", "sample", "config", "undistort", "depth", "fuse")
+    for name in (*commands, "mesh", "mesh-eval"):
         line = next(ln for ln in res.output.splitlines() if ln.strip().startswith(name + " "))
         assert len(line.split(None, 1)[1]) > 10 and "..." not in line
 
@@ -38,14 +39,18 @@ def test_run_the_pipeline(tmp_path: Path, still_life: Path):
     small_dense.write_text("undistort:\n  max_image_size_px: 240\n")
     res = invoke("run", still_life / "images", ws, *SMALL, "--config", small_dense)
     assert res.exit_code == 0, res.output
-    assert "stopped after the depth maps" in res.output
+    assert "run: mesh in" in res.output
     assert "registered_images 20" in res.output
     assert (ws / "database.db").is_file() and (ws / "workspace.json").is_file()
     assert (ws / "sparse" / "native" / "0" / "images.bin").is_file()
     assert len(list((ws / "depth").glob("*.npz"))) == 20
     assert "max_image_size_px: 400" in (ws / "config.yaml").read_text()
+    import trimesh
+
+    mesh = trimesh.load(ws / "mesh" / "mesh.ply")
+    assert len(mesh.faces) > 10_000
     again = invoke("run", still_life / "images", ws, *SMALL, "--config", small_dense)
-    assert again.output.count("up to date") == 5
+    assert again.output.count("up to date") == 7
 
 
 @pytest.fixture

@@ -1,0 +1,248 @@
+"""Fusion and meshing: exact synthetic depth maps of a sphere and a box (surface error, closed
+mesh, region, memory refusal, exports), ground-truth depth of the sample scene scored by
+mesh-eval, and bad input through the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from click.testing import CliRunner
+
+from mvs_cli.cli import cli
+from mvs_cli.config import load_config
+from mvs_cli.errors import MissingInputError
+from mvs_cli.fusion.plan import BlockGrid, Region, VolumeTooLargeError
+from mvs_cli.fusion.volume import TsdfVolume, _local_voxels
+from mvs_cli.mesh_eval import evaluate_mesh, parse_tau
+from mvs_cli.stages import fuse, mesh
+from mvs_cli.workspace import Workspace
+
+from synth_depth import box_workspace, sphere_workspace  # isort: skip
+
+CFG = load_config()
+
+
+@pytest.fixture(scope="module")
+def sphere_ws(tmp_path_factory) -> Workspace:
+    ws = sphere_workspace(tmp_path_factory.mktemp("sphere") / "ws")
+    fuse.run(ws, CFG.fuse)
+    mesh.run(ws, dataclasses.replace(CFG.mesh, formats=("ply", "obj", "glb")))
+    return ws
+
+
+def test_local_voxel_layout_matches_open3d():
+    from mvs_cli.o3d import open3d
+
+    o3d = open3d()
+    o3c = o3d.core
+    grid = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf",),
+        attr_dtypes=(o3c.float32,),
+        attr_channels=((1),),
+        voxel_size=0.1,
+        block_resolution=4,
+        block_count=4,
+        device=o3c.Device("CPU:0"),
+    )
+    keys = o3c.Tensor(np.array([[2, -1, 3]], np.int32))
+    grid.hashmap().activate(keys)
+    buf, _ = grid.hashmap().find(keys)
+    coords, flat = grid.voxel_coordinates_and_flattened_indices(buf)
+    offsets, ours = _local_voxels(4)
+    expected = (np.array([2, -1, 3]) * 4 + offsets) * 0.1
+    order = np.argsort(flat.numpy())
+    np.testing.assert_allclose(coords.numpy()[order], expected[np.argsort(ours)], atol=1e-6)
+
+
+def test_sphere_surface_within_half_a_voxel(sphere_ws: Workspace):
+    vol = TsdfVolume.load(sphere_ws.fused_dir)
+    voxel = vol.spec.voxel_size
+    v, f, _ = vol.extract_mesh(CFG.mesh.min_weight)
+    err = np.abs(np.linalg.norm(v, axis=1) - 1.0)
+    assert len(f) > 5000
+    assert np.percentile(err, 99) < 0.5 * voxel, (np.percentile(err, 99), voxel)
+    assert err.mean() < 0.15 * voxel
+    assert err.max() < voxel
+
+
+def test_sphere_mesh_is_closed_and_coloured(sphere_ws: Workspace):
+    rec = sphere_ws.stage_record("mesh")
+    assert rec["counts"]["watertight"] is True and rec["counts"]["components"] == 1
+    m = trimesh.load(sphere_ws.mesh_path)
+    assert m.is_watertight
+    assert abs(m.volume - 4 / 3 * np.pi) / (4 / 3 * np.pi) < 0.01
+    colours = np.asarray(m.visual.vertex_colors)[:, :3]
+    assert np.abs(colours.astype(int) - [200, 120, 40]).max() <= 2
+
+
+def test_exports_read_back(sphere_ws: Workspace):
+    ref = trimesh.load(sphere_ws.mesh_path)
+    for fmt in ("obj", "glb"):
+        m = trimesh.load(sphere_ws.mesh_export_path(fmt), force="mesh")
+        assert len(m.faces) == len(ref.faces), fmt
+        assert abs(m.area - ref.area) / ref.area < 1e-4, fmt
+        c = np.asarray(m.visual.vertex_colors)
+        assert np.abs(c[:, :3].astype(int) - [200, 120, 40]).max() <= 2, fmt
+
+
+def test_fused_points_lie_on_the_sphere(sphere_ws: Workspace):
+    cloud = trimesh.load(sphere_ws.fused_cloud_path)
+    r = np.linalg.norm(cloud.vertices, axis=1)
+    voxel = sphere_ws.stage_record("fuse")["counts"]["voxel_size"]
+    assert len(r) > 5000 and np.percentile(np.abs(r - 1), 99) < 0.5 * voxel
+
+
+def test_mesh_reruns_from_the_saved_volume(sphere_ws: Workspace):
+    before = sphere_ws.stage_record("fuse")["finished_at"]
+    assert mesh.run(sphere_ws, dataclasses.replace(CFG.mesh, formats=("ply", "obj", "glb"))).skipped
+    res = mesh.run(sphere_ws, dataclasses.replace(CFG.mesh, target_faces=2000))
+    assert not res.skipped and 1800 <= res.counts["faces"] <= 2000
+    assert sphere_ws.stage_record("fuse")["finished_at"] == before
+    assert fuse.run(sphere_ws, CFG.fuse).skipped
+
+
+def test_box_surface_and_closed_mesh(tmp_path: Path):
+    ws = box_workspace(tmp_path / "ws")
+    cfg = dataclasses.replace(CFG.fuse, voxel_size=0.02)
+    fuse.run(ws, cfg)
+    res = mesh.run(ws, CFG.mesh)
+    m = trimesh.load(ws.mesh_path)
+    lo, hi = np.array([-0.5, -0.4, -0.3]), np.array([0.5, 0.4, 0.3])
+    # distance of each vertex to the box surface
+    q = np.abs(m.vertices) - hi
+    outside = np.linalg.norm(np.maximum(q, 0), axis=1)
+    inside = np.minimum(q.max(axis=1), 0)
+    err = np.abs(outside + inside)
+    # faces within half a voxel; the edges and corners are rounded off by about a voxel
+    assert np.percentile(err, 90) < 0.5 * 0.02, np.percentile(err, 90)
+    assert res.counts["watertight"] is True
+    assert abs(m.volume - np.prod(hi - lo)) / np.prod(hi - lo) < 0.03
+
+
+def test_depth_outside_the_region_is_ignored(tmp_path: Path):
+    ws = sphere_workspace(tmp_path / "ws", n=6)
+    # A stray patch far away in one view: put it 30 radii behind the sphere.
+    path = sorted(ws.depth_dir.glob("*.npz"))[0]
+    with np.load(path) as f:
+        data = dict(f)
+    d = data["depth"]
+    d[:10, :10] = 120.0
+    data["confidence"][:10, :10] = 1.0
+    np.savez(path, **data)
+    cfg = dataclasses.replace(CFG.fuse, bbox=(-1.5, -1.5, -1.5, 1.5, 1.5, 1.5), voxel_size=0.05)
+    res = fuse.run(ws, cfg)
+    cloud = trimesh.load(ws.fused_cloud_path)
+    assert np.abs(cloud.vertices).max() < 1.5 + 0.05 * 8
+    free = fuse.run(ws, dataclasses.replace(cfg, bbox=()), force=True)
+    assert free.counts["blocks"] <= 1.3 * res.counts["blocks"]  # robust region: strays left out
+
+
+def test_too_big_a_volume_is_refused_with_a_voxel_size_that_fits(tmp_path: Path):
+    ws = sphere_workspace(tmp_path / "ws", n=4)
+    cfg = dataclasses.replace(CFG.fuse, voxel_size=0.002, max_memory_mb=300)
+    with pytest.raises(VolumeTooLargeError, match=r"--voxel-size [0-9.e-]+ would fit") as e:
+        fuse.run(ws, cfg)
+    suggested = float(str(e.value).split("--voxel-size ")[1].split()[0])
+    assert not (ws.fused_dir / "volume.npz").exists()
+    ok = fuse.run(ws, dataclasses.replace(cfg, voxel_size=suggested))
+    assert ok.counts["volume_mb"] * 2 < 300
+
+
+def test_block_grid_codes_round_trip():
+    grid = BlockGrid.over(Region((-1, -2, 0), (3, 1, 2), "t"), 0.05, 8)
+    pts = np.random.default_rng(0).uniform([-1, -2, 0], [3, 1, 2], (1000, 3))
+    codes = grid.codes_of(pts)
+    keys = grid.keys_of(codes)
+    side = 0.4
+    assert set(map(tuple, keys)) == set(map(tuple, np.floor(pts / side).astype(int)))
+
+
+def test_parse_tau():
+    assert parse_tau("0.5%") == (0.005, True) and parse_tau("0.02") == (0.02, False)
+
+
+@pytest.fixture(scope="module")
+def gt_ws(still_life: Path, tmp_path_factory) -> Workspace:
+    """The sample scene's ground-truth depth maps of its 20 views, fused and meshed."""
+    from mvs_cli.fusion.ground_truth import write_ground_truth_views
+
+    ws = Workspace(tmp_path_factory.mktemp("gt_fuse") / "ws")
+    write_ground_truth_views(
+        ws, still_life / "gt" / "sparse", still_life / "gt" / "depth", still_life / "images"
+    )
+    fuse.run(ws, dataclasses.replace(CFG.fuse, voxel_size=0.012))
+    mesh.run(ws, CFG.mesh)
+    return ws
+
+
+def test_ground_truth_depth_fusion_meets_the_target(gt_ws: Workspace, still_life: Path):
+    s = evaluate_mesh(
+        gt_ws.mesh_path,
+        still_life / "gt" / "mesh.ply",
+        ("0.5%", "1%"),
+        num_samples=50_000,
+        gt_cameras=still_life / "gt" / "sparse",
+        error_ply=gt_ws.mesh_dir / "error.ply",
+    )
+    # bench-mesh (20 views, automatic voxel 0.006): F@0.5 % 0.996. Here voxel 0.012.
+    assert s.tolerances[0].fscore >= 0.97, s
+    assert s.accuracy_mean < 0.001 * s.gt_diagonal, s
+    assert 0.8 < s.visible_fraction < 0.95
+    err = trimesh.load(gt_ws.mesh_dir / "error.ply")
+    assert len(err.vertices) == len(trimesh.load(gt_ws.mesh_path).vertices)
+
+
+def test_cli_bad_input(tmp_path: Path, sphere_ws: Workspace):
+    runner = CliRunner()
+
+    def err(*args):
+        r = runner.invoke(cli, [str(a) for a in args])
+        assert r.exit_code == 2, r.output
+        lines = [ln for ln in r.stderr.splitlines() if ln.startswith("mvs: error:")]
+        assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+        return lines[0]
+
+    assert "mvs depth" in err("fuse", tmp_path / "empty")
+    assert "mvs fuse" in err("mesh", tmp_path / "empty")
+    root = sphere_ws.root
+    assert "fuse.bbox" in err("fuse", root, "--bbox", "0,0,0,1,1")
+    assert "fuse.bbox" in err("fuse", root, "--bbox", "0,0,0,-1,1,1")
+    assert "--voxel-size" in err("fuse", root, "--voxel-size", "-1")
+    line = err("fuse", root, "--voxel-size", "0.0005", "--max-memory-mb", "200", "--force")
+    assert "would fit" in line
+    bad = tmp_path / "bad.ply"
+    bad.write_text("not a mesh")
+    assert "bad.ply" in err("mesh-eval", bad, "--gt", sphere_ws.mesh_path)
+    assert "missing.ply" in err("mesh-eval", sphere_ws.mesh_path, "--gt", tmp_path / "missing.ply")
+    assert "--tau" in err(
+        "mesh-eval", sphere_ws.mesh_path, "--gt", sphere_ws.mesh_path, "--tau", "x"
+    )
+    with pytest.raises(MissingInputError):
+        fuse.run(Workspace(tmp_path / "none"), CFG.fuse)
+
+
+def test_cli_mesh_eval_of_a_mesh_against_itself(sphere_ws: Workspace, tmp_path: Path):
+    import json
+
+    r = CliRunner().invoke(
+        cli,
+        [
+            "mesh-eval",
+            str(sphere_ws.mesh_path),
+            "--gt",
+            str(sphere_ws.mesh_path),
+            "--json",
+            "--samples",
+            "20000",
+            "--error-ply",
+            str(tmp_path / "e.ply"),
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.output)
+    assert s["accuracy_mean"] < 1e-5 and s["tolerances"][0]["fscore"] == 1.0
+    assert (tmp_path / "e.ply").is_file()
