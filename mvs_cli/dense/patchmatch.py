@@ -290,8 +290,18 @@ def _source_cost(s, y, x, m0, m1, m2, ref, weights, sum_w, mean, var, oy, ox, sr
 
 @nb.njit(cache=True, inline="always", error_model="numpy")
 def _aggregate(costs, S, top_k):
-    """Mean of the ``top_k`` smallest of ``costs[:S]`` (partial selection sort in place)."""
-    k = min(top_k, S)
+    """Mean of the ``top_k`` smallest of ``costs[:S]`` (partial selection sort in place).
+
+    Sources that cannot see the plane (``COST_MAX``: outside the image, behind the camera or
+    textureless) do not count against it: with fewer than ``top_k`` sources seeing it, the
+    mean is over those that do, so parts of the view that only one or two sources see (near
+    the image borders) can still be matched.
+    """
+    seeing = 0
+    for i in range(S):
+        if costs[i] < COST_MAX:
+            seeing += 1
+    k = max(1, min(top_k, seeing))
     for i in range(k):
         best = i
         for j in range(i + 1, S):
@@ -370,11 +380,11 @@ def initialise(depth, normal, cost, seeded, ref, weights, sum_w, mean, var, oy, 
 @nb.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def select_views(depth, normal, cost, views, ref, weights, sum_w, mean, var, oy, ox, srcs,
                  src_hw, A, b, cam, top_k):  # fmt: skip
-    """Per pixel, the ``top_k`` sources that match its current plane best, as a bit mask in
-    ``views``, and the plane's cost over them in ``cost``."""
+    """Per pixel, the ``top_k`` sources that match its current plane best (of those that see
+    it, at least one), as a bit mask in ``views``, and the plane's cost over them in
+    ``cost``."""
     H, W = depth.shape
     S = srcs.shape[0]
-    k = min(top_k, S)
     for y in nb.prange(H):
         buf = np.empty(MAX_SOURCES, np.float64)
         order = np.empty(MAX_SOURCES, np.int64)
@@ -388,6 +398,11 @@ def select_views(depth, normal, cost, views, ref, weights, sum_w, mean, var, oy,
                     _source_cost(s, y, x, m0, m1, m2, ref, weights, sum_w, mean, var, oy, ox,
                                  srcs, src_hw, A, b) if ok else COST_MAX
                 )  # fmt: skip
+            seeing = 0
+            for s in range(S):
+                if buf[s] < COST_MAX:
+                    seeing += 1
+            k = max(1, min(top_k, seeing))
             for i in range(k):  # selection sort of the k best, carrying the view index
                 best = i
                 for j in range(i + 1, S):
