@@ -142,3 +142,15 @@ def test_middlebury_pair_beats_a_bound(tmp_path: Path):
     # OpenCV's StereoSGBM gives 0.224 / 0.158 here (missing counted bad); we gave 0.09.
     assert result.bad2_all < 0.15, result
     assert result.bad2_nonocc < 0.12, result
+
+
+def test_fuse_engine_colmap_agrees_with_our_fusion(dense_ws: Workspace):
+    from mvs_cli.stages import fuse
+
+    res = fuse.run_colmap(dense_ws, load_config().fuse)
+    c = res.counts
+    assert dense_ws.colmap_fused_path.is_file()
+    assert c["colmap_points_in_region"] > 10_000, c
+    # COLMAP's fused points lie on our TSDF surface (within a voxel), and ours near theirs.
+    assert c["colmap_to_ours_median_voxels"] < 1.0, c
+    assert c["ours_to_colmap_median_voxels"] < 2.0, c
