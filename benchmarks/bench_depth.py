@@ -285,6 +285,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "",
                     bf.md_table(header, table),
                     "",
+                    '"ours s" is the whole `depth` stage for the pair (both views, PatchMatch '
+                    "and filtering, worker start-up); the first pair's includes loading or "
+                    "compiling the numba kernels. Two-view settings: "
+                    "`mvs_cli/stages/stereo_eval.py: two_view_config`, the same for every pair.",
+                    "",
                 ]
             elif "stereo" in parts:
                 log.warning("skipping stereo: %s is absent", STEREO)
