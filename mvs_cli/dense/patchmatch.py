@@ -233,6 +233,24 @@ def _plane_terms(y, x, d, n0, n1, n2, cam):
     return True, n0 / fx / dp, n1 / fy / dp, (n2 - n0 * cx / fx - n1 * cy / fy) / dp
 
 
+@nb.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _window_inside(x, y, lo, hi, h00, h01, h02, h10, h11, h12, h20, h21, h22, ws, hs):
+    """Whether the square window [x+lo, x+hi] x [y+lo, y+hi] maps strictly inside the source
+    image (so bilinear reads need no clamping). Checking the corners suffices: a homography
+    with a positive denominator at the four corners maps the square onto the convex
+    quadrilateral they span."""
+    for cy in (y + lo, y + hi):
+        for cx in (x + lo, x + hi):
+            hz = h20 * cx + h21 * cy + h22
+            if hz <= 1e-9:
+                return False
+            u = (h00 * cx + h01 * cy + h02) / hz
+            v = (h10 * cx + h11 * cy + h12) / hz
+            if not (u >= 0.0 and v >= 0.0 and u < ws - 1.0 and v < hs - 1.0):
+                return False
+    return True
+
+
 @nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _source_cost(s, y, x, m0, m1, m2, ref, weights, sum_w, mean, var, oy, ox, srcs, src_hw,
                  A, b):  # fmt: skip
@@ -262,23 +280,56 @@ def _source_cost(s, y, x, m0, m1, m2, ref, weights, sum_w, mean, var, oy, ox, sr
     img = srcs[s]
     n = oy.shape[0]
     interior = y + oy[0] >= 0 and y + oy[n - 1] < H and x + ox[0] >= 0 and x + ox[n - 1] < W
-    for k in range(n):
-        qy = y + oy[k]
-        qx = x + ox[k]
-        if not interior:
-            qy = min(max(qy, 0), H - 1)
-            qx = min(max(qx, 0), W - 1)
-        hz = h20 * qx + h21 * qy + h22
-        if hz <= 1e-9:
-            return COST_MAX
-        inv = 1.0 / hz
-        bval = _bilinear(img, hs, ws, (h00 * qx + h01 * qy + h02) * inv,
-                         (h10 * qx + h11 * qy + h12) * inv)  # fmt: skip
-        w = weights[y, x, k, 0]
-        wb = w * bval
-        sb += wb
-        sbb += wb * bval
-        sab += weights[y, x, k, 1] * bval
+    if interior and _window_inside(x, y, ox[0], ox[n - 1], h00, h01, h02, h10, h11, h12,
+                                   h20, h21, h22, ws, hs):  # fmt: skip
+        # Fast path: the warped window lies inside the source image, so no sample needs
+        # clamping, and the homogeneous coordinates step along each window row.
+        side = int(math.sqrt(n) + 0.5)
+        step = ox[1] - ox[0] if side > 1 else 1
+        x0 = x + ox[0]
+        k = 0
+        for _row in range(side):
+            qy = y + oy[k]
+            hx = h00 * x0 + h01 * qy + h02
+            hy = h10 * x0 + h11 * qy + h12
+            hz = h20 * x0 + h21 * qy + h22
+            for _ in range(side):
+                inv = 1.0 / hz
+                u = hx * inv
+                v = hy * inv
+                iu = int(u)
+                iv = int(v)
+                fu = u - iu
+                fv = v - iv
+                a0 = img[iv, iu] + fu * (img[iv, iu + 1] - img[iv, iu])
+                a1 = img[iv + 1, iu] + fu * (img[iv + 1, iu + 1] - img[iv + 1, iu])
+                bval = a0 + fv * (a1 - a0)
+                wb = weights[y, x, k, 0] * bval
+                sb += wb
+                sbb += wb * bval
+                sab += weights[y, x, k, 1] * bval
+                hx += h00 * step
+                hy += h10 * step
+                hz += h20 * step
+                k += 1
+    else:
+        for k in range(n):
+            qy = y + oy[k]
+            qx = x + ox[k]
+            if not interior:
+                qy = min(max(qy, 0), H - 1)
+                qx = min(max(qx, 0), W - 1)
+            hz = h20 * qx + h21 * qy + h22
+            if hz <= 1e-9:
+                return COST_MAX
+            inv = 1.0 / hz
+            bval = _bilinear(img, hs, ws, (h00 * qx + h01 * qy + h02) * inv,
+                             (h10 * qx + h11 * qy + h12) * inv)  # fmt: skip
+            w = weights[y, x, k, 0]
+            wb = w * bval
+            sb += wb
+            sbb += wb * bval
+            sab += weights[y, x, k, 1] * bval
     sw = sum_w[y, x]
     mu_b = sb / sw
     denom = var[y, x] * (sbb / sw - mu_b * mu_b)
