@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from mvs_cli.errors import MissingInputError, UserInputError
+from mvs_cli.workspace import depth_map_files
 
 TOLERANCES = (0.005, 0.01, 0.02)
 
@@ -95,12 +96,11 @@ def evaluate_workspace(depth_dir: Path, gt_dir: Path) -> list[DepthScore]:
     depth_dir, gt_dir = Path(depth_dir), Path(gt_dir)
     if not gt_dir.is_dir():
         raise GroundTruthError(f"--gt-depth: {gt_dir} is not a folder")
-    files = sorted(depth_dir.glob("*.npz")) if depth_dir.is_dir() else []
+    files = depth_map_files(depth_dir)
     if not files:
         raise MissingInputError(f"no depth maps in {depth_dir}: run `mvs depth` first")
     scores = []
-    for path in files:
-        name = path.name[: -len(".npz")]
+    for name, path in files.items():
         gt_path = _gt_file(gt_dir, name)
         if gt_path is None:
             continue
@@ -110,7 +110,7 @@ def evaluate_workspace(depth_dir: Path, gt_dir: Path) -> list[DepthScore]:
     if not scores:
         raise GroundTruthError(
             f"--gt-depth: none of the {len(files)} depth maps has a ground truth in {gt_dir} "
-            f"(looked for <image name>.npz, e.g. {files[0].name})"
+            f"(looked for <image name>.npz, e.g. {next(iter(files))}.npz)"
         )
     return scores
 

@@ -11,7 +11,7 @@ Layout (see README.md)::
     WS/dense/sparse/         their PINHOLE model
     WS/dense/stereo/         COLMAP's layout of our depth and normal maps (for its fusion)
     WS/depth/<image>.npz     per-view depth, normal, confidence, camera (+ preview PNG)
-    WS/depth/raw/            unfiltered PatchMatch results
+    WS/depth_raw/            unfiltered PatchMatch results
     WS/fused/                TSDF volume (volume.npz, volume.json), fused.ply, colmap_fused.ply
     WS/mesh/mesh.ply         the mesh (+ mesh.obj, mesh.glb on request)
     WS/report/               report.json and index.html
@@ -87,6 +87,18 @@ def atomic_write_text(path: Path, text: str) -> None:
         tmp.write_text(text)
 
 
+def depth_map_files(depth_dir: Path) -> dict[str, Path]:
+    """The depth maps ``<image name>.npz`` below ``depth_dir``, by image name (names may hold
+    sub-folders, e.g. ``a/b.jpg`` is ``depth_dir/a/b.jpg.npz``), sorted by name."""
+    depth_dir = Path(depth_dir)
+    if not depth_dir.is_dir():
+        return {}
+    files = {
+        p.relative_to(depth_dir).as_posix()[: -len(".npz")]: p for p in depth_dir.rglob("*.npz")
+    }
+    return dict(sorted(files.items()))
+
+
 class Workspace:
     """Owns every path of a workspace folder, its manifest and its resolved configuration."""
 
@@ -155,8 +167,13 @@ class Workspace:
         return self.depth_dir / f"{image_name}.png"
 
     def depth_raw_path(self, image_name: str) -> Path:
-        """The unfiltered PatchMatch result of a view (kept so filtering can be redone)."""
-        return self.depth_dir / "raw" / f"{image_name}.npz"
+        """The unfiltered PatchMatch result of a view (kept so filtering can be redone); in
+        a folder of its own, since image names may hold sub-folders of any name."""
+        return self.root / "depth_raw" / f"{image_name}.npz"
+
+    def depth_maps(self) -> dict[str, Path]:
+        """Every filtered depth map of the workspace, by image name."""
+        return depth_map_files(self.depth_dir)
 
     @property
     def fused_dir(self) -> Path:

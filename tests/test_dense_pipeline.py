@@ -154,3 +154,23 @@ def test_fuse_engine_colmap_agrees_with_our_fusion(dense_ws: Workspace):
     # COLMAP's fused points lie on our TSDF surface (within a voxel), and ours near theirs.
     assert c["colmap_to_ours_median_voxels"] < 1.0, c
     assert c["ours_to_colmap_median_voxels"] < 2.0, c
+
+
+def test_one_view_alone_is_checked_against_its_computed_sources(dense_ws: Workspace):
+    cfg = dataclasses.replace(load_config().depth, num_sources=3)
+    name = VIEWS[2]
+    with np.load(dense_ws.depth_path(name)) as f:
+        before = f["depth"].copy()
+    res = depth.run(dense_ws, cfg, force=True, names=[name])
+    assert res.counts["computed"] == 1
+    with np.load(dense_ws.depth_path(name)) as f:
+        np.testing.assert_array_equal(f["depth"], before)  # same sources, same filter
+    assert (dense_ws.stereo_dir / "fusion.cfg").read_text().split() == VIEWS
+
+
+def test_a_damaged_result_is_computed_again(dense_ws: Workspace):
+    cfg = dataclasses.replace(load_config().depth, num_sources=3)
+    dense_ws.depth_raw_path(VIEWS[4]).write_bytes(b"not a zip")
+    res = depth.run(dense_ws, dataclasses.replace(cfg, max_cost=0.79), names=VIEWS)
+    assert res.counts["computed"] == 1
+    depth.run(dense_ws, cfg, names=VIEWS)

@@ -74,3 +74,15 @@ def test_updating_database_replaces_only_on_success(tmp_path: Path):
     with ws.updating_database() as tmp:
         tmp.write_bytes(b"v2")
     assert ws.database_path.read_bytes() == b"v2"
+
+
+def test_depth_maps_are_listed_by_image_name_with_sub_folders(tmp_path):
+    from mvs_cli.workspace import Workspace
+
+    ws = Workspace(tmp_path)
+    for name in ("top.jpg", "a/b.jpg", "c/b.jpg", "raw/x.jpg"):
+        path = ws.depth_path(name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"")
+    assert list(ws.depth_maps()) == ["a/b.jpg", "c/b.jpg", "raw/x.jpg", "top.jpg"]
+    assert ws.depth_raw_path("x.jpg") != ws.depth_path("raw/x.jpg")

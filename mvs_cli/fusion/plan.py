@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from mvs_cli.errors import MissingInputError, UserInputError
+from mvs_cli.workspace import depth_map_files
 
 # Bytes of one voxel: tsdf (float32), weight (float32), colour (3 x float32).
 VOXEL_BYTES = 20
@@ -83,7 +84,7 @@ class DepthView:
         return (cam - t) @ R  # R^T (x_cam - t)
 
 
-def load_depth_view(path: Path, min_confidence: float = 0.0) -> DepthView:
+def load_depth_view(path: Path, min_confidence: float = 0.0, name: str | None = None) -> DepthView:
     """A view from ``WS/depth/<name>.npz`` (``depth``, ``K``, ``cam_from_world``, optional
     ``confidence``: 1 where missing). Depths of lower confidence than ``min_confidence`` are
     dropped."""
@@ -93,6 +94,7 @@ def load_depth_view(path: Path, min_confidence: float = 0.0) -> DepthView:
             depth = np.asarray(f["depth"], dtype=np.float32)
             K = np.asarray(f["K"], dtype=np.float64)
             pose = np.asarray(f["cam_from_world"], dtype=np.float64)
+            stored_name = str(f["name"]) if "name" in f.files else None
             conf = (
                 np.asarray(f["confidence"], dtype=np.float32)
                 if "confidence" in f.files
@@ -110,7 +112,9 @@ def load_depth_view(path: Path, min_confidence: float = 0.0) -> DepthView:
     bad = ~np.isfinite(depth) | (depth < 0) | (conf <= min_confidence)
     depth = np.where(bad, 0, depth).astype(np.float32)
     conf = np.where(depth > 0, np.clip(conf, 0, 1), 0).astype(np.float32)
-    name = path.name[: -len(".npz")] if path.name.endswith(".npz") else path.stem
+    name = name or stored_name
+    if name is None:
+        name = path.name[: -len(".npz")] if path.name.endswith(".npz") else path.stem
     return DepthView(name, depth, conf, K, pose)
 
 
@@ -118,10 +122,11 @@ def depth_files(depth_dir: Path, names: Iterable[str] | None = None) -> list[Pat
     """The depth maps ``<name>.npz`` of a folder (sorted; those of ``names`` only when
     given). Raises MissingInputError when there are none."""
     depth_dir = Path(depth_dir)
-    files = sorted(depth_dir.glob("*.npz")) if depth_dir.is_dir() else []
+    by_name = depth_map_files(depth_dir)
     if names is not None:
         wanted = set(names)
-        files = [p for p in files if p.name[: -len(".npz")] in wanted]
+        by_name = {n: p for n, p in by_name.items() if n in wanted}
+    files = list(by_name.values())
     if not files:
         raise MissingInputError(
             f"no depth maps in {depth_dir}: run `mvs depth {depth_dir.parent}` before `mvs fuse`"

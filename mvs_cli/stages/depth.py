@@ -4,7 +4,7 @@ Two passes, each over the views in a process pool (``num_workers``; the numba ke
 worker use the remaining cores):
 
 1. PatchMatch (:mod:`mvs_cli.dense.patchmatch`) per view with its source views
-   (:mod:`mvs_cli.dense.views`) into ``WS/depth/raw/<name>.npz``;
+   (:mod:`mvs_cli.dense.views`) into ``WS/depth_raw/<name>.npz``;
 2. filtering (:mod:`mvs_cli.dense.filtering`) against the raw maps of the sources into
    ``WS/depth/<name>.npz`` (``depth``, ``normal``, ``confidence``, ``K``, ``cam_from_world``,
    ``size``), a preview ``WS/depth/<name>.png`` and COLMAP's layout in ``WS/dense/stereo/``.
@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
+import hashlib
 import logging
 import multiprocessing
 import os
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -100,13 +102,13 @@ def _stored_fingerprint(path: Path) -> str | None:
     try:
         with np.load(path) as f:
             return str(f["fingerprint"])
-    except (OSError, KeyError, ValueError):
-        return None
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None  # missing or damaged: computed again
 
 
-def _save_npz(path: Path, **arrays: Any) -> None:
+def _save_npz(path: Path, compress: bool = True, **arrays: Any) -> None:
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
+        (np.savez_compressed if compress else np.savez)(f, **arrays)
 
 
 def compute_raw(task: RawTask) -> tuple[str, float]:
@@ -126,8 +128,9 @@ def compute_raw(task: RawTask) -> tuple[str, float]:
         task.params,
         seeds_cam=plan.seeds_cam,
     )
-    _save_npz(
+    _save_npz(  # uncompressed: written once, read by every view it is a source of
         task.out,
+        compress=False,
         depth=result.depth,
         normal=result.normal,
         cost=result.cost,
@@ -184,6 +187,7 @@ def compute_filtered(task: FilterTask) -> tuple[str, float]:
         size=np.array([task.ref.width_px, task.ref.height_px]),
         fingerprint=np.array(task.fingerprint),
         format_version=np.array(FORMAT_VERSION),
+        name=np.array(task.ref.name),
     )
     with atomic_path(task.preview) as tmp:
         Image.fromarray(preview_image(filtered)).save(tmp, format="PNG")
@@ -255,15 +259,28 @@ def _cores() -> int:
     return n
 
 
-def _raw_fingerprint(plan: ViewPlan, image_dir: Path, params: PatchMatchParams) -> str:
+def _image_digest(path: Path, cache: dict[Path, str]) -> str:
+    """Hash of an undistorted image's bytes (its content, not its file time: copies of a
+    workspace and reruns of `mvs undistort` that write the same pixels keep their maps)."""
+    if path not in cache:
+        try:
+            cache[path] = hashlib.sha1(path.read_bytes()).hexdigest()
+        except FileNotFoundError:
+            raise MissingInputError(
+                f"undistorted image {path} is missing: rerun `mvs undistort`"
+            ) from None
+    return cache[path]
+
+
+def _raw_fingerprint(
+    plan: ViewPlan, image_dir: Path, params: PatchMatchParams, digests: dict[Path, str]
+) -> str:
     def cam(v: ViewCamera):
-        st = (image_dir / v.name).stat()
         return (
             v.name,
             v.K.round(9).tolist(),
             v.cam_from_world.round(12).tolist(),
-            st.st_size,
-            st.st_mtime_ns,
+            _image_digest(image_dir / v.name, digests),
         )
 
     seeds = plan.seeds_cam
@@ -314,7 +331,10 @@ def run(
         unknown = sorted(set(names) - known)
         if unknown:
             raise UserInputError(f"--image: {unknown[0]} is not a registered view of the model")
-    plans, skipped = plan_views(rec, cfg, names)
+    all_plans, skipped = plan_views(rec, cfg)
+    plans = all_plans if not names else [p for p in all_plans if p.ref.name in set(names)]
+    if names:
+        skipped = [s for s in skipped if s.name in set(names)]
     for s in skipped:
         log.warning("depth: %s skipped: %s", s.name, s.reason)
     if not plans:
@@ -328,11 +348,14 @@ def run(
     cores = _cores()
     workers = cores if cfg.num_workers <= 0 else cfg.num_workers
 
-    # Pass 1: PatchMatch, for the views whose raw result is missing or stale.
-    raw_tasks, raw_fp = [], {}
+    # Pass 1: PatchMatch, for the views whose raw result is missing or stale. Every view's
+    # fingerprint is known, so that a view computed alone (`--image`) is still checked against
+    # the sources whose raw results from earlier runs are up to date.
+    digests: dict[Path, str] = {}
+    raw_fp = {p.ref.name: _raw_fingerprint(p, image_dir, params, digests) for p in all_plans}
+    raw_tasks = []
     for plan in plans:
-        fp = _raw_fingerprint(plan, image_dir, params)
-        raw_fp[plan.ref.name] = fp
+        fp = raw_fp[plan.ref.name]
         path = ws.depth_raw_path(plan.ref.name)
         if force or _stored_fingerprint(path) != fp:
             raw_tasks.append(RawTask(plan, image_dir, path, params, fp))
@@ -351,7 +374,23 @@ def run(
     filter_tasks = []
     for plan in plans:
         name = plan.ref.name
-        srcs = [s.name for s in plan.sources if s.name in planned]
+        srcs = [
+            s.name
+            for s in plan.sources
+            if s.name in planned
+            or (
+                s.name in raw_fp
+                and _stored_fingerprint(ws.depth_raw_path(s.name)) == raw_fp[s.name]
+            )
+        ]
+        if len(srcs) < min(cfg.min_consistent_views, len(plan.sources)):
+            log.warning(
+                "depth: %s: only %d of its %d sources have depth maps to check it against "
+                "(compute them too, or run without --image)",
+                name,
+                len(srcs),
+                len(plan.sources),
+            )
         fp = hash_items([raw_fp[name], [raw_fp[s] for s in srcs], dataclasses.asdict(settings)])
         if not force and _stored_fingerprint(ws.depth_path(name)) == fp:
             continue
@@ -373,8 +412,7 @@ def run(
 
     # Views of earlier runs that are not views any more must not be fused.
     if names is None:
-        for path in ws.depth_dir.glob("*.npz") if ws.depth_dir.is_dir() else []:
-            name = path.name[: -len(".npz")]
+        for name, path in ws.depth_maps().items():
             if name not in planned:
                 for stale in (
                     path,
@@ -383,7 +421,8 @@ def run(
                     ws.colmap_normal_path(name),
                 ):
                     stale.unlink(missing_ok=True)
-    _write_colmap_configs(ws, plans)
+    existing = ws.depth_maps()
+    _write_colmap_configs(ws, [p for p in all_plans if p.ref.name in existing])
 
     valid = []
     for plan in plans:

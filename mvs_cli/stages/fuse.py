@@ -190,9 +190,11 @@ def plan_volume(
 def _input_hash(ws: Workspace, files: list[Path]) -> str:
     def sig(p: Path):
         st = p.stat()
-        return (p.name, st.st_size, st.st_mtime_ns)
+        return (p.relative_to(ws.root).as_posix(), st.st_size, st.st_mtime_ns)
 
-    images = [ws.dense_images_dir / f.name[: -len(".npz")] for f in files]
+    images = [
+        ws.dense_images_dir / f.relative_to(ws.depth_dir).as_posix()[: -len(".npz")] for f in files
+    ]
     model = ws.dense_sparse_dir / "points3D.bin"
     return hash_items(
         [
