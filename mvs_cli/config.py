@@ -151,6 +151,9 @@ class SfmConfig:
         3, "refine intrinsics only in models of at least this many images, count"
     )
     ba_function_tolerance: float = _f(1e-6, "bundle adjustment: stop at this relative cost change")
+    ba_interim_function_tolerance: float = _f(
+        1e-4, "local and intermediate adjustments: stop at this relative cost change"
+    )
     ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale, px")
     refine_focal_length: bool = _f(True, "refine focal lengths (unless intrinsics were given)")
     refine_principal_point: bool = _f(False, "refine principal points")

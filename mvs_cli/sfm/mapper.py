@@ -47,13 +47,9 @@ from mvs_cli.sfm.geometry import (
     triangulate_midpoint,
 )
 
-log = logging.getLogger(__name__)
-
 SMALL_BA_RESIDUALS = 50_000  # below this many residuals bundle adjustment runs on one thread
-# Interim (local and intermediate global) adjustments stop once an iteration lowers the cost by
-# less than this fraction: the next registrations need good poses, not the last 0.01 %, and the
-# final adjustment runs to ``ba_function_tolerance``. About 1.5x fewer solver iterations.
-INTERIM_FUNCTION_TOLERANCE = 1e-4
+
+log = logging.getLogger(__name__)
 
 
 class NoInitialPairError(UserInputError):
@@ -456,7 +452,9 @@ class NativeMapper:
         )
         tolerance = self.cfg.ba_function_tolerance
         if variable and not final:
-            tolerance = max(tolerance, INTERIM_FUNCTION_TOLERANCE)
+            # the next registrations need good poses, not the last 0.01 %: about 1.5x fewer
+            # solver iterations; the final adjustment runs to ba_function_tolerance
+            tolerance = max(tolerance, self.cfg.ba_interim_function_tolerance)
         opts.ceres.solver_options.function_tolerance = tolerance
         # small problems solve faster on one thread (no thread start-up per iteration)
         small = 2 * int(n[points].sum()) < SMALL_BA_RESIDUALS
