@@ -332,9 +332,11 @@ def run(
         if unknown:
             raise UserInputError(f"--image: {unknown[0]} is not a registered view of the model")
     all_plans, skipped = plan_views(rec, cfg)
-    plans = all_plans if not names else [p for p in all_plans if p.ref.name in set(names)]
+    plans = all_plans
     if names:
-        skipped = [s for s in skipped if s.name in set(names)]
+        wanted = set(names)
+        plans = [p for p in all_plans if p.ref.name in wanted]
+        skipped = [s for s in skipped if s.name in wanted]
     for s in skipped:
         log.warning("depth: %s skipped: %s", s.name, s.reason)
     if not plans:
@@ -370,19 +372,16 @@ def run(
 
     # Pass 2: filtering against the sources' raw maps.
     settings = _filter_settings(cfg)
+    # Raw maps to check against: this run's, and others' still up to date (each read once).
     planned = {p.ref.name for p in plans}
+    others = {s.name for p in plans for s in p.sources if s.name not in planned}
+    current = planned | {
+        n for n in others if n in raw_fp and _stored_fingerprint(ws.depth_raw_path(n)) == raw_fp[n]
+    }
     filter_tasks = []
     for plan in plans:
         name = plan.ref.name
-        srcs = [
-            s.name
-            for s in plan.sources
-            if s.name in planned
-            or (
-                s.name in raw_fp
-                and _stored_fingerprint(ws.depth_raw_path(s.name)) == raw_fp[s.name]
-            )
-        ]
+        srcs = [s.name for s in plan.sources if s.name in current]
         if len(srcs) < min(cfg.min_consistent_views, len(plan.sources)):
             log.warning(
                 "depth: %s: only %d of its %d sources have depth maps to check it against "
@@ -439,7 +438,7 @@ def run(
     if computed:  # throughput of pass 1 on all cores, not one worker's time
         mpix = sum(p.ref.width_px * p.ref.height_px / 1e6 for p in computed)
         counts["s_per_view"] = round(pass1_s / len(computed), 2)
-        counts["s_per_view_mpix"] = round(pass1_s / len(computed) / (mpix / len(computed)), 2)
+        counts["s_per_view_mpix"] = round(pass1_s / mpix, 2)
     wall = time.perf_counter() - t0
     extra = {
         "skipped_views": {s.name: s.reason for s in skipped},
