@@ -657,12 +657,16 @@ def upsample_planes(
     return d.astype(np.float32), n.astype(np.float32)
 
 
+def _index_matrix(K: np.ndarray) -> np.ndarray:
+    """The pinhole matrix in array-index pixel coordinates (see :func:`index_intrinsics`)."""
+    fx, fy, cx, cy = index_intrinsics(K)
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
+
 class _Level:
     """One pyramid level of a reference view and its sources, ready for the kernels."""
 
     def __init__(self, ref, K_ref, srcs, K_srcs, poses, params: PatchMatchParams):
-        self.shape = ref.shape
-        self.K = np.asarray(K_ref, dtype=np.float64)
         S = len(srcs)
         hmax = max(s.shape[0] for s in srcs)
         wmax = max(s.shape[1] for s in srcs)
@@ -670,21 +674,18 @@ class _Level:
         src_hw = np.zeros((S, 2), np.int64)
         A = np.zeros((S, 3, 3))
         bvec = np.zeros((S, 3))
-        cam = index_intrinsics(self.K)
-        Kr = np.array([[cam[0], 0, cam[2]], [0, cam[1], cam[3]], [0, 0, 1.0]])
-        Kr_inv = np.linalg.inv(Kr)
+        cam = index_intrinsics(K_ref)
+        Kr_inv = np.linalg.inv(_index_matrix(K_ref))
         for s, (img, K, (R, t)) in enumerate(zip(srcs, K_srcs, poses, strict=True)):
             stack[s, : img.shape[0], : img.shape[1]] = img
             src_hw[s] = img.shape[:2]
-            c = index_intrinsics(K)
-            Ks = np.array([[c[0], 0, c[2]], [0, c[1], c[3]], [0, 0, 1.0]])
+            Ks = _index_matrix(K)
             A[s] = Ks @ R @ Kr_inv
             bvec[s] = Ks @ t
         oy, ox = window_offsets(params.window_radius_px, params.window_step_px)
         weights, sum_w, mean, var = bilateral_weights(
             ref, oy, ox, float(params.sigma_spatial_px), float(params.sigma_color)
         )
-        self.cam = cam
         self.common = (ref, weights, sum_w, mean, var, oy, ox, stack, src_hw, A, bvec, cam)
 
 
@@ -731,11 +732,12 @@ def patchmatch(
         H, W = r.shape
         sy, sx = H / ref.shape[0], W / ref.shape[1]
         K_l = _scaled_intrinsics(K_ref, sx, sy)
-        Ks_l = []
-        for s, K in zip(srcs, K_srcs, strict=True):
-            h, w = src_pyr[len(Ks_l)][lev].shape
-            Ks_l.append(_scaled_intrinsics(K, w / s.shape[1], h / s.shape[0]))
-        level = _Level(r, K_l, [p[lev] for p in src_pyr], Ks_l, poses, params)
+        srcs_l = [p[lev] for p in src_pyr]
+        Ks_l = [
+            _scaled_intrinsics(K, img.shape[1] / s.shape[1], img.shape[0] / s.shape[0])
+            for s, img, K in zip(srcs, srcs_l, K_srcs, strict=True)
+        ]
+        level = _Level(r, K_l, srcs_l, Ks_l, poses, params)
         cost = np.zeros((H, W), np.float32)
         views = np.zeros((H, W), np.uint32)
         if depth is None:
