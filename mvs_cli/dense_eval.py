@@ -131,6 +131,12 @@ def scores_to_dict(scores: list[DepthScore]) -> dict[str, Any]:
     return {"mean": summarise(scores), "views": [asdict(s) for s in scores]}
 
 
+def align_columns(rows: list[list[str]]) -> str:
+    """Rows of cells as text, each column left-aligned to its widest cell."""
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
+
+
 def format_scores(scores: list[DepthScore]) -> str:
     keys = list(scores[0].within)
     head = ["view", "complete"] + [f"within {k}" for k in keys] + [f"acc {k}" for k in keys]
@@ -150,8 +156,7 @@ def format_scores(scores: list[DepthScore]) -> str:
         + [f"{m['accuracy'][k]:.3f}" for k in keys]
         + [f"{m['median_rel_error']:.4f}"]
     )
-    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
+    return align_columns(rows)
 
 
 # ---- Middlebury 2014 stereo ----------------------------------------------------------------

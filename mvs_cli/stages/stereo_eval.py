@@ -26,6 +26,7 @@ import numpy as np
 from mvs_cli.config import CameraMode, DepthConfig, PipelineConfig
 from mvs_cli.dense_eval import (
     GroundTruthError,
+    align_columns,
     bad_pixels,
     depth_to_disparity,
     read_calib,
@@ -197,5 +198,4 @@ def format_results(results: list[StereoResult]) -> str:
                 f"{np.mean([r.seconds for r in results]):.1f}",
             ]
         )
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
+    return align_columns(rows)
