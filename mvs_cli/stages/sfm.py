@@ -8,12 +8,9 @@ and only triangulates (native engine, ``WS/sparse/native/0``).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import logging
-import os
 import shutil
-import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -38,7 +35,7 @@ from mvs_cli.stages.common import (
     image_infos,
     progress_enabled,
 )
-from mvs_cli.workspace import StageRecord, Workspace
+from mvs_cli.workspace import StageRecord, Workspace, atomic_dir
 
 log = logging.getLogger(__name__)
 
@@ -70,23 +67,9 @@ def _fixed_cameras(ws: Workspace, cfg: SfmConfig) -> set[int]:
     return {c["camera_id"] for c in rec.get("cameras", []) if c.get("params_fixed")}
 
 
-@contextlib.contextmanager
 def _model_dir(ws: Workspace, engine: str):
     """A temporary folder for the models; it replaces ``WS/sparse/<engine>`` on success."""
-    final = ws.sparse_dir(engine, 0).parent
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{engine}.", dir=final.parent))
-    try:
-        yield tmp
-        old = final.parent / f".{engine}.old"
-        if old.exists():
-            shutil.rmtree(old)
-        if final.exists():
-            os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    return atomic_dir(ws.sparse_dir(engine, 0).parent)
 
 
 def _run_native(

@@ -11,9 +11,6 @@ undistorted model ``WS/dense/sparse/`` (2D points moved with their images).
 from __future__ import annotations
 
 import logging
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -28,7 +25,7 @@ from mvs_cli.config import UndistortConfig, config_hash, to_plain
 from mvs_cli.errors import MissingInputError
 from mvs_cli.images import ImageInfo, UnreadableImageError, load_image
 from mvs_cli.stages.common import StageResult, hash_items, image_infos, progress_enabled
-from mvs_cli.workspace import StageRecord, Workspace, atomic_path
+from mvs_cli.workspace import StageRecord, Workspace, atomic_dir, atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -156,11 +153,10 @@ def run(ws: Workspace, cfg: UndistortConfig, force: bool = False) -> StageResult
         )
     pinholes = {cid: undistorted_camera(cam, cfg) for cid, cam in rec.cameras.items()}
 
-    # Build into a temporary folder beside WS/dense, swapped in at the end.
-    ws.dense_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".dense.", dir=ws.root))
-    try:
-        images_out = tmp / "images"
+    # Built in a temporary folder that replaces WS/dense (and the stereo layout in it) at the
+    # end: the depth maps of the old images do not belong to the new ones.
+    with atomic_dir(ws.dense_dir) as tmp:
+        images_out = tmp / ws.dense_images_dir.relative_to(ws.dense_dir)
         sizes: list[tuple[int, int]] = []
         bar = tqdm(image_ids, desc="undistort", unit="img", disable=progress_enabled())
         for image_id in bar:
@@ -179,19 +175,9 @@ def run(ws: Workspace, cfg: UndistortConfig, force: bool = False) -> StageResult
                     p.xy = q
         for cid, pinhole in pinholes.items():
             rec.cameras[cid] = pinhole
-        (tmp / "sparse").mkdir()
-        rec.write_binary(str(tmp / "sparse"))
-        # Keep what later stages wrote in WS/dense/stereo only if the images are unchanged:
-        # they are not, so the dense layout starts afresh.
-        old = ws.root / ".dense.old"
-        if old.exists():
-            shutil.rmtree(old)
-        if ws.dense_dir.exists():
-            os.replace(ws.dense_dir, old)
-        os.replace(tmp, ws.dense_dir)
-        shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        sparse_out = tmp / ws.dense_sparse_dir.relative_to(ws.dense_dir)
+        sparse_out.mkdir()
+        rec.write_binary(str(sparse_out))
     ws.invalidate("depth", "fuse", "mesh")
 
     counts: dict[str, Any] = {
