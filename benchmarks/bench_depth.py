@@ -2,7 +2,7 @@
 multi-view scenes with ground-truth cameras.
 
 1. Middlebury 2014 (``../shared/datasets/middlebury_stereo_2014_trainingQ``, 15 pairs):
-   ``mvs_cli.stages.stereo_eval`` (features, matching, ``sfm --known-poses gt_colmap``,
+   ``mvs_cli.eval.stereo`` (features, matching, ``sfm --known-poses gt_colmap``,
    undistort, depth of both views with the two-view settings) against ``cv2.StereoSGBM``
    (blockSize 5, numDisparities from ``ndisp``, MODE_HH, uniqueness 10, speckle window 100)
    on the same pair in the same run: bad-2.0 over all pixels with a finite ground truth (a
@@ -43,15 +43,12 @@ import cv2
 import numpy as np
 
 from mvs_cli.config import CameraMode, load_config
-from mvs_cli.dense_eval import (
-    bad_pixels,
-    evaluate_workspace,
-    read_calib,
-    read_pfm,
-    summarise,
-)
+from mvs_cli.eval import stereo as stereo_eval
+from mvs_cli.eval.depth import evaluate_workspace, summarise
+from mvs_cli.eval.stereo import bad_pixels, read_calib, read_pfm
+from mvs_cli.pipeline import run_pipeline
 from mvs_cli.sample import DEFAULT_SCENE, write_scene
-from mvs_cli.stages import depth, features, match, sfm, stereo_eval, undistort
+from mvs_cli.stages import depth
 from mvs_cli.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -158,18 +155,18 @@ def _oriented(images: Path, gt_model: Path, root: Path):
     ground truth's intrinsics differ per image), undistorted."""
     cfg = load_config()
     ws = Workspace(root)
-    features.run(images, ws, dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE))
-    match.run(ws, cfg.match)
-    sfm.run(ws, cfg.sfm, known_poses=gt_model)
-    undistort.run(ws, cfg.undistort)
+    cfg = dataclasses.replace(
+        cfg, features=dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE)
+    )
+    params = {"sfm": {"known_poses": gt_model}}
+    run_pipeline(ws, cfg, images, until="undistort", params=params)
     return ws, cfg
 
 
 def bench_multi(name: str, ws: Workspace, cfg, gt_depth: Path | None) -> MultiRow:
     res = depth.run(ws, cfg.depth, force=True)
     c = res.counts
-    with np.load(next(iter(sorted(ws.depth_dir.glob("*.npz"))))) as f:
-        w, h = (int(x) for x in f["size"])
+    w, h = ws.load_depth_map(next(iter(ws.depth_maps()))).size_px
     row = MultiRow(
         name,
         c["views"],
@@ -182,7 +179,7 @@ def bench_multi(name: str, ws: Workspace, cfg, gt_depth: Path | None) -> MultiRo
         c["s_per_view_mpix"],
     )
     if gt_depth is not None:
-        m = summarise(evaluate_workspace(ws.depth_dir, gt_depth))
+        m = summarise(evaluate_workspace(ws, gt_depth))
         row.within_1 = m["within"]["1%"]
         row.accuracy_1 = m["accuracy"]["1%"]
         row.completeness = m["completeness"]
@@ -288,7 +285,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     '"ours s" is the whole `depth` stage for the pair (both views, PatchMatch '
                     "and filtering, worker start-up); the first pair's includes loading or "
                     "compiling the numba kernels. Two-view settings: "
-                    "`mvs_cli/stages/stereo_eval.py: two_view_config`, the same for every pair.",
+                    "`mvs_cli/eval/stereo.py: two_view_config`, the same for every pair.",
                     "",
                 ]
             elif "stereo" in parts:

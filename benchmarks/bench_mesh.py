@@ -1,6 +1,6 @@
 """Fusion and meshing: ``mvs fuse`` + ``mvs mesh`` scored by ``mesh-eval`` against ground truth.
 
-1. sample scene, ground-truth depth maps (``mvs_cli.fusion.ground_truth``) on the true
+1. sample scene, ground-truth depth maps (``mvs_cli.eval.ground_truth``) on the true
    cameras: the fusion's own error;
 2. sample scene, the whole pipeline from the images (features, match, native sfm, undistort,
    depth, fuse, mesh, default preset); the mesh is moved into the ground truth's frame by the
@@ -33,16 +33,15 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from mvs_cli.config import CameraMode, load_config
-from mvs_cli.fusion.ground_truth import write_ground_truth_views
-from mvs_cli.mesh_eval import evaluate_mesh
+from mvs_cli.eval.ground_truth import write_ground_truth_views
+from mvs_cli.eval.mesh import evaluate_mesh
+from mvs_cli.pipeline import run_pipeline
 from mvs_cli.sample import DEFAULT_SCENE, write_scene
-from mvs_cli.stages import depth, features, fuse, match, mesh, sfm, undistort
 from mvs_cli.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -77,13 +76,6 @@ class Row:
     times: dict[str, float]
 
 
-def _timed(stage: str, times: dict[str, float], fn):
-    t0 = time.perf_counter()
-    res = fn()
-    times[stage] = time.perf_counter() - t0
-    return res
-
-
 def _score(row: Row, mesh_path: Path, scene: Path, align: Path | None) -> Row:
     s = evaluate_mesh(
         mesh_path,
@@ -102,27 +94,21 @@ def bench_gt(scene: Path, work: Path) -> Row:
     cfg = load_config()
     ws = Workspace(work / "gt_ws")
     write_ground_truth_views(ws, scene / "gt" / "sparse", scene / "gt" / "depth", scene / "images")
-    times: dict[str, float] = {}
-    _timed("fuse", times, lambda: fuse.run(ws, cfg.fuse, force=True))
-    res = _timed("mesh", times, lambda: mesh.run(ws, cfg.mesh, force=True))
+    results = run_pipeline(ws, cfg, start="fuse", force=True)
+    times = {r.stage: r.wall_time_s for r in results}
+    res = results[-1]
     row = Row("sample, ground-truth depth", None, None, None, None, 0, 0, times)
     row.vertices, row.faces = res.counts["vertices"], res.counts["faces"]
     return _score(row, ws.mesh_path, scene, None)
 
 
 def chain(images: Path, ws: Workspace, cfg, per_image: bool = False) -> tuple[dict, dict]:
-    times: dict[str, float] = {}
-    fcfg = cfg.features
     if per_image:
-        fcfg = dataclasses.replace(fcfg, camera_mode=CameraMode.PER_IMAGE)
-    _timed("features", times, lambda: features.run(images, ws, fcfg, force=True))
-    _timed("match", times, lambda: match.run(ws, cfg.match, force=True))
-    _timed("sfm", times, lambda: sfm.run(ws, cfg.sfm, force=True))
-    _timed("undistort", times, lambda: undistort.run(ws, cfg.undistort, force=True))
-    _timed("depth", times, lambda: depth.run(ws, cfg.depth, force=True))
-    _timed("fuse", times, lambda: fuse.run(ws, cfg.fuse, force=True))
-    res = _timed("mesh", times, lambda: mesh.run(ws, cfg.mesh, force=True))
-    return times, res.counts
+        features = dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE)
+        cfg = dataclasses.replace(cfg, features=features)
+    results = run_pipeline(ws, cfg, images, force=True)
+    times = {r.stage: r.wall_time_s for r in results}
+    return times, results[-1].counts
 
 
 def bench_ours(scene: Path, work: Path) -> Row:

@@ -8,7 +8,7 @@ and skipped, with the reason, when absent):
 2. for each engine (native, pycolmap): ``mvs_cli.stages.sfm.run(..., force=True)`` ``--runs``
    times with seeds 0, 1, ...; per run the largest model's registered images, points, mean
    reprojection error and wall time, and where a ground truth exists
-   ``mvs_cli.sfm_eval.compare_models(gt, model)``: alignment-free relative rotation errors
+   ``mvs_cli.eval.sfm.compare_models(gt, model)``: alignment-free relative rotation errors
    (median and max over image pairs, degrees) and the relative pose AUC@5deg;
 3. where a ground truth exists and the dataset asks for it, the same on a second workspace
    whose ``features`` stage is given the ground-truth intrinsics (PINHOLE, kept fixed by
@@ -47,11 +47,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mvs_cli.colmap_model import load_model
 from mvs_cli.config import load_config
 from mvs_cli.errors import UserInputError
+from mvs_cli.eval.sfm import compare_models
 from mvs_cli.images import scan_images
 from mvs_cli.sample import DEFAULT_SCENE, write_scene
-from mvs_cli.sfm_eval import compare_models, load_model
 from mvs_cli.stages import features, match, sfm
 from mvs_cli.workspace import Workspace
 
@@ -559,7 +560,7 @@ def markdown_section(
         "Registered: images in the largest model, the fewest over runs (every run in "
         "brackets). Rotation errors: alignment-free relative rotation errors over all pairs "
         "of images registered in both the ground truth and the largest model "
-        f"(`mvs_cli.sfm_eval.compare_models(gt, model).pairs`), median and max over pairs; "
+        f"(`mvs_cli.eval.sfm.compare_models(gt, model).pairs`), median and max over pairs; "
         f"AUC@{AUC_DEG}deg: relative pose AUC (error = max(rotation, translation "
         "direction)); reprojection error: the model's mean. Rotation errors, AUC, "
         "reprojection error and sfm wall seconds are medians over runs (runs without a model "

@@ -15,20 +15,9 @@ from typing import Any
 import click
 
 from mvs_cli import __version__
-from mvs_cli.config import (
-    CAMERA_MODELS,
-    PRESET_NAMES,
-    CameraMode,
-    Extractor,
-    FuseEngine,
-    MatchStrategy,
-    MeshFormat,
-    PipelineConfig,
-    SfmEngine,
-    describe,
-    load_config,
-)
-from mvs_cli.errors import ConfigError, UserInputError
+from mvs_cli.config import PRESET_NAMES, SECTIONS, PipelineConfig, load_config
+from mvs_cli.errors import UserInputError
+from mvs_cli.options import add_options, overrides_from
 
 log = logging.getLogger("mvs_cli")
 
@@ -79,144 +68,36 @@ def _config_options(f):
         "--config",
         "config_file",
         type=click.Path(path_type=Path, dir_okay=False),
-        help="YAML file of overrides (sections features:, match:).",
+        help="YAML file of overrides, one section per stage (features:, match:, ...).",
     )(f)
     f = click.option(
         "--preset",
         type=click.Choice(PRESET_NAMES),
         default="default",
         show_default=True,
-        help="Preset from configs/: fast, default or high.",
+        help="Preset shipped with mvs: fast, default or high.",
     )(f)
     return f
-
-
-def _engine_option(f):
-    return click.option(
-        "--engine",
-        type=click.Choice([e.value for e in SfmEngine]),
-        help="SfM engine: native (ours, default) or pycolmap (COLMAP's mapper).",
-    )(f)
 
 
 def _force_option(f):
     return click.option("--force", is_flag=True, help="Redo the stage even if up to date.")(f)
 
 
-def _features_options(f):
-    opts = [
-        click.option(
-            "--max-features", type=click.IntRange(min=16), help="Most SIFT keypoints per image."
-        ),
-        click.option(
-            "--max-image-size",
-            type=click.IntRange(min=64),
-            help="Largest image side used for extraction, px.",
-        ),
-        click.option(
-            "--extractor",
-            type=click.Choice([e.value for e in Extractor]),
-            help="SIFT implementation.",
-        ),
-        click.option(
-            "--root-sift/--no-root-sift", default=None, help="RootSIFT descriptors (default on)."
-        ),
-        click.option(
-            "--camera-model",
-            type=click.Choice(CAMERA_MODELS),
-            help="COLMAP camera model of the cameras created.",
-        ),
-        click.option(
-            "--camera-params",
-            help="Known intrinsics 'fx,fy,cx,cy,...' (model order, px of the "
-            "original images); kept fixed later.",
-        ),
-        click.option(
-            "--camera-mode",
-            type=click.Choice([m.value for m in CameraMode]),
-            help="auto: share by size and EXIF; single; per_image.",
-        ),
-        click.option(
-            "--sensor-width-mm",
-            type=click.FloatRange(min=0, min_open=True),
-            help="Sensor width for EXIF focal lengths without 35 mm equivalent.",
-        ),
-    ]
-    for o in reversed(opts):
-        f = o(f)
-    return f
+def _stage_options(*sections: str):
+    """The generated options of ``sections`` (every setting), then --preset, --config."""
+
+    def decorate(f):
+        return add_options(sections)(_config_options(f))
+
+    return decorate
 
 
-def _match_options(f):
-    opts = [
-        click.option(
-            "--strategy",
-            type=click.Choice([s.value for s in MatchStrategy]),
-            help="Which pairs to match (default exhaustive).",
-        ),
-        click.option(
-            "--overlap",
-            type=click.IntRange(min=1),
-            help="sequential: match each image with the next N.",
-        ),
-        click.option(
-            "--num-neighbors",
-            type=click.IntRange(min=1),
-            help="retrieval: most similar images matched per image.",
-        ),
-        click.option(
-            "--guided/--no-guided", default=None, help="Guided matching after verification."
-        ),
-    ]
-    for o in reversed(opts):
-        f = o(f)
-    return f
-
-
-def _resolve(preset: str, config_file: Path | None, **flags: Any) -> PipelineConfig:
-    return load_config(
-        preset,
-        config_file,
-        {
-            "features": {
-                "max_num_features": flags.get("max_features"),
-                "max_image_size_px": flags.get("max_image_size"),
-                "extractor": flags.get("extractor"),
-                "root_sift": flags.get("root_sift"),
-                "camera_model": flags.get("camera_model"),
-                "camera_params": flags.get("camera_params"),
-                "camera_mode": flags.get("camera_mode"),
-                "sensor_width_mm": flags.get("sensor_width_mm"),
-            },
-            "sfm": {"engine": flags.get("engine"), "seed": flags.get("seed")},
-            "undistort": {"max_image_size_px": flags.get("dense_max_image_size")},
-            "depth": {
-                "num_sources": flags.get("num_sources"),
-                "num_workers": flags.get("workers"),
-                "seed": flags.get("depth_seed"),
-            },
-            "fuse": {
-                "voxel_size": flags.get("voxel_size"),
-                "trunc_voxels": flags.get("trunc_voxels"),
-                "bbox": flags.get("bbox"),
-                "max_memory_mb": flags.get("max_memory_mb"),
-                "engine": flags.get("fuse_engine"),
-            },
-            "mesh": {
-                "min_weight": flags.get("min_weight"),
-                "min_component_fraction": flags.get("min_component_fraction"),
-                "smooth_iterations": flags.get("smooth"),
-                "target_faces": flags.get("target_faces"),
-                "formats": list(flags["formats"]) if flags.get("formats") else None,
-            },
-            "match": {
-                "strategy": flags.get("strategy"),
-                "sequential_overlap": flags.get("overlap"),
-                "retrieval_num_images": flags.get("num_neighbors"),
-                "guided_matching": flags.get("guided"),
-            },
-        },
-    )
+def _resolve(
+    preset: str, config_file: Path | None, sections: tuple[str, ...], flags: dict[str, Any]
+) -> PipelineConfig:
+    overrides, labels = overrides_from(flags, sections)
+    return load_config(preset, config_file, overrides, labels)
 
 
 def _report(result) -> None:
@@ -228,75 +109,83 @@ def _report(result) -> None:
 
 
 # ---- commands ----------------------------------------------------------------------------
+# ---- stage commands --------------------------------------------------------------------------
+def _ws(workspace: Path):
+    from mvs_cli.workspace import Workspace
+
+    return Workspace(workspace)
+
+
+def _summary(stage: str) -> str:
+    from mvs_cli.pipeline import SUMMARIES
+
+    return SUMMARIES[stage]
+
+
 @cli.command(short_help="Tie points: SIFT keypoints and camera priors into WS/database.db.")
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("workspace", type=click.Path(path_type=Path))
-@_features_options
-@_config_options
+@_stage_options("features")
 @_force_option
 def features(
     images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
 ) -> None:
-    """Tie points: SIFT keypoints and camera priors into WS/database.db."""
+    """Tie points: SIFT keypoints and camera priors of the images in IMAGES into
+    WS/database.db."""
     from mvs_cli.stages import features as stage
-    from mvs_cli.workspace import Workspace
 
-    cfg = _resolve(preset, config_file, **flags)
-    _report(stage.run(images, Workspace(workspace), cfg.features, force=force))
+    cfg = _resolve(preset, config_file, ("features",), flags)
+    _report(stage.run(images, _ws(workspace), cfg.features, force=force))
 
 
 @cli.command(short_help="Match tie points and verify pairs geometrically.")
 @click.argument("workspace", type=click.Path(path_type=Path))
-@_match_options
-@_config_options
+@_stage_options("match")
 @_force_option
 def match(
     workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
 ) -> None:
     """Matching and geometric verification of the tie points in WS."""
     from mvs_cli.stages import match as stage
-    from mvs_cli.workspace import Workspace
 
-    cfg = _resolve(preset, config_file, **flags)
-    _report(stage.run(Workspace(workspace), cfg.match, force=force))
+    cfg = _resolve(preset, config_file, ("match",), flags)
+    _report(stage.run(_ws(workspace), cfg.match, force=force))
 
 
 @cli.command(short_help="Orientation: camera poses, intrinsics and sparse points.")
 @click.argument("workspace", type=click.Path(path_type=Path))
-@_engine_option
 @click.option(
     "--known-poses",
     type=click.Path(path_type=Path),
     help="COLMAP model (text or binary) whose cameras and poses are kept fixed; "
     "only points are triangulated.",
 )
-@click.option("--seed", type=int, help="Random seed (deterministic runs).")
 @click.option("--check", is_flag=True, help="Run both engines and compare their largest models.")
-@_config_options
+@_stage_options("sfm")
 @_force_option
 def sfm(
     workspace: Path,
-    engine: str | None,
     known_poses: Path | None,
-    seed: int | None,
     check: bool,
     preset: str,
     config_file: Path | None,
     force: bool,
+    **flags: Any,
 ) -> None:
     """Orientation by incremental structure from motion into WS/sparse/<engine>/<k>/."""
-    from mvs_cli.sfm_eval import format_comparison
     from mvs_cli.stages import sfm as stage
-    from mvs_cli.workspace import Workspace
 
-    cfg = _resolve(preset, config_file, engine=engine, seed=seed)
-    ws = Workspace(workspace)
+    cfg = _resolve(preset, config_file, ("sfm",), flags)
+    ws = _ws(workspace)
     if not check:
         _report(stage.run(ws, cfg.sfm, force=force, known_poses=known_poses))
         return
     if known_poses is not None:
         raise click.UsageError("--check and --known-poses cannot be combined")
-    main_res, other_res, comparison = stage.run_check(ws, cfg.sfm, force=force)
+    from mvs_cli.eval.sfm import format_comparison
+    from mvs_cli.eval.sfm.check import run_check
+
+    main_res, other_res, comparison = run_check(ws, cfg.sfm, force=force)
     main = cfg.sfm.engine.value
     other = "pycolmap" if main == "native" else "native"
     for label, res in ((other, other_res), (main, main_res)):
@@ -315,7 +204,8 @@ def _comparison_command(
 ) -> None:
     import json
 
-    from mvs_cli.sfm_eval import compare_models, exceeds, format_comparison, load_model
+    from mvs_cli.colmap_model import load_model
+    from mvs_cli.eval.sfm import compare_models, exceeds, format_comparison
 
     comparison = compare_models(load_model(model_a), load_model(model_b))
     reasons = exceeds(comparison, max_rotation_deg, max_position)
@@ -385,50 +275,27 @@ def sfm_eval(
 
 @cli.command(short_help="Undistort the registered images into WS/dense/.")
 @click.argument("workspace", type=click.Path(path_type=Path))
-@click.option(
-    "--max-image-size",
-    "dense_max_image_size",
-    type=click.IntRange(min=32),
-    help="Largest side of the undistorted images (and so of the depth maps), px.",
-)
-@_config_options
+@_stage_options("undistort")
 @_force_option
 def undistort(
     workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
 ) -> None:
     """Pinhole images of the largest model's views into WS/dense/ (images and model)."""
     from mvs_cli.stages import undistort as stage
-    from mvs_cli.workspace import Workspace
 
-    cfg = _resolve(preset, config_file, **flags)
-    _report(stage.run(Workspace(workspace), cfg.undistort, force=force))
-
-
-def _depth_options(f):
-    opts = [
-        click.option("--num-sources", type=click.IntRange(1, 16), help="Source views per view."),
-        click.option(
-            "--workers",
-            type=int,
-            help="Views computed at once (processes); -1 = all cores.",
-        ),
-        click.option("--depth-seed", type=int, help="Random seed of PatchMatch."),
-    ]
-    for o in reversed(opts):
-        f = o(f)
-    return f
+    cfg = _resolve(preset, config_file, ("undistort",), flags)
+    _report(stage.run(_ws(workspace), cfg.undistort, force=force))
 
 
 @cli.command(short_help="Depth, normal and confidence maps by multi-view PatchMatch.")
 @click.argument("workspace", type=click.Path(path_type=Path))
-@_depth_options
 @click.option(
     "--image",
     "images",
     multiple=True,
     help="Only this view (repeatable); its sources are computed too.",
 )
-@_config_options
+@_stage_options("depth")
 @_force_option
 def depth(
     workspace: Path,
@@ -440,10 +307,9 @@ def depth(
 ) -> None:
     """Per-view depth maps into WS/depth/<image>.npz (+ preview PNG, COLMAP layout)."""
     from mvs_cli.stages import depth as stage
-    from mvs_cli.workspace import Workspace
 
-    cfg = _resolve(preset, config_file, **flags)
-    _report(stage.run(Workspace(workspace), cfg.depth, force=force, names=list(images) or None))
+    cfg = _resolve(preset, config_file, ("depth",), flags)
+    _report(stage.run(_ws(workspace), cfg.depth, force=force, names=list(images) or None))
 
 
 @cli.command("depth-eval", short_help="Score depth maps against ground-truth depth.")
@@ -460,10 +326,9 @@ def depth_eval(workspace: Path, gt_depth: Path, as_json: bool) -> None:
     completeness, accuracy of the estimated pixels, median relative error."""
     import json
 
-    from mvs_cli.dense_eval import evaluate_workspace, format_scores, scores_to_dict
-    from mvs_cli.workspace import Workspace
+    from mvs_cli.eval.depth import evaluate_workspace, format_scores, scores_to_dict
 
-    scores = evaluate_workspace(Workspace(workspace).depth_dir, gt_depth)
+    scores = evaluate_workspace(_ws(workspace), gt_depth)
     if as_json:
         click.echo(json.dumps(scores_to_dict(scores), indent=2))
     else:
@@ -495,114 +360,51 @@ def stereo_eval(
     source, and score bad-2.0 (all pixels and non-occluded; missing counts as bad)."""
     import json
 
-    from mvs_cli.stages import stereo_eval as stage
+    from mvs_cli.eval import stereo
 
-    cfg = _resolve(preset, config_file)
-    results = stage.run(dataset_dir, work, cfg, scenes=list(scenes) or None, force=force)
+    cfg = load_config(preset, config_file)
+    results = stereo.evaluate(dataset_dir, work, cfg, scenes=list(scenes) or None, force=force)
     if as_json:
         click.echo(json.dumps([r.to_dict() for r in results], indent=2))
     else:
-        click.echo(stage.format_results(results))
+        click.echo(stereo.format_results(results))
 
 
-def _fuse_options(f):
-    opts = [
-        click.option(
-            "--voxel-size",
-            type=float,
-            help="Voxel edge, model units (default: automatic from the median depth).",
-        ),
-        click.option("--trunc-voxels", type=float, help="Truncation distance, voxels."),
-        click.option(
-            "--bbox",
-            help="Region 'xmin,ymin,zmin,xmax,ymax,zmax', model units (default: from the "
-            "sparse points).",
-        ),
-        click.option("--max-memory-mb", type=float, help="Refuse volumes needing more memory, MB."),
-    ]
-    for o in reversed(opts):
-        f = o(f)
-    return f
-
-
-def _mesh_options(f):
-    opts = [
-        click.option(
-            "--min-weight", type=float, help="Marching cubes skips voxels of less weight."
-        ),
-        click.option(
-            "--min-component-fraction",
-            type=float,
-            help="Drop components smaller than this fraction of the largest (faces).",
-        ),
-        click.option("--smooth", type=int, help="Taubin smoothing iterations."),
-        click.option("--target-faces", type=int, help="Quadric decimation to this many faces."),
-        click.option(
-            "--format",
-            "formats",
-            multiple=True,
-            type=click.Choice([m.value for m in MeshFormat]),
-            help="Also write WS/mesh/mesh.<format> (repeatable; ply is always written).",
-        ),
-    ]
-    for o in reversed(opts):
-        f = o(f)
-    return f
-
-
-def _check_voxel_size(flags: dict[str, Any]) -> None:
-    v = flags.get("voxel_size")
-    if v is not None and not v > 0:
-        raise ConfigError(f"--voxel-size: {v} must be positive")
+def _report_fuse(res) -> None:
+    _report(res)
+    c = res.counts
+    if "ours_to_colmap_median" in c:
+        click.echo(
+            f"fuse: our surface to COLMAP's points: median {c['ours_to_colmap_median']:.4g} "
+            f"({c['ours_to_colmap_median_voxels']:.2f} voxels), 90 % within "
+            f"{c['ours_to_colmap_p90']:.4g}; COLMAP's points to ours: median "
+            f"{c.get('colmap_to_ours_median', float('nan')):.4g}"
+        )
 
 
 @cli.command(short_help="Fuse the depth maps into a TSDF volume and a coloured point cloud.")
 @click.argument("workspace", type=click.Path(path_type=Path))
-@_fuse_options
-@click.option(
-    "--engine",
-    "fuse_engine",
-    type=click.Choice([e.value for e in FuseEngine]),
-    help="tsdf (ours) or colmap (also pycolmap's fusion, compared with ours).",
-)
-@_config_options
+@_stage_options("fuse")
 @_force_option
 def fuse(workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any) -> None:
     """TSDF fusion of WS/depth into WS/fused/ (volume.npz, fused.ply); with --engine colmap
     also pycolmap's fusion (colmap_fused.ply) and the distances between the two."""
     from mvs_cli.stages import fuse as stage
-    from mvs_cli.workspace import Workspace
 
-    _check_voxel_size(flags)
-    cfg = _resolve(preset, config_file, **flags)
-    ws = Workspace(workspace)
-    if cfg.fuse.engine is FuseEngine.COLMAP:
-        res = stage.run_colmap(ws, cfg.fuse, force=force)
-        _report(res)
-        c = res.counts
-        if "ours_to_colmap_median" in c:
-            click.echo(
-                f"fuse: our surface to COLMAP's points: median {c['ours_to_colmap_median']:.4g} "
-                f"({c['ours_to_colmap_median_voxels']:.2f} voxels), 90 % within "
-                f"{c['ours_to_colmap_p90']:.4g}; COLMAP's points to ours: median "
-                f"{c.get('colmap_to_ours_median', float('nan')):.4g}"
-            )
-        return
-    _report(stage.run(ws, cfg.fuse, force=force))
+    cfg = _resolve(preset, config_file, ("fuse",), flags)
+    _report_fuse(stage.run(_ws(workspace), cfg.fuse, force=force))
 
 
 @cli.command(short_help="Marching-cubes mesh of the fused volume, cleaned and exported.")
 @click.argument("workspace", type=click.Path(path_type=Path))
-@_mesh_options
-@_config_options
+@_stage_options("mesh")
 @_force_option
 def mesh(workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any) -> None:
-    """Mesh WS/fused/ into WS/mesh/mesh.ply (vertex colours; --format obj/glb also)."""
+    """Mesh WS/fused/ into WS/mesh/mesh.ply (vertex colours; --formats ply,obj,glb)."""
     from mvs_cli.stages import mesh as stage
-    from mvs_cli.workspace import Workspace
 
-    cfg = _resolve(preset, config_file, **flags)
-    _report(stage.run(Workspace(workspace), cfg.mesh, force=force))
+    cfg = _resolve(preset, config_file, ("mesh",), flags)
+    _report(stage.run(_ws(workspace), cfg.mesh, force=force))
 
 
 @cli.command("mesh-eval", short_help="Score a mesh against a ground-truth mesh.")
@@ -646,7 +448,7 @@ def mesh_eval(
     each tolerance, from points sampled uniformly on both surfaces."""
     import json
 
-    from mvs_cli.mesh_eval import DEFAULT_TAUS, evaluate_mesh, format_scores
+    from mvs_cli.eval.mesh import DEFAULT_TAUS, evaluate_mesh, format_scores
 
     if error_ply is None:
         error_ply = mesh_file.with_name(mesh_file.stem + ".error.ply")
@@ -667,14 +469,13 @@ def mesh_eval(
 
 
 RUN_STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")
+"""The stages of ``mvs run``, in order (the pipeline table's, :data:`mvs_cli.pipeline.PIPELINE`;
+a test checks that the two agree)."""
 
 
 @cli.command(short_help="Run the whole pipeline on an image folder.")
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("workspace", type=click.Path(path_type=Path))
-@_features_options
-@_match_options
-@_engine_option
 @click.option(
     "--until",
     type=click.Choice(RUN_STAGES),
@@ -682,7 +483,7 @@ RUN_STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")
     show_default=True,
     help="Last stage to run.",
 )
-@_config_options
+@_stage_options(*RUN_STAGES)
 @_force_option
 def run(
     images: Path,
@@ -694,29 +495,14 @@ def run(
     **flags: Any,
 ) -> None:
     """The whole pipeline on an image folder: features, matching, orientation,
-    undistortion, depth maps, fusion and mesh, each stage skipped when up to date."""
-    from mvs_cli.stages import depth as depth_stage
-    from mvs_cli.stages import features as features_stage
-    from mvs_cli.stages import fuse as fuse_stage
-    from mvs_cli.stages import match as match_stage
-    from mvs_cli.stages import mesh as mesh_stage
-    from mvs_cli.stages import sfm as sfm_stage
-    from mvs_cli.stages import undistort as undistort_stage
-    from mvs_cli.workspace import Workspace
+    undistortion, depth maps, fusion and mesh, each stage skipped when up to date. Every
+    setting of every stage is an option; a key that two stages share is spelled with its
+    stage (--sfm-seed, --depth-seed)."""
+    from mvs_cli.pipeline import run_pipeline
 
-    cfg = _resolve(preset, config_file, **flags)
-    ws = Workspace(workspace)
-    steps = {
-        "features": lambda: features_stage.run(images, ws, cfg.features, force=force),
-        "match": lambda: match_stage.run(ws, cfg.match, force=force),
-        "sfm": lambda: sfm_stage.run(ws, cfg.sfm, force=force),
-        "undistort": lambda: undistort_stage.run(ws, cfg.undistort, force=force),
-        "depth": lambda: depth_stage.run(ws, cfg.depth, force=force),
-        "fuse": lambda: fuse_stage.run(ws, cfg.fuse, force=force),
-        "mesh": lambda: mesh_stage.run(ws, cfg.mesh, force=force),
-    }
-    for name in RUN_STAGES[: RUN_STAGES.index(until) + 1]:
-        _report(steps[name]())
+    cfg = _resolve(preset, config_file, RUN_STAGES, flags)
+    ws = _ws(workspace)
+    run_pipeline(ws, cfg, images, until=until, force=force, on_result=_report_fuse)
     if until == RUN_STAGES[-1]:
         click.echo(f"run: mesh in {ws.mesh_path}")
 
@@ -746,20 +532,19 @@ def sample(name: str | None, directory: Path | None, list_: bool, force: bool) -
 
 @cli.command("config", short_help="Show the resolved configuration and its docs.")
 @_config_options
-@click.option("--docs", is_flag=True, help="List every key with its default and meaning.")
+@click.option("--docs", is_flag=True, help="List every key with its unit, values and default.")
 def config_cmd(preset: str, config_file: Path | None, docs: bool) -> None:
     """Print the resolved configuration (or, with --docs, every key documented)."""
-    import dataclasses
-
     import yaml
 
-    from mvs_cli.config import to_plain
+    from mvs_cli.config import settings_of, to_plain
 
     if docs:
-        for f in dataclasses.fields(PipelineConfig):
-            click.echo(f"{f.name}:")
-            for key, default, doc in describe(f.default_factory):  # type: ignore[misc]
-                click.echo(f"  {key} = {default!r}: {doc}")
+        for section, cls in SECTIONS.items():
+            click.echo(f"{section}:")
+            for s in settings_of(cls):
+                unit = f" [{s.unit}]" if s.unit else ""
+                click.echo(f"  {s.key} = {to_plain(s.default)!r}{unit}: {s.doc}; {s.rule}")
         return
     cfg = load_config(preset, config_file)
     click.echo(yaml.safe_dump(to_plain(cfg), sort_keys=False), nl=False)

@@ -1,16 +1,22 @@
 """Typed, frozen configuration of every stage, and its loading from presets, YAML and flags.
 
-Precedence, lowest first: the dataclass defaults below, a preset from ``configs/`` (``fast``,
-``default``, ``high``), a ``--config FILE``, then command-line options. YAML files hold only
-overrides, grouped by stage section::
+Every setting is declared once, as a field of a stage's section below: its default, a one-line
+doc, its unit and its bounds (or set of values). From that one declaration come the checks
+(every section is validated when it is made, relations between fields included), the
+command-line options (``--<key>`` with dashes for underscores, see :mod:`mvs_cli.options`),
+their help, and ``mvs config --docs``. ``None`` means "not set" (automatic, all cores, none).
+
+Precedence, lowest first: the dataclass defaults below, a preset shipped inside the package
+(``mvs_cli/presets``: ``fast``, ``default``, ``high``), a ``--config FILE``, then
+command-line options. YAML files hold only overrides, grouped by stage section::
 
     features:
       max_image_size_px: 1600
     match:
       strategy: sequential
 
-An unknown section or key, or a value of the wrong type, is a :class:`ConfigError` naming the key
-and the file it came from.
+An unknown section or key, a value of the wrong type or out of its bounds is a
+:class:`ConfigError` naming the key and the file (or option) it came from.
 """
 
 from __future__ import annotations
@@ -18,27 +24,91 @@ from __future__ import annotations
 import dataclasses
 import enum
 import hashlib
+import importlib.resources
 import json
 import math
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import yaml
 
-from mvs_cli.errors import ConfigError
+from mvs_cli.errors import ConfigError, FieldError
 
-PRESETS_DIR = Path(__file__).resolve().parent.parent / "configs"
 PRESET_NAMES = ("fast", "default", "high")
 
 
-def _f(default: Any, doc: str) -> Any:
-    """A dataclass field with a one-line doc (shown by ``mvs config``), unit included."""
+@dataclass(frozen=True)
+class Bounds:
+    """The allowed values of a numeric setting (each end inclusive unless ``*_open``)."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def contains(self, x: float) -> bool:
+        if self.lo is not None and (x <= self.lo if self.lo_open else x < self.lo):
+            return False
+        return not (self.hi is not None and (x >= self.hi if self.hi_open else x > self.hi))
+
+    def describe(self) -> str:
+        def num(v: float) -> str:
+            return f"{v:g}" if isinstance(v, float) else str(v)
+
+        if self.lo is not None and self.hi is not None:
+            left, right = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
+            return f"in {left}{num(self.lo)}, {num(self.hi)}{right}"
+        if self.lo is not None:
+            return f"{'>' if self.lo_open else '>='} {num(self.lo)}"
+        if self.hi is not None:
+            return f"{'<' if self.hi_open else '<='} {num(self.hi)}"
+        return "any number"
+
+
+def _f(
+    default: Any,
+    doc: str,
+    unit: str = "",
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+    choices: tuple[str, ...] | None = None,
+    hashed: bool = True,
+) -> Any:
+    """A setting: default, one-line doc, unit, and its bounds (``ge``/``gt``/``le``/``lt``) or
+    ``choices`` (strings); enums and booleans need none. ``hashed=False``: the setting does not
+    change any output (worker counts), so changing it does not make a stage out of date."""
     if isinstance(default, (list, dict)):
         raise TypeError("mutable defaults are not allowed")
-    return field(default=default, metadata={"doc": doc})
+    bounds = None
+    if any(v is not None for v in (ge, gt, le, lt)):
+        bounds = Bounds(
+            lo=gt if gt is not None else ge,
+            hi=lt if lt is not None else le,
+            lo_open=gt is not None,
+            hi_open=lt is not None,
+        )
+    meta = {"doc": doc, "unit": unit, "bounds": bounds, "choices": choices, "hashed": hashed}
+    return field(default=default, metadata=meta)
+
+
+class _Section:
+    """Base of the stage sections: validates every field and relation when made."""
+
+    SECTION: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        validate_section(self)
+
+    def relations(self) -> list[tuple[bool, str, str]]:
+        """(holds, key, rule) of the checks that involve more than one field."""
+        return []
 
 
 class Extractor(enum.StrEnum):
@@ -58,159 +128,9 @@ class MatchStrategy(enum.StrEnum):
     RETRIEVAL = "retrieval"
 
 
-CAMERA_MODELS = (
-    "SIMPLE_PINHOLE",
-    "PINHOLE",
-    "SIMPLE_RADIAL",
-    "RADIAL",
-    "OPENCV",
-    "OPENCV_FISHEYE",
-    "FULL_OPENCV",
-    "SIMPLE_RADIAL_FISHEYE",
-    "RADIAL_FISHEYE",
-    "THIN_PRISM_FISHEYE",
-)
-
-
-@dataclass(frozen=True, kw_only=True)
-class FeaturesConfig:
-    """Tie points: SIFT keypoints and descriptors, plus the camera intrinsics prior."""
-
-    extractor: Extractor = _f(Extractor.PYCOLMAP, "SIFT implementation: pycolmap or opencv")
-    max_image_size_px: int = _f(2000, "largest image side used for extraction, px (downscaled)")
-    max_num_features: int = _f(8192, "most keypoints kept per image, count")
-    root_sift: bool = _f(True, "RootSIFT descriptors (L1 normalise, square root) instead of L2")
-    peak_threshold: float = _f(0.02 / 3, "SIFT DoG peak threshold, intensity in [0, 1] / octave")
-    camera_model: str = _f("SIMPLE_RADIAL", "COLMAP camera model of the cameras created")
-    camera_params: tuple[float, ...] | None = _f(
-        None, "known intrinsics in the model's order, px of the original images (kept fixed)"
-    )
-    camera_mode: CameraMode = _f(CameraMode.AUTO, "auto (share by size+EXIF), single, per_image")
-    default_focal_factor: float = _f(1.2, "focal length without EXIF, in units of the largest side")
-    sensor_width_mm: float | None = _f(
-        None, "sensor width for EXIF FocalLength without a 35 mm equivalent, mm"
-    )
-    max_image_pixels: int = _f(400_000_000, "larger images are skipped as unreadable, pixels")
-    num_threads: int = _f(-1, "extraction worker processes, -1 = all cores")
-
-
-@dataclass(frozen=True, kw_only=True)
-class MatchConfig:
-    """Descriptor matching and geometric verification (two-view geometries)."""
-
-    strategy: MatchStrategy = _f(MatchStrategy.EXHAUSTIVE, "exhaustive, sequential or retrieval")
-    max_ratio: float = _f(0.8, "Lowe's ratio test threshold, best / second-best distance")
-    max_distance: float = _f(0.7, "largest descriptor distance of a match, angle in rad")
-    cross_check: bool = _f(True, "keep only mutual nearest neighbours")
-    max_num_matches: int = _f(32768, "most matches per image pair, count")
-    guided_matching: bool = _f(False, "rematch guided by the verified epipolar geometry")
-    sequential_overlap: int = _f(10, "sequential: match each image with this many next ones")
-    sequential_quadratic_overlap: bool = _f(True, "sequential: also match images 2^k further on")
-    sequential_loop_detection: bool = _f(False, "sequential: add retrieval-based loop closures")
-    retrieval_num_images: int = _f(30, "retrieval: nearest images matched per image, count")
-    retrieval_num_words: int = _f(4096, "retrieval: visual words of the vocabulary built, count")
-    retrieval_max_train_descriptors: int = _f(
-        300_000, "retrieval: descriptors sampled to build the vocabulary, count"
-    )
-    min_num_inliers: int = _f(15, "verified pairs need at least this many inliers, count")
-    max_error_px: float = _f(4.0, "RANSAC inlier threshold of the two-view geometry, px")
-    ransac_confidence: float = _f(0.999, "RANSAC confidence, probability")
-    max_ransac_trials: int = _f(10000, "most RANSAC iterations per pair, count")
-    seed: int = _f(0, "random seed of RANSAC and vocabulary building (deterministic runs)")
-    num_threads: int = _f(-1, "matching threads, -1 = all cores")
-
-
 class SfmEngine(enum.StrEnum):
     NATIVE = "native"
     PYCOLMAP = "pycolmap"
-
-
-@dataclass(frozen=True, kw_only=True)
-class SfmConfig:
-    """Orientation: incremental structure from motion (camera poses, intrinsics, points)."""
-
-    engine: SfmEngine = _f(SfmEngine.NATIVE, "native (ours) or pycolmap (the reference)")
-    seed: int = _f(0, "random seed of every RANSAC (deterministic runs)")
-    min_num_matches: int = _f(15, "pairs with fewer verified inliers are ignored, count")
-    init_min_num_inliers: int = _f(100, "initial pair: least verified inliers, count")
-    init_min_tri_angle_deg: float = _f(16.0, "initial pair: median triangulation angle, deg")
-    init_max_pairs: int = _f(50, "initial pair: candidates tried before relaxing, count")
-    abs_pose_max_error_px: float = _f(12.0, "registration: RANSAC reprojection threshold, px")
-    abs_pose_min_num_inliers: int = _f(30, "registration: least 2D-3D inliers, count")
-    abs_pose_min_inlier_ratio: float = _f(0.25, "registration: least inlier fraction")
-    max_reg_trials: int = _f(2, "registration attempts per image between model growths, count")
-    tri_min_angle_deg: float = _f(1.5, "triangulation: least angle between two rays, deg")
-    max_reproj_error_px: float = _f(4.0, "observations above this reprojection error drop, px")
-    local_ba_num_images: int = _f(6, "local bundle adjustment: neighbours of a new image, count")
-    global_ba_ratio: float = _f(1.1, "global bundle adjustment when the model grew by this ratio")
-    ba_max_iterations: int = _f(50, "final bundle adjustment: most solver iterations, count")
-    ba_interim_max_iterations: int = _f(
-        25, "local and intermediate bundle adjustments: most solver iterations, count"
-    )
-    intrinsics_min_images: int = _f(
-        3, "refine intrinsics only in models of at least this many images, count"
-    )
-    ba_function_tolerance: float = _f(1e-6, "bundle adjustment: stop at this relative cost change")
-    ba_interim_function_tolerance: float = _f(
-        1e-4, "local and intermediate adjustments: stop at this relative cost change"
-    )
-    ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale, px")
-    refine_focal_length: bool = _f(True, "refine focal lengths (unless intrinsics were given)")
-    refine_principal_point: bool = _f(False, "refine principal points")
-    refine_extra_params: bool = _f(True, "refine distortion (unless intrinsics were given)")
-    refine_given_intrinsics: bool = _f(False, "refine intrinsics given to `mvs features` too")
-    min_model_size: int = _f(3, "smaller models are dropped, images")
-    multiple_models: bool = _f(True, "reconstruct disconnected image groups as more models")
-    num_threads: int = _f(-1, "solver threads, -1 = all cores")
-
-
-@dataclass(frozen=True, kw_only=True)
-class UndistortConfig:
-    """Undistortion of the registered images into pinhole images for the dense stages."""
-
-    max_image_size_px: int = _f(1000, "largest side of the undistorted images (and depth maps), px")
-    min_scale: float = _f(0.2, "least scale of the undistorted image against the original")
-    max_scale: float = _f(2.0, "largest scale of the undistorted image against the original")
-    blank_pixels: float = _f(0.0, "fraction of blank (invalid) pixels allowed at the borders")
-    jpeg_quality: int = _f(95, "quality of undistorted JPEG images, 1-100")
-
-
-@dataclass(frozen=True, kw_only=True)
-class DepthConfig:
-    """Per-view depth maps: multi-view PatchMatch stereo with slanted planes, then filtering."""
-
-    num_sources: int = _f(5, "source views per reference view, count")
-    min_source_points: int = _f(10, "source views share at least this many sparse points, count")
-    min_tri_angle_deg: float = _f(2.0, "source views: least triangulation angle of a point, deg")
-    max_tri_angle_deg: float = _f(60.0, "source views: largest triangulation angle, deg")
-    best_tri_angle_deg: float = _f(10.0, "source views: angles from here up count fully, deg")
-    max_scale_ratio: float = _f(2.0, "source views: largest ratio of point depths in the two")
-    depth_margin: float = _f(0.25, "depth range: sparse depths' 1-99 percentiles widened by this")
-    seed_from_points: bool = _f(True, "start the pixels of sparse points from their depth")
-    window_radius_px: int = _f(5, "matching window half size, px")
-    window_step_px: int = _f(2, "matching window: every this many pixels, px")
-    sigma_spatial_px: float = _f(5.0, "bilateral weights: spatial sigma, px")
-    sigma_color: float = _f(0.2, "bilateral weights: intensity sigma, intensity in [0, 1]")
-    top_k: int = _f(3, "cost: mean over the best this many source views, count")
-    num_levels: int = _f(2, "coarse-to-fine pyramid levels (each halves the size), count")
-    coarse_iterations: int = _f(3, "PatchMatch iterations at the coarsest level, count")
-    fine_iterations: int = _f(1, "PatchMatch iterations at each finer level, count")
-    coarse_refinements: int = _f(3, "random refinements per pixel and iteration, coarsest, count")
-    fine_refinements: int = _f(2, "random refinements per pixel and iteration, finer, count")
-    view_selection: bool = _f(True, "finer levels score on each pixel's best top_k sources only")
-    depth_perturbation: float = _f(0.05, "refinement: relative depth perturbation, halved each it.")
-    normal_perturbation: float = _f(0.3, "refinement: normal perturbation, halved each iteration")
-    max_cost: float = _f(0.8, "filter: largest matching cost (1 - NCC) kept")
-    min_consistent_views: int = _f(2, "filter: least source views agreeing geometrically, count")
-    geom_max_error_px: float = _f(1.0, "filter: largest forward-backward reprojection error, px")
-    geom_max_rel_depth: float = _f(0.01, "filter: largest relative depth disagreement")
-    min_region_px: int = _f(50, "filter: smaller connected depth regions are removed, px")
-    region_max_rel_step: float = _f(0.02, "filter: neighbours in one region differ less, relative")
-    fill_holes: bool = _f(
-        False, "fill rejected pixels along rows with the farther neighbour (stereo pairs)"
-    )
-    seed: int = _f(0, "random seed of PatchMatch (deterministic runs)")
-    num_workers: int = _f(-1, "views computed at once (processes), -1 = all cores")
 
 
 class FuseEngine(enum.StrEnum):
@@ -224,36 +144,345 @@ class MeshFormat(enum.StrEnum):
     GLB = "glb"
 
 
+CAMERA_MODELS = (
+    "SIMPLE_PINHOLE",
+    "PINHOLE",
+    "SIMPLE_RADIAL",
+    "RADIAL",
+    "OPENCV",
+    "OPENCV_FISHEYE",
+    "FULL_OPENCV",
+    "SIMPLE_RADIAL_FISHEYE",
+    "RADIAL_FISHEYE",
+    "THIN_PRISM_FISHEYE",
+)
+
+_THREADS = "None = all cores"
+
+
 @dataclass(frozen=True, kw_only=True)
-class FuseConfig:
+class FeaturesConfig(_Section):
+    """Tie points: SIFT keypoints and descriptors, plus the camera intrinsics prior."""
+
+    SECTION: ClassVar[str] = "features"
+
+    extractor: Extractor = _f(Extractor.PYCOLMAP, "SIFT implementation: pycolmap or opencv")
+    max_image_size_px: int = _f(
+        2000, "largest image side used for extraction (downscaled)", "px", ge=64
+    )
+    max_num_features: int = _f(8192, "most keypoints kept per image", "count", ge=16)
+    root_sift: bool = _f(True, "RootSIFT descriptors (L1 normalise, square root) instead of L2")
+    peak_threshold: float = _f(
+        0.02 / 3, "SIFT DoG peak threshold per octave", "intensity in [0, 1]", gt=0, lt=1
+    )
+    camera_model: str = _f(
+        "SIMPLE_RADIAL", "COLMAP camera model of the cameras created", choices=CAMERA_MODELS
+    )
+    camera_params: tuple[float, ...] | None = _f(
+        None, "known intrinsics in the model's order, of the original images (kept fixed)", "px"
+    )
+    camera_mode: CameraMode = _f(CameraMode.AUTO, "auto (share by size+EXIF), single, per_image")
+    default_focal_factor: float = _f(
+        1.2, "focal length without EXIF, in units of the largest side", "ratio", gt=0
+    )
+    sensor_width_mm: float | None = _f(
+        None, "sensor width for EXIF FocalLength without a 35 mm equivalent", "mm", gt=0
+    )
+    max_image_pixels: int = _f(
+        400_000_000, "larger images are skipped as unreadable", "pixels", ge=1
+    )
+    num_threads: int | None = _f(
+        None, f"extraction worker processes, {_THREADS}", "count", ge=1, hashed=False
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class MatchConfig(_Section):
+    """Descriptor matching and geometric verification (two-view geometries)."""
+
+    SECTION: ClassVar[str] = "match"
+
+    strategy: MatchStrategy = _f(MatchStrategy.EXHAUSTIVE, "exhaustive, sequential or retrieval")
+    max_ratio: float = _f(
+        0.8, "Lowe's ratio test: best / second-best distance", "ratio", gt=0, le=1
+    )
+    max_distance: float = _f(0.7, "largest descriptor distance of a match", "rad", gt=0)
+    cross_check: bool = _f(True, "keep only mutual nearest neighbours")
+    max_num_matches: int = _f(32768, "most matches per image pair", "count", ge=16)
+    guided_matching: bool = _f(False, "rematch guided by the verified epipolar geometry")
+    sequential_overlap: int = _f(
+        10, "sequential: match each image with this many next ones", "count", ge=1
+    )
+    sequential_quadratic_overlap: bool = _f(True, "sequential: also match images 2^k further on")
+    sequential_loop_detection: bool = _f(False, "sequential: add retrieval-based loop closures")
+    retrieval_num_images: int = _f(30, "retrieval: nearest images matched per image", "count", ge=1)
+    retrieval_num_words: int = _f(
+        4096, "retrieval: visual words of the vocabulary built", "count", ge=16
+    )
+    retrieval_max_train_descriptors: int = _f(
+        300_000, "retrieval: descriptors sampled to build the vocabulary", "count", ge=1000
+    )
+    min_num_inliers: int = _f(15, "verified pairs need at least this many inliers", "count", ge=5)
+    max_error_px: float = _f(4.0, "RANSAC inlier threshold of the two-view geometry", "px", gt=0)
+    ransac_confidence: float = _f(0.999, "RANSAC confidence", "probability", gt=0, lt=1)
+    max_ransac_trials: int = _f(10000, "most RANSAC iterations per pair", "count", ge=1)
+    seed: int = _f(0, "random seed of RANSAC and vocabulary building (deterministic runs)", ge=0)
+    num_threads: int | None = _f(None, f"matching threads, {_THREADS}", "count", ge=1, hashed=False)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SfmConfig(_Section):
+    """Orientation: incremental structure from motion (camera poses, intrinsics, points)."""
+
+    SECTION: ClassVar[str] = "sfm"
+
+    engine: SfmEngine = _f(SfmEngine.NATIVE, "native (ours) or pycolmap (the reference)")
+    seed: int = _f(0, "random seed of every RANSAC (deterministic runs)", ge=0)
+    min_num_matches: int = _f(15, "pairs with fewer verified inliers are ignored", "count", ge=5)
+    init_min_num_inliers: int = _f(100, "initial pair: least verified inliers", "count", ge=10)
+    init_min_tri_angle_deg: float = _f(
+        16.0, "initial pair: median triangulation angle", "deg", gt=0, lt=90
+    )
+    init_max_pairs: int = _f(50, "initial pair: candidates tried before relaxing", "count", ge=1)
+    abs_pose_max_error_px: float = _f(
+        12.0, "registration: RANSAC reprojection threshold", "px", gt=0
+    )
+    abs_pose_min_num_inliers: int = _f(30, "registration: least 2D-3D inliers", "count", ge=4)
+    abs_pose_min_inlier_ratio: float = _f(
+        0.25, "registration: least inlier fraction", "fraction", gt=0, le=1
+    )
+    max_reg_trials: int = _f(
+        2, "registration attempts per image between model growths", "count", ge=1
+    )
+    tri_min_angle_deg: float = _f(
+        1.5, "triangulation: least angle between two rays", "deg", ge=0, lt=90
+    )
+    max_reproj_error_px: float = _f(
+        4.0, "observations above this reprojection error drop", "px", gt=0
+    )
+    local_ba_num_images: int = _f(
+        6, "local bundle adjustment: neighbours of a new image", "count", ge=1
+    )
+    global_ba_ratio: float = _f(
+        1.1, "global bundle adjustment when the model grew by this ratio", "ratio", gt=1
+    )
+    ba_max_iterations: int = _f(
+        50, "final bundle adjustment: most solver iterations", "count", ge=1
+    )
+    ba_interim_max_iterations: int = _f(
+        25, "local and intermediate bundle adjustments: most solver iterations", "count", ge=1
+    )
+    intrinsics_min_images: int = _f(
+        3, "refine intrinsics only in models of at least this many images", "count", ge=2
+    )
+    ba_function_tolerance: float = _f(
+        1e-6, "bundle adjustment: stop at this relative cost change", "ratio", gt=0, lt=1
+    )
+    ba_interim_function_tolerance: float = _f(
+        1e-4,
+        "local and intermediate adjustments: stop at this relative cost change",
+        "ratio",
+        gt=0,
+        lt=1,
+    )
+    ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale", "px", gt=0)
+    refine_focal_length: bool = _f(True, "refine focal lengths (unless intrinsics were given)")
+    refine_principal_point: bool = _f(False, "refine principal points")
+    refine_extra_params: bool = _f(True, "refine distortion (unless intrinsics were given)")
+    refine_given_intrinsics: bool = _f(False, "refine intrinsics given to `mvs features` too")
+    min_model_size: int = _f(3, "smaller models are dropped", "images", ge=2)
+    multiple_models: bool = _f(True, "reconstruct disconnected image groups as more models")
+    num_threads: int | None = _f(None, f"solver threads, {_THREADS}", "count", ge=1, hashed=False)
+
+
+@dataclass(frozen=True, kw_only=True)
+class UndistortConfig(_Section):
+    """Undistortion of the registered images into pinhole images for the dense stages."""
+
+    SECTION: ClassVar[str] = "undistort"
+
+    max_image_size_px: int = _f(
+        1000, "largest side of the undistorted images (and depth maps)", "px", ge=32
+    )
+    min_scale: float = _f(
+        0.2, "least scale of the undistorted image against the original", "ratio", gt=0
+    )
+    max_scale: float = _f(
+        2.0, "largest scale of the undistorted image against the original", "ratio", gt=0
+    )
+    blank_pixels: float = _f(
+        0.0, "blank (invalid) pixels allowed at the borders", "fraction", ge=0, le=1
+    )
+    jpeg_quality: int = _f(95, "quality of undistorted JPEG images", "1-100", ge=1, le=100)
+
+    def relations(self) -> list[tuple[bool, str, str]]:
+        return [(self.min_scale <= self.max_scale, "min_scale", "<= max_scale")]
+
+
+@dataclass(frozen=True, kw_only=True)
+class DepthConfig(_Section):
+    """Per-view depth maps: multi-view PatchMatch stereo with slanted planes, then filtering."""
+
+    SECTION: ClassVar[str] = "depth"
+
+    num_sources: int = _f(5, "source views per reference view", "count", ge=1, le=16)
+    min_source_points: int = _f(
+        10, "source views share at least this many sparse points", "count", ge=1
+    )
+    min_tri_angle_deg: float = _f(
+        2.0, "source views: least triangulation angle of a point", "deg", ge=0, lt=180
+    )
+    max_tri_angle_deg: float = _f(
+        60.0, "source views: largest triangulation angle", "deg", gt=0, le=180
+    )
+    best_tri_angle_deg: float = _f(
+        10.0, "source views: angles from here up count fully", "deg", gt=0, le=180
+    )
+    max_scale_ratio: float = _f(
+        2.0, "source views: largest ratio of point depths in the two", "ratio", ge=1
+    )
+    depth_margin: float = _f(
+        0.25, "depth range: sparse depths' 1-99 percentiles widened by this", "fraction", ge=0
+    )
+    seed_from_points: bool = _f(True, "start the pixels of sparse points from their depth")
+    window_radius_px: int = _f(5, "matching window half size", "px", ge=1, le=32)
+    window_step_px: int = _f(2, "matching window: every this many pixels", "px", ge=1)
+    sigma_spatial_px: float = _f(5.0, "bilateral weights: spatial sigma", "px", gt=0)
+    sigma_color: float = _f(0.2, "bilateral weights: intensity sigma", "intensity in [0, 1]", gt=0)
+    top_k: int = _f(3, "cost: mean over the best this many source views", "count", ge=1)
+    num_levels: int = _f(
+        2, "coarse-to-fine pyramid levels (each halves the size)", "count", ge=1, le=5
+    )
+    coarse_iterations: int = _f(3, "PatchMatch iterations at the coarsest level", "count", ge=1)
+    fine_iterations: int = _f(1, "PatchMatch iterations at each finer level", "count", ge=0)
+    coarse_refinements: int = _f(
+        3, "random refinements per pixel and iteration, coarsest level", "count", ge=0, le=4
+    )
+    fine_refinements: int = _f(
+        2, "random refinements per pixel and iteration, finer levels", "count", ge=0, le=4
+    )
+    view_selection: bool = _f(True, "finer levels score on each pixel's best top_k sources only")
+    depth_perturbation: float = _f(
+        0.05, "refinement: depth perturbation, halved each iteration", "fraction", gt=0, lt=1
+    )
+    normal_perturbation: float = _f(
+        0.3, "refinement: normal perturbation, halved each iteration", "rad", gt=0, le=3.2
+    )
+    max_cost: float = _f(0.8, "filter: largest matching cost (1 - NCC) kept", "cost", gt=0, le=2)
+    min_consistent_views: int = _f(
+        2, "filter: least source views agreeing geometrically", "count", ge=0
+    )
+    geom_max_error_px: float = _f(
+        1.0, "filter: largest forward-backward reprojection error", "px", gt=0
+    )
+    geom_max_rel_depth: float = _f(
+        0.01, "filter: largest relative depth disagreement", "fraction", gt=0
+    )
+    min_region_px: int = _f(50, "filter: smaller connected depth regions are removed", "px", ge=0)
+    region_max_rel_step: float = _f(
+        0.02, "filter: neighbours in one region differ less than this", "fraction", gt=0
+    )
+    fill_holes: bool = _f(
+        False, "fill rejected pixels along rows with the farther neighbour (stereo pairs)"
+    )
+    seed: int = _f(0, "random seed of PatchMatch (deterministic runs)", ge=0)
+    num_workers: int | None = _f(
+        None, f"views computed at once (processes), {_THREADS}", "count", ge=1, hashed=False
+    )
+
+    def relations(self) -> list[tuple[bool, str, str]]:
+        return [
+            (self.window_step_px <= self.window_radius_px, "window_step_px", "<= window_radius_px"),
+            (
+                self.min_tri_angle_deg < self.max_tri_angle_deg,
+                "min_tri_angle_deg",
+                "< max_tri_angle_deg",
+            ),
+        ]
+
+
+def _bbox_ok(bbox: tuple[float, ...]) -> bool:
+    return (
+        len(bbox) == 6
+        and all(math.isfinite(v) for v in bbox)
+        and all(bbox[i] < bbox[i + 3] for i in range(3))
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class FuseConfig(_Section):
     """Fusion of the depth maps into a truncated signed distance volume (TSDF)."""
 
-    voxel_size: float = _f(0.0, "voxel edge, model units; 0 = automatic (voxel_factor_px)")
-    voxel_factor_px: float = _f(1.5, "automatic voxel: this many pixel footprints at median depth")
-    trunc_voxels: float = _f(4.0, "truncation distance of the signed distance, voxels")
-    block_resolution: int = _f(8, "voxels along each edge of a hashed block, count")
-    bbox: tuple[float, ...] = _f(
-        (), "region 'xmin,ymin,zmin,xmax,ymax,zmax', model units; empty = from the sparse points"
+    SECTION: ClassVar[str] = "fuse"
+
+    voxel_size: float | None = _f(
+        None, "voxel edge; None = automatic (voxel_factor_px)", "model units", gt=0
     )
-    bbox_percentile: float = _f(1.0, "automatic region: sparse points' p..100-p percentiles, %")
-    bbox_margin: float = _f(0.5, "automatic region: widened by this fraction of its extent")
-    min_confidence: float = _f(0.0, "depths of lower confidence are not integrated, 0..1")
-    max_memory_mb: float = _f(4096.0, "refuse volumes whose estimated peak memory exceeds this, MB")
-    chunk_voxels: int = _f(4_000_000, "voxels updated at once per view (bounds temporaries), count")
-    point_min_weight: float = _f(1.0, "fused.ply: voxels of less total confidence weight left out")
+    voxel_factor_px: float = _f(
+        1.5, "automatic voxel: this many pixel footprints at the median depth", "px", gt=0
+    )
+    trunc_voxels: float = _f(
+        4.0, "truncation distance of the signed distance", "voxels", ge=1, le=64
+    )
+    block_resolution: int = _f(
+        8, "voxels along each edge of a hashed block (4, 8, 16 or 32)", "count", ge=4, le=32
+    )
+    bbox: tuple[float, ...] | None = _f(
+        None,
+        "region 'xmin,ymin,zmin,xmax,ymax,zmax'; None = from the sparse points",
+        "model units",
+    )
+    bbox_percentile: float = _f(
+        1.0, "automatic region: the sparse points' p..100-p percentiles", "%", ge=0, lt=50
+    )
+    bbox_margin: float = _f(
+        0.5, "automatic region: widened by this fraction of its extent", "fraction", ge=0
+    )
+    min_confidence: float = _f(
+        0.0, "depths of lower confidence are not integrated", "confidence in [0, 1]", ge=0, lt=1
+    )
+    max_memory_mb: float = _f(
+        4096.0, "refuse volumes whose estimated peak memory exceeds this", "MB", gt=0, le=1e9
+    )
+    chunk_voxels: int = _f(
+        4_000_000, "voxels updated at once per view (bounds temporaries)", "count", ge=4096
+    )
+    point_min_weight: float = _f(
+        1.0, "fused.ply: voxels of less total confidence weight left out", "weight", ge=0
+    )
     engine: FuseEngine = _f(FuseEngine.TSDF, "tsdf (ours) or colmap (pycolmap's fusion, compared)")
+
+    def relations(self) -> list[tuple[bool, str, str]]:
+        return [
+            (self.block_resolution in (4, 8, 16, 32), "block_resolution", "one of 4, 8, 16, 32"),
+            (
+                self.bbox is None or _bbox_ok(self.bbox),
+                "bbox",
+                "6 numbers xmin,ymin,zmin,xmax,ymax,zmax, min<max",
+            ),
+        ]
 
 
 @dataclass(frozen=True, kw_only=True)
-class MeshConfig:
+class MeshConfig(_Section):
     """Marching cubes on the fused volume, cleanup and export."""
 
-    min_weight: float = _f(0.25, "marching cubes: voxels of less total confidence weight skipped")
-    min_component_fraction: float = _f(
-        0.005, "cleanup: drop components with fewer faces than this fraction of the largest's"
+    SECTION: ClassVar[str] = "mesh"
+
+    min_weight: float = _f(
+        0.25, "marching cubes: voxels of less total confidence weight skipped", "weight", ge=0
     )
-    smooth_iterations: int = _f(0, "Taubin smoothing iterations, 0 = none")
-    target_faces: int = _f(0, "quadric decimation to this many faces, 0 = none")
+    min_component_fraction: float = _f(
+        0.005,
+        "cleanup: drop components with fewer faces than this fraction of the largest's",
+        "fraction",
+        ge=0,
+        le=1,
+    )
+    smooth_iterations: int = _f(0, "Taubin smoothing iterations (0: none)", "count", ge=0, le=1000)
+    target_faces: int | None = _f(
+        None, "quadric decimation to this many faces; None = no decimation", "count", ge=4
+    )
     formats: tuple[MeshFormat, ...] = _f((MeshFormat.PLY,), "files written: ply (always), obj, glb")
 
 
@@ -273,19 +502,132 @@ class PipelineConfig:
 SECTIONS: dict[str, type] = typing.get_type_hints(PipelineConfig)
 
 
+# ---- the declaration, read back --------------------------------------------------------------
+@dataclass(frozen=True)
+class Setting:
+    """One declared setting of a section, as the options, the checks and the docs see it."""
+
+    section: str
+    key: str
+    hint: Any  # the field's type
+    default: Any
+    doc: str
+    unit: str
+    bounds: Bounds | None
+    choices: tuple[str, ...] | None
+    hashed: bool
+
+    @property
+    def optional(self) -> bool:
+        return _is_optional(self.hint)
+
+    @property
+    def base(self) -> Any:
+        """The type without ``| None``."""
+        return _strip_optional(self.hint)
+
+    @property
+    def rule(self) -> str:
+        """The allowed values, in words."""
+        base = self.base
+        if isinstance(base, type) and issubclass(base, enum.Enum):
+            return "one of " + ", ".join(m.value for m in base)
+        if typing.get_origin(base) is tuple:
+            (item,) = {a for a in typing.get_args(base) if a is not Ellipsis}
+            if isinstance(item, type) and issubclass(item, enum.Enum):
+                return "a list of " + ", ".join(m.value for m in item)
+            return "a list of numbers"
+        if base is bool:
+            return "true or false"
+        if self.choices:
+            return "one of " + ", ".join(self.choices)
+        if self.bounds is not None:
+            return self.bounds.describe()
+        return "any value"
+
+
+def _is_optional(hint: Any) -> bool:
+    return typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in (
+        typing.get_args(hint)
+    )
+
+
+def _strip_optional(hint: Any) -> Any:
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return args[0]
+    return hint
+
+
+def settings_of(section_cls: type) -> list[Setting]:
+    """The declared settings of a section class, in declaration order."""
+    hints = typing.get_type_hints(section_cls)
+    out = []
+    for f in dataclasses.fields(section_cls):
+        m = f.metadata
+        out.append(
+            Setting(
+                section_cls.SECTION,
+                f.name,
+                hints[f.name],
+                f.default,
+                m.get("doc", ""),
+                m.get("unit", ""),
+                m.get("bounds"),
+                m.get("choices"),
+                m.get("hashed", True),
+            )
+        )
+    return out
+
+
+def _check_value(s: Setting, value: Any) -> str | None:
+    """The rule ``value`` breaks, or None."""
+    if value is None:
+        return None if s.optional else "set"
+    base = s.base
+    if base is float or base is int:
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"finite and {s.bounds.describe()}" if s.bounds else "finite"
+        if s.bounds is not None and not s.bounds.contains(value):
+            return s.bounds.describe()
+    if typing.get_origin(base) is tuple and any(
+        isinstance(v, float) and not math.isfinite(v) for v in value
+    ):
+        return "a list of finite numbers"
+    if s.choices is not None and value not in s.choices:
+        return "one of " + ", ".join(s.choices)
+    return None
+
+
+def validate_section(section: Any) -> None:
+    """Raise :class:`FieldError` for the first setting (or relation) ``section`` breaks."""
+    name = type(section).SECTION
+    for s in settings_of(type(section)):
+        value = getattr(section, s.key)
+        broken = _check_value(s, value)
+        if broken is not None:
+            raise FieldError(name, s.key, value, broken)
+    for ok, key, rule in section.relations():
+        if not ok:
+            raise FieldError(name, key, getattr(section, key), rule)
+
+
+# ---- loading ---------------------------------------------------------------------------------
 def _coerce(value: Any, hint: Any, where: str) -> Any:
     """Check and convert ``value`` to the type ``hint``; raise ConfigError naming ``where``."""
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if _is_optional(hint):
         if value is None:
             return None
-        return _coerce(value, args[0], where)
+        return _coerce(value, _strip_optional(hint), where)
+    if value is None:
+        raise ConfigError(f"{where}: a value is required (null is not allowed here)")
+    origin = typing.get_origin(hint)
     if origin is tuple:
         if isinstance(value, str):
             value = [v for v in value.replace(" ", "").split(",") if v]
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list of numbers, got {value!r}")
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
         (item,) = {a for a in typing.get_args(hint) if a is not Ellipsis}
         return tuple(_coerce(v, item, where) for v in value)
     if isinstance(hint, type) and issubclass(hint, enum.Enum):
@@ -316,9 +658,21 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     raise TypeError(f"unsupported config type {hint!r} at {where}")
 
 
-def _apply(cfg: PipelineConfig, overrides: dict[str, Any], source: str) -> PipelineConfig:
+Labels = Mapping[tuple[str, str], str]
+
+
+def _apply(
+    cfg: PipelineConfig, overrides: Any, source: str, labels: Labels | None = None
+) -> PipelineConfig:
+    """``cfg`` with ``overrides`` (section -> key -> value) applied and checked. Errors name
+    ``source`` and the key, or the ``labels`` of a (section, key) (the option that set it)."""
     if not isinstance(overrides, dict):
         raise ConfigError(f"{source}: expected a mapping of stage sections, got {overrides!r}")
+    labels = labels or {}
+
+    def where(section: str, key: str) -> str:
+        return labels.get((section, key)) or f"{source}: {section}.{key}"
+
     sections = {}
     for section, values in overrides.items():
         if section not in SECTIONS:
@@ -330,136 +684,20 @@ def _apply(cfg: PipelineConfig, overrides: dict[str, Any], source: str) -> Pipel
             raise ConfigError(f"{source}: section {section!r} must be a mapping")
         cls = SECTIONS[section]
         hints = typing.get_type_hints(cls)
-        current = getattr(cfg, section)
         changes = {}
         for key, value in values.items():
-            if key not in hints:
+            if key not in hints or key == "SECTION":
                 raise ConfigError(f"{source}: unknown key {section}.{key}")
-            changes[key] = _coerce(value, hints[key], f"{source}: {section}.{key}")
-        sections[section] = dataclasses.replace(current, **changes)
-    cfg = dataclasses.replace(cfg, **sections)
-    _validate(cfg, source)
-    return cfg
+            changes[key] = _coerce(value, hints[key], where(section, key))
+        try:
+            sections[section] = dataclasses.replace(getattr(cfg, section), **changes)
+        except FieldError as e:
+            label = labels.get((e.section, e.key))
+            raise ConfigError(e.labelled(label) if label else f"{source}: {e}") from None
+    return dataclasses.replace(cfg, **sections)
 
 
-def _bbox_ok(bbox: tuple[float, ...]) -> bool:
-    if not bbox:
-        return True
-    return (
-        len(bbox) == 6
-        and all(math.isfinite(v) for v in bbox)
-        and all(bbox[i] < bbox[i + 3] for i in range(3))
-    )
-
-
-def _validate(cfg: PipelineConfig, source: str) -> None:
-    f, m, u, d = cfg.features, cfg.match, cfg.undistort, cfg.depth
-    fu, me = cfg.fuse, cfg.mesh
-    checks = [
-        (f.max_image_size_px >= 64, "features.max_image_size_px", f.max_image_size_px, ">= 64"),
-        (f.max_num_features >= 16, "features.max_num_features", f.max_num_features, ">= 16"),
-        (
-            f.camera_model in CAMERA_MODELS,
-            "features.camera_model",
-            f.camera_model,
-            "one of " + ", ".join(CAMERA_MODELS),
-        ),
-        (
-            f.default_focal_factor > 0,
-            "features.default_focal_factor",
-            f.default_focal_factor,
-            "> 0",
-        ),
-        (
-            f.sensor_width_mm is None or f.sensor_width_mm > 0,
-            "features.sensor_width_mm",
-            f.sensor_width_mm,
-            "> 0",
-        ),
-        (f.peak_threshold > 0, "features.peak_threshold", f.peak_threshold, "> 0"),
-        (0 < m.max_ratio <= 1, "match.max_ratio", m.max_ratio, "in (0, 1]"),
-        (m.max_distance > 0, "match.max_distance", m.max_distance, "> 0"),
-        (m.sequential_overlap >= 1, "match.sequential_overlap", m.sequential_overlap, ">= 1"),
-        (m.retrieval_num_images >= 1, "match.retrieval_num_images", m.retrieval_num_images, ">= 1"),
-        (m.retrieval_num_words >= 16, "match.retrieval_num_words", m.retrieval_num_words, ">= 16"),
-        (m.min_num_inliers >= 5, "match.min_num_inliers", m.min_num_inliers, ">= 5"),
-        (m.max_error_px > 0, "match.max_error_px", m.max_error_px, "> 0"),
-        (0 < m.ransac_confidence < 1, "match.ransac_confidence", m.ransac_confidence, "in (0, 1)"),
-        (u.max_image_size_px >= 32, "undistort.max_image_size_px", u.max_image_size_px, ">= 32"),
-        (1 <= u.jpeg_quality <= 100, "undistort.jpeg_quality", u.jpeg_quality, "in 1-100"),
-        (1 <= d.num_sources <= 16, "depth.num_sources", d.num_sources, "in 1-16"),
-        (d.top_k >= 1, "depth.top_k", d.top_k, ">= 1"),
-        (d.window_radius_px >= 1, "depth.window_radius_px", d.window_radius_px, ">= 1"),
-        (
-            1 <= d.window_step_px <= d.window_radius_px,
-            "depth.window_step_px",
-            d.window_step_px,
-            "in 1-window_radius_px",
-        ),
-        (1 <= d.num_levels <= 5, "depth.num_levels", d.num_levels, "in 1-5"),
-        (d.coarse_iterations >= 1, "depth.coarse_iterations", d.coarse_iterations, ">= 1"),
-        (d.fine_iterations >= 0, "depth.fine_iterations", d.fine_iterations, ">= 0"),
-        (0 <= d.coarse_refinements <= 4, "depth.coarse_refinements", d.coarse_refinements, "0-4"),
-        (0 <= d.fine_refinements <= 4, "depth.fine_refinements", d.fine_refinements, "0-4"),
-        (0 < d.max_cost <= 2, "depth.max_cost", d.max_cost, "in (0, 2]"),
-        (d.min_consistent_views >= 0, "depth.min_consistent_views", d.min_consistent_views, ">= 0"),
-        (d.geom_max_error_px > 0, "depth.geom_max_error_px", d.geom_max_error_px, "> 0"),
-        (d.geom_max_rel_depth > 0, "depth.geom_max_rel_depth", d.geom_max_rel_depth, "> 0"),
-        (d.depth_margin >= 0, "depth.depth_margin", d.depth_margin, ">= 0"),
-        (
-            0 <= d.min_tri_angle_deg < d.max_tri_angle_deg,
-            "depth.min_tri_angle_deg",
-            d.min_tri_angle_deg,
-            "in [0, max_tri_angle_deg)",
-        ),
-        (fu.voxel_size >= 0, "fuse.voxel_size", fu.voxel_size, ">= 0 (0 = automatic)"),
-        (fu.voxel_factor_px > 0, "fuse.voxel_factor_px", fu.voxel_factor_px, "> 0"),
-        (fu.trunc_voxels >= 1, "fuse.trunc_voxels", fu.trunc_voxels, ">= 1"),
-        (
-            fu.block_resolution in (4, 8, 16, 32),
-            "fuse.block_resolution",
-            fu.block_resolution,
-            "one of 4, 8, 16, 32",
-        ),
-        (
-            _bbox_ok(fu.bbox),
-            "fuse.bbox",
-            fu.bbox,
-            "6 numbers xmin,ymin,zmin,xmax,ymax,zmax, min<max",
-        ),
-        (0 <= fu.bbox_percentile < 50, "fuse.bbox_percentile", fu.bbox_percentile, "in [0, 50)"),
-        (fu.bbox_margin >= 0, "fuse.bbox_margin", fu.bbox_margin, ">= 0"),
-        (0 <= fu.min_confidence < 1, "fuse.min_confidence", fu.min_confidence, "in [0, 1)"),
-        (fu.max_memory_mb > 0, "fuse.max_memory_mb", fu.max_memory_mb, "> 0"),
-        (fu.chunk_voxels >= 4096, "fuse.chunk_voxels", fu.chunk_voxels, ">= 4096"),
-        (fu.point_min_weight >= 0, "fuse.point_min_weight", fu.point_min_weight, ">= 0"),
-        (me.min_weight >= 0, "mesh.min_weight", me.min_weight, ">= 0"),
-        (
-            0 <= me.min_component_fraction <= 1,
-            "mesh.min_component_fraction",
-            me.min_component_fraction,
-            "in [0, 1]",
-        ),
-        (me.smooth_iterations >= 0, "mesh.smooth_iterations", me.smooth_iterations, ">= 0"),
-        (
-            me.target_faces == 0 or me.target_faces >= 4,
-            "mesh.target_faces",
-            me.target_faces,
-            "0 (none) or >= 4",
-        ),
-    ]
-    for ok, key, value, rule in checks:
-        if not ok:
-            raise ConfigError(f"{source}: {key} = {value!r} must be {rule}")
-
-
-def _read_yaml(path: Path, label: str) -> dict[str, Any]:
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ConfigError(f"{label}: file not found: {path}") from None
-    except OSError as e:
-        raise ConfigError(f"{label}: cannot read {path}: {e.strerror}") from None
+def _read_yaml_text(text: str, label: str, path: Any) -> dict[str, Any]:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
@@ -467,30 +705,46 @@ def _read_yaml(path: Path, label: str) -> dict[str, Any]:
     return data or {}
 
 
-def preset_path(name: str) -> Path:
+def _read_yaml(path: Path, label: str) -> dict[str, Any]:
+    try:
+        text = Path(path).read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{label}: file not found: {path}") from None
+    except OSError as e:
+        raise ConfigError(f"{label}: cannot read {path}: {e.strerror}") from None
+    return _read_yaml_text(text, label, path)
+
+
+def preset_text(name: str) -> str:
+    """The YAML of a preset shipped inside the package (``mvs_cli/presets/<name>.yaml``)."""
     if name not in PRESET_NAMES:
         raise ConfigError(f"--preset: unknown preset {name!r} (known: {', '.join(PRESET_NAMES)})")
-    return PRESETS_DIR / f"{name}.yaml"
+    resource = importlib.resources.files("mvs_cli.presets") / f"{name}.yaml"
+    try:
+        return resource.read_text()
+    except OSError as e:  # a broken installation, not a user's mistake
+        raise RuntimeError(f"preset {name} is missing from the installed package: {e}") from e
 
 
 def load_config(
     preset: str | None = "default",
     config_file: Path | None = None,
     overrides: dict[str, dict[str, Any]] | None = None,
+    labels: Labels | None = None,
 ) -> PipelineConfig:
     """Resolve the configuration: defaults < preset < ``config_file`` < ``overrides`` (flags).
 
     ``overrides`` maps section -> key -> value; None values are ignored (flag not given).
+    ``labels`` name the option each (section, key) of ``overrides`` came from, for messages.
     """
     cfg = PipelineConfig()
     if preset is not None:
-        path = preset_path(preset)
-        cfg = _apply(cfg, _read_yaml(path, "--preset"), str(path))
+        cfg = _apply(cfg, _read_yaml_text(preset_text(preset), "--preset", preset), preset)
     if config_file is not None:
         cfg = _apply(cfg, _read_yaml(Path(config_file), "--config"), str(config_file))
     if overrides:
         given = {s: {k: v for k, v in kv.items() if v is not None} for s, kv in overrides.items()}
-        cfg = _apply(cfg, {s: kv for s, kv in given.items() if kv}, "command-line option")
+        cfg = _apply(cfg, {s: kv for s, kv in given.items() if kv}, "command line", labels)
     return cfg
 
 
@@ -506,14 +760,33 @@ def to_plain(obj: Any) -> Any:
 
 
 def config_hash(section: Any) -> str:
-    """A stable hash of a config section's values."""
-    blob = json.dumps(to_plain(section), sort_keys=True).encode()
+    """A stable hash of the settings of a section that change its outputs."""
+    plain = to_plain(section)
+    if isinstance(section, _Section):
+        plain = {s.key: plain[s.key] for s in settings_of(type(section)) if s.hashed}
+    blob = json.dumps(plain, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def describe(section_cls: type) -> list[tuple[str, Any, str]]:
-    """(key, default, doc) of every field of a section class, for help output."""
-    return [
-        (f.name, to_plain(f.default), f.metadata.get("doc", ""))
-        for f in dataclasses.fields(section_cls)
-    ]
+def describe(section_cls: type) -> list[Setting]:
+    """The settings of a section class, for help output."""
+    return settings_of(section_cls)
+
+
+def pick(target_cls: type, section: Any, **renamed: str) -> Any:
+    """An instance of the dataclass ``target_cls`` whose fields are taken from ``section``'s
+    fields of the same name (``renamed``: target field = section field of another name). The
+    one adapter from a config section to an algorithm's own settings."""
+    names = {f.name for f in dataclasses.fields(target_cls)}
+    values = {
+        n: getattr(section, renamed.get(n, n)) for n in names if hasattr(section, renamed.get(n, n))
+    }
+    missing = names - set(values)
+    required = {
+        f.name
+        for f in dataclasses.fields(target_cls)
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    }
+    if missing & required:
+        raise TypeError(f"{target_cls.__name__}: no setting for {sorted(missing & required)}")
+    return target_cls(**values)

@@ -1,11 +1,17 @@
-"""Exceptions raised by library code. Only ``cli.py`` turns them into messages and exit codes.
+"""Every exception mvs raises on purpose. Only ``cli.py`` turns them into messages and exit
+codes.
 
-Every subclass of :class:`UserInputError` is a user's mistake (bad path, bad option, bad image
-folder): the CLI prints its one-line message and exits with status 2, with no traceback unless
-``-v`` is given.
+Every subclass of :class:`UserInputError` is a user's mistake or a bad input file (bad path,
+bad option, bad image folder, damaged artifact): the CLI prints its one-line message and exits
+with status 2, with no traceback unless ``-v`` is given. The other subclasses of
+:class:`MvsError` are handled where they are raised (an unreadable image is skipped with a
+warning) or name a fault of the program.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
 
 
 class MvsError(Exception):
@@ -16,12 +22,20 @@ class UserInputError(MvsError):
     """Bad input from the user: the CLI reports it in one line and exits with status 2."""
 
 
-class ImageFolderError(UserInputError):
-    """The image folder is missing, empty, or holds fewer than two readable images."""
-
-
+# ---- configuration and the workspace ---------------------------------------------------------
 class ConfigError(UserInputError):
     """A configuration file or option is invalid (unknown key, wrong type, bad value)."""
+
+
+class FieldError(ConfigError):
+    """A setting's value is out of its bounds or set of values."""
+
+    def __init__(self, section: str, key: str, value: Any, rule: str):
+        self.section, self.key, self.value, self.rule = section, key, value, rule
+        super().__init__(f"{section}.{key} = {value!r} must be {rule}")
+
+    def labelled(self, label: str) -> str:
+        return f"{label} = {self.value!r} must be {self.rule}"
 
 
 class WorkspaceError(UserInputError):
@@ -32,5 +46,89 @@ class MissingInputError(UserInputError):
     """A stage's input artifact does not exist yet; the message names the command that makes it."""
 
 
+class DamagedFileError(UserInputError):
+    """An artifact exists but cannot be read or fails its checks; the message names the file
+    and the command that writes it again."""
+
+    def __init__(self, path: Path | str, problem: str, remade_by: str):
+        self.path, self.problem, self.remade_by = Path(path), problem, remade_by
+        super().__init__(f"{path} {problem}: rerun `{remade_by}`")
+
+    def __reduce__(self):  # picklable across process pools
+        return (type(self), (self.path, self.problem, self.remade_by))
+
+
+# ---- inputs ------------------------------------------------------------------------------------
+class ImageFolderError(UserInputError):
+    """The image folder is missing, empty, or holds fewer than two readable images."""
+
+
+class UnreadableImageError(MvsError):
+    """One image cannot be decoded; the caller skips it with a warning."""
+
+    def __init__(self, name: str, reason: str):
+        super().__init__(f"{name}: {reason}")
+        self.name = name
+        self.reason = reason
+
+    def __reduce__(self):  # picklable across the extraction process pool
+        return (type(self), (self.name, self.reason))
+
+
 class SampleSceneError(UserInputError):
     """Unknown sample scene name or unusable output folder."""
+
+
+class KnownPosesError(UserInputError):
+    """The --known-poses model cannot be used with this workspace."""
+
+
+class ModelFileError(UserInputError):
+    """A COLMAP model folder or file cannot be read."""
+
+
+# ---- stages ------------------------------------------------------------------------------------
+class NoInitialPairError(UserInputError):
+    """No image pair is good enough to start a model."""
+
+
+class UndistortError(MissingInputError):
+    """An image of the model cannot be read for undistortion."""
+
+
+class NoDepthViewsError(UserInputError):
+    """No view of the model can get a depth map."""
+
+
+class RegionError(UserInputError):
+    """The fusion region (``--bbox`` or the automatic one) is empty or invalid."""
+
+
+class VolumeTooLargeError(UserInputError):
+    """The volume would need more memory than allowed; the message gives a voxel size that fits."""
+
+
+class VolumeFileError(MvsError):
+    """A saved volume cannot be read (the stage turns it into a DamagedFileError)."""
+
+
+class ColmapArrayError(MvsError, ValueError):
+    """A file is not a COLMAP dense array."""
+
+
+class MeshReadError(UserInputError):
+    """A mesh file cannot be read or holds no triangles."""
+
+
+# ---- evaluation --------------------------------------------------------------------------------
+class GroundTruthError(UserInputError):
+    """Ground truth missing or unreadable."""
+
+
+class ModelMismatchError(UserInputError):
+    """The two models cannot be compared (fewer than two common registered images, or
+    degenerate camera positions)."""
+
+
+class ToleranceError(UserInputError):
+    """A --tau value is neither a positive number nor a positive percentage."""

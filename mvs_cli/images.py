@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from mvs_cli.errors import ImageFolderError
+from mvs_cli.errors import ImageFolderError, UnreadableImageError
 
 log = logging.getLogger(__name__)
 
@@ -33,18 +33,6 @@ _TAG_MODEL = 0x0110
 _IFD_EXIF = 0x8769
 _TAG_FOCAL_MM = 0x920A
 _TAG_FOCAL_35MM = 0xA405
-
-
-class UnreadableImageError(Exception):
-    """One image cannot be decoded; the caller skips it with a warning."""
-
-    def __init__(self, name: str, reason: str):
-        super().__init__(f"{name}: {reason}")
-        self.name = name
-        self.reason = reason
-
-    def __reduce__(self):  # picklable across the extraction process pool
-        return (type(self), (self.name, self.reason))
 
 
 @dataclass(frozen=True)

@@ -1,22 +1,24 @@
-"""The workspace folder: every artifact path, the manifest, and atomic writes.
+"""The workspace folder as a data set: every artifact's path, its typed loader and saver, the
+manifest of stage records, and the resolved configuration.
 
 Layout (see README.md)::
 
-    WS/workspace.json        manifest: per stage config, hashes, outputs, wall time, counts
+    WS/workspace.json        manifest: per stage its settings, fingerprints, outputs, counts
     WS/config.yaml           the resolved configuration, one section per stage
     WS/logs/                 third-party logs (COLMAP's)
-    WS/database.db           COLMAP database
-    WS/sparse/<engine>/<k>/  COLMAP binary models
+    WS/database.db           COLMAP database (tie points, matches, two-view geometries)
+    WS/vocab_tree.bin        vocabulary tree of retrieval matching
+    WS/sparse/<engine>/<k>/  COLMAP binary models, k = 0 the largest
     WS/dense/images/         undistorted images
     WS/dense/sparse/         their PINHOLE model
     WS/dense/stereo/         COLMAP's layout of our depth and normal maps (for its fusion)
-    WS/depth/<image>.npz     per-view depth, normal, confidence, camera (+ preview PNG)
-    WS/depth_raw/            unfiltered PatchMatch results
+    WS/depth/<image>.npz     per-view filtered depth map (mvs_cli.depthmap) + preview PNG
+    WS/depth_raw/            unfiltered PatchMatch results (same schema)
     WS/fused/                TSDF volume (volume.npz, volume.json), fused.ply, colmap_fused.ply
     WS/mesh/mesh.ply         the mesh (+ mesh.obj, mesh.glb on request)
-    WS/report/               report.json and index.html
 
-Stages never build paths themselves: they ask the Workspace.
+Stages never build paths or open files themselves: they ask the Workspace, which is the only
+code that knows where an artifact lives and how it is stored.
 """
 
 from __future__ import annotations
@@ -24,87 +26,27 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import errno
+import hashlib
 import json
 import os
-import shutil
 import tempfile
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
-from mvs_cli.errors import MissingInputError, WorkspaceError
+from mvs_cli import depthmap
+from mvs_cli.atomic import atomic_dir, atomic_path, atomic_write_text
+from mvs_cli.depthmap import DepthMap
+from mvs_cli.errors import DamagedFileError, MissingInputError, VolumeFileError, WorkspaceError
+from mvs_cli.records import StageRecord, record_from_json, record_to_json
 
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2
 
-
-@dataclass
-class StageRecord:
-    """What a finished stage reports to the manifest."""
-
-    stage: str
-    config: dict[str, Any]
-    config_hash: str
-    input_hash: str
-    outputs: list[str]
-    wall_time_s: float
-    counts: dict[str, Any] = field(default_factory=dict)
-    extra: dict[str, Any] = field(default_factory=dict)
-    status: str = "done"
-
-    @property
-    def fingerprint(self) -> str:
-        return f"{self.input_hash}:{self.config_hash}"
-
-
-@contextlib.contextmanager
-def atomic_path(path: Path, keep_suffix: bool = False) -> Iterator[Path]:
-    """Yield a temporary sibling of ``path``; rename it onto ``path`` only on success.
-
-    The temporary file is removed when the block raises, so an interrupted write leaves no
-    half-written artifact and the previous ``path`` (if any) untouched. ``keep_suffix``: the
-    temporary name ends as ``path`` does (for writers that choose the format by suffix).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    suffix = path.suffix if keep_suffix else ".tmp"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        os.replace(tmp_path, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
-        raise
-
-
-@contextlib.contextmanager
-def atomic_dir(path: Path) -> Iterator[Path]:
-    """Yield a temporary sibling folder of ``path``; it replaces ``path`` (and all it held)
-    only on success, so a failed rebuild leaves the previous folder as it was."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
-        yield tmp
-        old = path.parent / f".{path.name}.old"
-        if old.exists():
-            shutil.rmtree(old)
-        if path.exists():
-            os.replace(path, old)
-        os.replace(tmp, path)
-        shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
+__all__ = ["Workspace", "atomic_dir", "atomic_path", "atomic_write_text", "depth_map_files"]
 
 
 def depth_map_files(depth_dir: Path) -> dict[str, Path]:
@@ -119,11 +61,78 @@ def depth_map_files(depth_dir: Path) -> dict[str, Path]:
     return dict(sorted(files.items()))
 
 
+def file_signature(paths: Iterable[Path], root: Path) -> list[tuple[str, int, int] | None]:
+    """(path relative to ``root``, size, mtime) of each file; None for a missing one."""
+    out: list[tuple[str, int, int] | None] = []
+    for p in paths:
+        try:
+            st = Path(p).stat()
+        except FileNotFoundError:
+            out.append(None)
+            continue
+        out.append((Path(p).relative_to(root).as_posix(), st.st_size, st.st_mtime_ns))
+    return out
+
+
+class DenseFolder:
+    """The folder ``WS/dense`` being built by ``mvs undistort`` (a temporary sibling that replaces
+    it on success): where the undistorted images and their model go."""
+
+    def __init__(self, root: Path):
+        self.root = root
+
+    def save_image(self, name: str, rgb: np.ndarray, jpeg_quality: int) -> None:
+        """An undistorted image, in the format of its name's suffix (written with Pillow:
+        OpenCV's PNG writer crashes in a process that loaded pycolmap, the two bundling
+        different zlib builds)."""
+        from PIL import Image
+
+        path = self.root / "images" / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        ext = path.suffix.lower()
+        fmt = Image.registered_extensions().get(ext)
+        if fmt is None:
+            raise WorkspaceError(f"cannot write undistorted image {name}: unknown format {ext!r}")
+        kwargs = {"quality": jpeg_quality} if ext in (".jpg", ".jpeg") else {}
+        with atomic_path(path) as tmp:
+            Image.fromarray(rgb).save(tmp, format=fmt, **kwargs)
+
+    def save_model(self, rec: Any) -> None:
+        out = self.root / "sparse"
+        out.mkdir(parents=True, exist_ok=True)
+        rec.write_binary(str(out))
+
+
+class SparseFolder:
+    """The folder ``WS/sparse/<engine>`` being built by ``mvs sfm`` (replaced on success)."""
+
+    def __init__(self, root: Path):
+        self.root = root
+
+    def save_model(self, k: int, rec: Any) -> None:
+        out = self.root / str(k)
+        out.mkdir()
+        rec.write_binary(str(out))
+
+    def scratch(self, name: str) -> Path:
+        """A folder for a library that writes its own files (removed with the build)."""
+        path = self.root / name
+        path.mkdir()
+        return path
+
+
 class Workspace:
-    """Owns every path of a workspace folder, its manifest and its resolved configuration."""
+    """Owns every path of a workspace folder, how each artifact is read and written, its
+    manifest and its resolved configuration."""
 
     def __init__(self, root: Path | str):
         self.root = Path(root)
+
+    def __repr__(self) -> str:
+        return f"Workspace({str(self.root)!r})"
+
+    def __reduce__(self):  # sent to worker processes
+        return (type(self), (str(self.root),))
 
     # ---- paths -------------------------------------------------------------------------
     @property
@@ -138,8 +147,12 @@ class Workspace:
     def logs_dir(self) -> Path:
         return self.root / "logs"
 
+    def log_path(self, stage: str) -> Path:
+        return self.logs_dir / f"{stage}.log"
+
     @property
     def database_path(self) -> Path:
+        """The COLMAP database; pycolmap's matchers and mapper take its path."""
         return self.root / "database.db"
 
     @property
@@ -152,6 +165,7 @@ class Workspace:
 
     @property
     def dense_dir(self) -> Path:
+        """The undistorted data set, in COLMAP's dense layout (pycolmap's fusion reads it)."""
         return self.root / "dense"
 
     @property
@@ -176,6 +190,10 @@ class Workspace:
         return self.stereo_dir / "normal_maps" / f"{image_name}.geometric.bin"
 
     @property
+    def colmap_fusion_config_path(self) -> Path:
+        return self.stereo_dir / "fusion.cfg"
+
+    @property
     def depth_dir(self) -> Path:
         return self.root / "depth"
 
@@ -190,10 +208,6 @@ class Workspace:
         """The unfiltered PatchMatch result of a view (kept so filtering can be redone); in
         a folder of its own, since image names may hold sub-folders of any name."""
         return self.root / "depth_raw" / f"{image_name}.npz"
-
-    def depth_maps(self) -> dict[str, Path]:
-        """Every filtered depth map of the workspace, by image name."""
-        return depth_map_files(self.depth_dir)
 
     @property
     def fused_dir(self) -> Path:
@@ -222,12 +236,9 @@ class Workspace:
         """``WS/mesh/mesh.<fmt>`` (ply, obj, glb)."""
         return self.mesh_dir / f"mesh.{fmt}"
 
-    @property
-    def report_dir(self) -> Path:
-        return self.root / "report"
-
-    def log_path(self, stage: str) -> Path:
-        return self.logs_dir / f"{stage}.log"
+    def relative(self, path: Path) -> str:
+        """``path`` relative to the workspace (as recorded in the manifest)."""
+        return Path(path).relative_to(self.root).as_posix()
 
     # ---- checks --------------------------------------------------------------------------
     def ensure_writable(self) -> None:
@@ -249,13 +260,15 @@ class Workspace:
                 reason = "permission denied" if e.errno != errno.EROFS else "read-only file system"
             raise WorkspaceError(f"workspace {self.root} is not writable: {reason}") from None
 
-    def require_database(self, for_command: str) -> Path:
-        if not self.database_path.is_file() or self.stage_record("features") is None:
+    def require(self, stage: str, for_command: str, what: str, how: str) -> StageRecord:
+        """The record of ``stage``, or a MissingInputError: "no ``what`` in WS: run ``how``
+        before ``mvs for_command``"."""
+        rec = self.record(stage)
+        if rec is None:
             raise MissingInputError(
-                f"no feature database in {self.root}: run `mvs features IMAGES {self.root}` "
-                f"before `mvs {for_command}`"
+                f"no {what} in {self.root}: run `{how}` before `mvs {for_command}`"
             )
-        return self.database_path
+        return rec
 
     # ---- manifest --------------------------------------------------------------------------
     def load_manifest(self) -> dict[str, Any]:
@@ -264,49 +277,49 @@ class Workspace:
         try:
             data = json.loads(self.manifest_path.read_text())
         except (OSError, json.JSONDecodeError) as e:
-            raise WorkspaceError(f"{self.manifest_path} is unreadable: {e}") from None
+            raise DamagedFileError(
+                self.manifest_path, f"is unreadable ({e})", "mvs run ... --force"
+            ) from None
+        if not isinstance(data, dict) or not isinstance(data.get("stages", {}), dict):
+            raise DamagedFileError(self.manifest_path, "is not a manifest", "mvs run ... --force")
         data.setdefault("stages", {})
         return data
 
-    def stage_record(self, stage: str) -> dict[str, Any] | None:
-        rec = self.load_manifest()["stages"].get(stage)
-        if rec is None or rec.get("status") != "done":
+    def record(self, stage: str) -> StageRecord | None:
+        """The typed record of a finished stage, or None."""
+        entry = self.load_manifest()["stages"].get(stage)
+        if not isinstance(entry, dict) or entry.get("status") != "done":
             return None
-        return rec
+        return record_from_json(stage, entry)
 
-    def fingerprint(self, stage: str) -> str | None:
-        rec = self.stage_record(stage)
-        return None if rec is None else f"{rec['input_hash']}:{rec['config_hash']}"
+    def details(self, stage: str) -> Any:
+        """The typed details of a finished stage's record, or None."""
+        rec = self.record(stage)
+        return None if rec is None else rec.details
 
-    def is_up_to_date(self, stage: str, input_hash: str, config_hash: str) -> bool:
-        """True when the stage last finished with these very inputs and settings, and its
-        outputs are all still there."""
-        rec = self.stage_record(stage)
-        if rec is None:
-            return False
-        if rec.get("input_hash") != input_hash or rec.get("config_hash") != config_hash:
-            return False
-        return all((self.root / p).exists() for p in rec.get("outputs", []))
+    def outputs_present(self, rec: StageRecord) -> bool:
+        return all((self.root / p).exists() for p in rec.outputs)
 
     def write_manifest(self, data: dict[str, Any]) -> None:
+        data["version"] = MANIFEST_VERSION
         atomic_write_text(self.manifest_path, json.dumps(data, indent=2, sort_keys=False) + "\n")
 
-    def record_stage(self, record: StageRecord) -> None:
+    def save_record(self, record: StageRecord) -> None:
+        """Record a finished stage (and its settings in ``WS/config.yaml``)."""
+        if not record.finished_at:
+            now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+            record = replace(record, finished_at=now)
         data = self.load_manifest()
-        entry = {
-            "status": record.status,
-            "config": record.config,
-            "config_hash": record.config_hash,
-            "input_hash": record.input_hash,
-            "outputs": record.outputs,
-            "wall_time_s": round(record.wall_time_s, 3),
-            "counts": record.counts,
-            "finished_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-            **record.extra,
-        }
-        data["stages"][record.stage] = entry
+        data["stages"][record.stage] = record_to_json(record)
         self.write_manifest(data)
         self.save_config_section(record.stage, record.config)
+
+    def update_details(self, stage: str, **changes: Any) -> None:
+        """Change fields of a finished stage's details (``mvs sfm --check`` adds its result)."""
+        rec = self.record(stage)
+        if rec is None:
+            raise MissingInputError(f"no {stage} record in {self.root} to update")
+        self.save_record(replace(rec, details=replace(rec.details, **changes)))
 
     def invalidate(self, *stages: str) -> None:
         """Forget stages whose inputs were just replaced (their outputs are now stale)."""
@@ -319,17 +332,286 @@ class Workspace:
             self.write_manifest(data)
 
     def save_config_section(self, section: str, values: dict[str, Any]) -> None:
+        if section not in ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh"):
+            return
         cfg: dict[str, Any] = {}
         if self.config_path.is_file():
             with contextlib.suppress(yaml.YAMLError, OSError):
                 cfg = yaml.safe_load(self.config_path.read_text()) or {}
+        if not isinstance(cfg, dict):
+            cfg = {}
         cfg[section] = values
         atomic_write_text(self.config_path, yaml.safe_dump(cfg, sort_keys=False))
 
-    # ---- database copies ------------------------------------------------------------------
+    # ---- database --------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def new_database(self) -> Iterator[Path]:
+        """Yield the path of an empty database to build; it replaces the database on success."""
+        with atomic_path(self.database_path) as tmp:
+            tmp.unlink()  # pycolmap creates the file itself
+            yield tmp
+
     @contextlib.contextmanager
     def updating_database(self) -> Iterator[Path]:
         """Yield a working copy of the database; it replaces the database only on success."""
+        import shutil
+
         with atomic_path(self.database_path) as tmp:
             shutil.copyfile(self.database_path, tmp)
             yield tmp
+
+    @contextlib.contextmanager
+    def new_vocab_tree(self) -> Iterator[Path]:
+        with atomic_path(self.vocab_tree_path) as tmp:
+            yield tmp
+
+    # ---- sparse models ---------------------------------------------------------------------
+    @contextlib.contextmanager
+    def replacing_sparse(self, engine: str) -> Iterator[SparseFolder]:
+        """The models of ``engine`` built in a temporary folder that replaces
+        ``WS/sparse/<engine>`` (and every model in it) only on success."""
+        with atomic_dir(self.sparse_dir(engine, 0).parent) as tmp:
+            yield SparseFolder(tmp)
+
+    def load_sparse_model(self, engine: str, k: int = 0) -> Any:
+        """Model ``k`` of ``engine`` (a pycolmap.Reconstruction)."""
+        from mvs_cli.colmap_model import load_model
+        from mvs_cli.errors import ModelFileError
+
+        try:
+            return load_model(self.sparse_dir(engine, k))
+        except ModelFileError as e:
+            raise DamagedFileError(
+                self.sparse_dir(engine, k), f"is unusable ({e})", "mvs sfm"
+            ) from None
+
+    def sfm_model_dir(self, for_command: str) -> Path:
+        """The largest model of the last ``mvs sfm`` run, or a MissingInputError naming the fix."""
+        rec = self.record("sfm")
+        model = None if rec is None else self.sparse_dir(rec.details.engine, 0)
+        if model is None or not (model / "images.bin").is_file():
+            raise MissingInputError(
+                f"no oriented model in {self.root}: run `mvs sfm {self.root}` before "
+                f"`mvs {for_command}`"
+            )
+        return model
+
+    def load_sfm_model(self, for_command: str) -> tuple[Path, Any]:
+        """(folder, pycolmap.Reconstruction) of the largest model of the last ``mvs sfm``."""
+        import pycolmap
+
+        folder = self.sfm_model_dir(for_command)
+        try:
+            return folder, pycolmap.Reconstruction(str(folder))
+        except Exception as e:  # pycolmap raises ValueError / RuntimeError on bad files
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise DamagedFileError(folder, f"cannot be read ({first})", "mvs sfm --force") from None
+
+    def model_signature(self, folder: Path) -> list[Any]:
+        return file_signature(sorted(Path(folder).glob("*.bin")), self.root)
+
+    # ---- undistorted images and their model --------------------------------------------------
+    @contextlib.contextmanager
+    def replacing_dense(self) -> Iterator[DenseFolder]:
+        """``WS/dense`` built in a temporary folder that replaces it (and the stereo layout in
+        it) only on success: the depth maps of old images do not belong to new ones."""
+        with atomic_dir(self.dense_dir) as tmp:
+            yield DenseFolder(tmp)
+
+    def load_dense_model(self, for_command: str) -> Any:
+        """The PINHOLE model of the undistorted images (pycolmap.Reconstruction)."""
+        import pycolmap
+
+        if not self.dense_sparse_dir.is_dir():
+            raise MissingInputError(
+                f"no undistorted images in {self.root}: run `mvs undistort {self.root}` before "
+                f"`mvs {for_command}`"
+            )
+        try:
+            return pycolmap.Reconstruction(str(self.dense_sparse_dir))
+        except Exception as e:
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise DamagedFileError(
+                self.dense_sparse_dir, f"cannot be read ({first})", f"mvs undistort {self.root}"
+            ) from None
+
+    def dense_sparse_points(self) -> np.ndarray | None:
+        """(N, 3) points of the undistorted model, None when there is no model."""
+        if not (self.dense_sparse_dir / "points3D.bin").is_file():
+            return None
+        rec = self.load_dense_model("fuse")
+        # pycolmap exposes points one by one; this copies their coordinates out once.
+        return np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+
+    def undistorted_image_path(self, name: str) -> Path:
+        return self.dense_images_dir / name
+
+    def undistorted_image_digest(self, name: str) -> str:
+        """Hash of an undistorted image's bytes (its content, not its file time: copies of a
+        workspace and reruns of `mvs undistort` that write the same pixels keep their maps)."""
+        path = self.undistorted_image_path(name)
+        try:
+            return hashlib.sha1(path.read_bytes()).hexdigest()
+        except FileNotFoundError:
+            raise MissingInputError(
+                f"undistorted image {path} is missing: rerun `mvs undistort {self.root}`"
+            ) from None
+
+    def save_undistorted_copy(self, source: Path, name: str) -> None:
+        """An image that needs no undistortion (a ground truth's pinhole image), copied in."""
+        import shutil
+
+        with atomic_path(self.undistorted_image_path(name)) as tmp:
+            shutil.copyfile(source, tmp)
+
+    def load_undistorted_gray(self, name: str) -> np.ndarray:
+        """An undistorted image as float32 gray in [0, 1]."""
+        import cv2
+
+        path = self.undistorted_image_path(name)
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise MissingInputError(
+                f"cannot read undistorted image {path}: rerun `mvs undistort {self.root}`"
+            )
+        return img.astype(np.float32) / 255.0
+
+    def load_undistorted_rgb(self, name: str, shape: tuple[int, int]) -> np.ndarray | None:
+        """An undistorted image as RGB uint8 of ``shape`` (H, W), resized when it differs;
+        None when it is missing."""
+        from PIL import Image
+
+        path = self.undistorted_image_path(name)
+        if not path.is_file():
+            return None
+        with Image.open(path) as im:
+            rgb = im.convert("RGB")
+            if rgb.size != (shape[1], shape[0]):
+                rgb = rgb.resize((shape[1], shape[0]), Image.BILINEAR)
+            return np.asarray(rgb)
+
+    # ---- depth maps ---------------------------------------------------------------------
+    def _depth_file(self, name: str, raw: bool) -> Path:
+        return self.depth_raw_path(name) if raw else self.depth_path(name)
+
+    def depth_maps(self, names: Iterable[str] | None = None) -> dict[str, Path]:
+        """The filtered depth maps of the workspace by image name (those of ``names`` only,
+        when given)."""
+        files = depth_map_files(self.depth_dir)
+        if names is not None:
+            wanted = set(names)
+            files = {n: p for n, p in files.items() if n in wanted}
+        return files
+
+    def load_depth_map(self, name: str, raw: bool = False) -> DepthMap:
+        """A view's depth map; DamagedFileError naming the file when it is missing or bad."""
+        return depthmap.load_npz(self._depth_file(name, raw), f"mvs depth {self.root}", name)
+
+    def depth_fingerprint(self, name: str, raw: bool = False) -> str | None:
+        """The fingerprint stored in a view's depth map; None when missing or damaged."""
+        return depthmap.read_fingerprint(self._depth_file(name, raw))
+
+    def save_depth_map(self, dm: DepthMap, raw: bool = False) -> None:
+        """Raw maps are stored uncompressed: written once, read by every view they serve."""
+        with atomic_path(self._depth_file(dm.name, raw)) as tmp:
+            depthmap.save_npz(tmp, dm, compress=not raw)
+
+    def save_depth_preview(self, name: str, rgb: np.ndarray) -> None:
+        from PIL import Image
+
+        with atomic_path(self.depth_preview_path(name)) as tmp:
+            Image.fromarray(rgb).save(tmp, format="PNG")
+
+    def save_colmap_depth(self, name: str, depth: np.ndarray, normal: np.ndarray) -> None:
+        """A view's maps in COLMAP's layout (``WS/dense/stereo``), for pycolmap's fusion."""
+        from mvs_cli.dense.colmap_io import write_colmap_array
+
+        write_colmap_array(self.colmap_depth_path(name), depth)
+        write_colmap_array(self.colmap_normal_path(name), normal)
+
+    def remove_depth_view(self, name: str) -> None:
+        """Every depth file of a view that is no view any more."""
+        for path in (
+            self.depth_path(name),
+            self.depth_preview_path(name),
+            self.colmap_depth_path(name),
+            self.colmap_normal_path(name),
+        ):
+            path.unlink(missing_ok=True)
+
+    def save_colmap_stereo_configs(self, sources: dict[str, list[str]]) -> None:
+        """fusion.cfg (the views to fuse) and patch-match.cfg (their sources), as COLMAP's."""
+        self.stereo_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.colmap_fusion_config_path, "".join(f"{n}\n" for n in sources))
+        atomic_write_text(
+            self.stereo_dir / "patch-match.cfg",
+            "".join(f"{n}\n{', '.join(s)}\n" for n, s in sources.items()),
+        )
+
+    def depth_signature(self, names: Iterable[str]) -> list[Any]:
+        """Size and time of each view's depth map and undistorted image, and of the model's
+        points: what fusion reads."""
+        names = list(names)
+        return [
+            file_signature([self.depth_path(n) for n in names], self.root),
+            [
+                s
+                for s in file_signature([self.undistorted_image_path(n) for n in names], self.root)
+                if s
+            ],
+            file_signature([self.dense_sparse_dir / "points3D.bin"], self.root)[0],
+        ]
+
+    # ---- fusion and mesh ---------------------------------------------------------------------
+    def save_volume(self, volume: Any) -> list[Path]:
+        """The TSDF volume (``fusion.volume.TsdfVolume``); returns its files."""
+        self.fused_dir.mkdir(parents=True, exist_ok=True)
+        volume.save(self.fused_dir)
+        from mvs_cli.fusion.volume import SPEC_FILE, VOLUME_FILE
+
+        return [self.fused_dir / VOLUME_FILE, self.fused_dir / SPEC_FILE]
+
+    def volume_signature(self) -> list[Any]:
+        from mvs_cli.fusion.volume import SPEC_FILE, VOLUME_FILE
+
+        return file_signature([self.fused_dir / VOLUME_FILE, self.fused_dir / SPEC_FILE], self.root)
+
+    def load_volume(self) -> Any:
+        from mvs_cli.fusion.volume import TsdfVolume
+
+        try:
+            return TsdfVolume.load(self.fused_dir)
+        except VolumeFileError as e:
+            raise DamagedFileError(
+                self.fused_dir, f"holds no usable volume ({e})", f"mvs fuse {self.root} --force"
+            ) from None
+
+    def save_point_cloud(self, xyz: np.ndarray, rgb: np.ndarray) -> Path:
+        """The coloured surface points of the volume (binary PLY)."""
+        import trimesh
+
+        cloud = trimesh.PointCloud(xyz, colors=rgb)
+        with atomic_path(self.fused_cloud_path, keep_suffix=True) as tmp:
+            cloud.export(tmp, file_type="ply")
+        return self.fused_cloud_path
+
+    @contextlib.contextmanager
+    def new_colmap_fused(self) -> Iterator[Path]:
+        """A temporary path for pycolmap's fused cloud; it becomes ``colmap_fused.ply``."""
+        with atomic_path(self.colmap_fused_path, keep_suffix=True) as tmp:
+            yield tmp
+
+    def load_points(self, path: Path) -> np.ndarray:
+        """(N, 3) vertices of a point cloud of the workspace (PLY)."""
+        import trimesh
+
+        cloud = trimesh.load(path, process=False)
+        return np.asarray(getattr(cloud, "vertices", np.zeros((0, 3))), dtype=np.float64)
+
+    def save_mesh(self, mesh: Any, fmt: str) -> Path:
+        """``WS/mesh/mesh.<fmt>`` (a trimesh mesh; ply, obj or glb)."""
+        from mvs_cli.fusion.meshing import export_mesh
+
+        path = self.mesh_export_path(fmt)
+        export_mesh(mesh, path)
+        return path

@@ -30,7 +30,14 @@ def test_help_lists_commands_with_descriptions():
         assert len(line.split(None, 1)[1]) > 10 and "..." not in line
 
 
-SMALL = ("--preset", "fast", "--max-image-size", "400", "--max-features", "1500")
+SMALL = (
+    "--preset",
+    "fast",
+    "--features-max-image-size-px",
+    "400",
+    "--max-num-features",
+    "1500",
+)
 
 
 def test_run_the_pipeline(tmp_path: Path, still_life: Path):
@@ -115,7 +122,7 @@ def test_large_image_is_downscaled(tmp_path: Path, images: Path):
 
     big = cv2.resize(planar_views(1, (400, 300))[0], (4000, 3000))
     cv2.imwrite(str(images / "big.jpg"), big)
-    res = invoke("features", images, tmp_path / "ws", "--max-image-size", "800")
+    res = invoke("features", images, tmp_path / "ws", "--max-image-size-px", "800")
     assert res.exit_code == 0 and "images 3" in res.output
 
 
@@ -140,13 +147,15 @@ def test_bad_options_name_the_option(tmp_path: Path, images: Path):
     )
     assert res.exit_code == 2 and "--camera-params: PINHOLE takes 4 values" in error_line(res)
     res = invoke("features", images, tmp_path / "ws", "--camera-params", "a,b")
-    assert res.exit_code == 2 and "features.camera_params" in error_line(res)
+    assert res.exit_code == 2 and "--camera-params: expected a number" in error_line(res)
     bad = tmp_path / "bad.yaml"
     bad.write_text("features:\n  max_featurs: 3\n")
     res = invoke("features", images, tmp_path / "ws", "--config", bad)
     assert res.exit_code == 2 and "bad.yaml: unknown key features.max_featurs" in error_line(res)
-    res = invoke("features", images, tmp_path / "ws", "--max-features", "3")
-    assert res.exit_code == 2 and "--max-features" in res.stderr
+    res = invoke("features", images, tmp_path / "ws", "--max-num-features", "3")
+    assert error_line(res) == "mvs: error: --max-num-features = 3 must be >= 16"
+    res = invoke("run", images, tmp_path / "ws", "--depth-seed", "-1")
+    assert error_line(res) == "mvs: error: --depth-seed = -1 must be >= 0"
 
 
 def test_match_without_features(tmp_path: Path):
@@ -178,4 +187,58 @@ def test_config_command(tmp_path: Path):
     res = invoke("config", "--preset", "high")
     assert res.exit_code == 0 and "max_image_size_px: 3200" in res.output
     res = invoke("config", "--docs")
-    assert "max_image_size_px = 2000: largest image side" in res.output
+    assert "max_image_size_px = 2000 [px]: largest image side" in res.output
+    assert "ba_max_iterations = 50 [count]: " in res.output and "; >= 1" in res.output
+
+
+def _option_names(command) -> set[str]:
+    opts = [o for p in command.params for o in [*p.opts, *getattr(p, "secondary_opts", [])]]
+    return {o for o in opts if o.startswith("--")}
+
+
+COMMON_OPTIONS = {"--preset", "--config", "--force", "--help"}
+EXTRA_OPTIONS = {
+    "features": set(),
+    "match": set(),
+    "sfm": {"--known-poses", "--check"},
+    "undistort": set(),
+    "depth": {"--image"},
+    "fuse": set(),
+    "mesh": set(),
+}
+
+
+@pytest.mark.parametrize("stage", list(EXTRA_OPTIONS))
+def test_every_setting_has_an_option_and_every_option_a_setting(stage):
+    """A stage command's options are its section's keys (dashes for underscores), its own
+    extras and the common ones; booleans also have --no-<key>."""
+    from mvs_cli.config import SECTIONS, settings_of
+
+    settings = settings_of(SECTIONS[stage])
+    want = {"--" + s.key.replace("_", "-") for s in settings}
+    want |= {"--no-" + s.key.replace("_", "-") for s in settings if s.base is bool}
+    got = _option_names(cli.commands[stage]) - COMMON_OPTIONS - {"-h"}
+    assert got == want | EXTRA_OPTIONS[stage]
+    help_text = invoke(stage, "--help").output
+    for s in settings:  # each option's help gives the unit and the default
+        assert s.doc.split()[0] in help_text
+    assert "default" in help_text
+
+
+def test_run_has_every_setting_of_every_stage():
+    from mvs_cli.cli import RUN_STAGES
+    from mvs_cli.config import SECTIONS, settings_of
+    from mvs_cli.pipeline import STAGE_NAMES
+
+    assert RUN_STAGES == STAGE_NAMES
+    keys = [s for st in RUN_STAGES for s in settings_of(SECTIONS[st])]
+    shared = {s.key for s in keys if sum(t.key == s.key for t in keys) > 1}
+    assert {"seed", "engine", "max_image_size_px", "num_threads"} <= shared
+    want = set()
+    for s in keys:
+        name = (f"{s.section}_{s.key}" if s.key in shared else s.key).replace("_", "-")
+        want.add("--" + name)
+        if s.base is bool:
+            want.add("--no-" + name)
+    got = _option_names(cli.commands["run"]) - COMMON_OPTIONS - {"-h", "--until"}
+    assert got == want

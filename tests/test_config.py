@@ -6,22 +6,106 @@ import yaml
 
 from mvs_cli.config import (
     PRESET_NAMES,
+    SECTIONS,
     CameraMode,
-    FeaturesConfig,
     MatchStrategy,
-    PipelineConfig,
     config_hash,
     describe,
     load_config,
+    preset_text,
     to_plain,
 )
 from mvs_cli.errors import ConfigError
 
 
-def test_defaults_are_documented_with_units():
-    for section in (FeaturesConfig, type(PipelineConfig().match)):
-        for key, _default, doc in describe(section):
-            assert doc, f"{section.__name__}.{key} has no doc"
+def test_every_setting_declares_doc_unit_and_allowed_values():
+    """Each field of every section has a doc; every number a unit and bounds (or a set of
+    values); enums, booleans and lists are checked by their type."""
+    import enum
+    import typing
+
+    for section, cls in SECTIONS.items():
+        settings = describe(cls)
+        assert settings, section
+        for s in settings:
+            where = f"{section}.{s.key}"
+            assert s.section == section and s.doc, where
+            base = s.base
+            if base in (int, float):
+                assert s.unit or s.key == "seed", f"{where} has no unit"
+                assert s.bounds is not None, f"{where} has no bounds"
+            elif base is str:
+                assert s.choices, f"{where} has no set of values"
+            else:
+                assert (
+                    base is bool
+                    or typing.get_origin(base) is tuple
+                    or (isinstance(base, type) and issubclass(base, enum.Enum))
+                ), where
+            # the default itself is allowed (a section of defaults validates)
+        cls()
+
+
+@pytest.mark.parametrize(
+    "section, key, bad, rule",
+    [
+        ("sfm", "ba_max_iterations", 0, ">= 1"),
+        ("depth", "num_workers", -7, ">= 1"),
+        ("match", "max_num_matches", -1, ">= 16"),
+        ("fuse", "max_memory_mb", float("inf"), "finite"),
+        ("fuse", "voxel_size", 0.0, "> 0"),
+        ("undistort", "min_scale", 5.0, "<= max_scale"),
+        ("depth", "window_step_px", 9, "<= window_radius_px"),
+        ("fuse", "block_resolution", 12, "one of 4, 8, 16, 32"),
+        ("mesh", "target_faces", 2, ">= 4"),
+        ("features", "camera_model", "FISHEYE", "one of SIMPLE_PINHOLE"),
+    ],
+)
+def test_out_of_range_settings_are_refused_naming_key_and_rule(section, key, bad, rule):
+    with pytest.raises(ConfigError) as e:
+        load_config(overrides={section: {key: bad}})
+    assert f"{section}.{key} = " in str(e.value) and rule in str(e.value)
+
+
+def test_none_means_not_set():
+    cfg = load_config()
+    assert cfg.fuse.voxel_size is None and cfg.fuse.bbox is None
+    assert cfg.mesh.target_faces is None and cfg.depth.num_workers is None
+    assert cfg.features.num_threads is None and cfg.sfm.num_threads is None
+    # and a YAML null sets it back
+    assert load_config(overrides={"fuse": {"voxel_size": 0.01}}).fuse.voxel_size == 0.01
+
+
+def test_worker_counts_do_not_change_the_hash():
+    a = load_config().depth
+    b = load_config(overrides={"depth": {"num_workers": 1}}).depth
+    c = load_config(overrides={"depth": {"seed": 1}}).depth
+    assert config_hash(a) == config_hash(b) != config_hash(c)
+
+
+def test_option_labels_name_the_flag():
+    with pytest.raises(ConfigError, match=r"^--max-ratio = 1.5 must be in \(0, 1\]$"):
+        load_config(
+            overrides={"match": {"max_ratio": 1.5}}, labels={("match", "max_ratio"): "--max-ratio"}
+        )
+    with pytest.raises(ConfigError, match=r"^--seed: expected an integer"):
+        load_config(overrides={"sfm": {"seed": "x"}}, labels={("sfm", "seed"): "--seed"})
+
+
+def test_pick_builds_algorithm_settings_from_a_section():
+    from mvs_cli.dense.filtering import FilterSettings
+    from mvs_cli.dense.patchmatch import PatchMatchParams
+    from mvs_cli.stages.depth import filter_settings, patchmatch_params
+
+    cfg = load_config(overrides={"depth": {"geom_max_error_px": 2.5, "coarse_refinements": 1}})
+    fs = filter_settings(cfg.depth)
+    assert isinstance(fs, FilterSettings) and fs.max_error_px == 2.5
+    assert fs.max_rel_depth == cfg.depth.geom_max_rel_depth
+    pm = patchmatch_params(cfg.depth)
+    assert pm.coarse_refinements == 1 and pm.window_radius_px == cfg.depth.window_radius_px
+    # the kernels' own defaults are the config's defaults
+    assert patchmatch_params(load_config(None).depth) == PatchMatchParams()
+    assert filter_settings(load_config(None).depth) == FilterSettings()
 
 
 def test_configs_are_frozen():
@@ -32,8 +116,13 @@ def test_configs_are_frozen():
 
 @pytest.mark.parametrize("name", PRESET_NAMES)
 def test_presets_load_and_hold_only_known_keys(name):
+    text = preset_text(name)
+    data = yaml.safe_load(text) or {}
+    assert set(data) <= set(SECTIONS)
     cfg = load_config(name)
-    assert isinstance(cfg, PipelineConfig)
+    for section, values in data.items():
+        for key, value in (values or {}).items():
+            assert to_plain(getattr(getattr(cfg, section), key)) == value, (name, section, key)
 
 
 def test_fast_preset_overrides_defaults():
@@ -98,7 +187,7 @@ def test_types_are_coerced():
     assert cfg.features.camera_params == (500.0, 500.0, 320.0, 240.0)
     assert cfg.features.camera_mode is CameraMode.PER_IMAGE
     assert cfg.match.strategy is MatchStrategy.RETRIEVAL
-    assert isinstance(cfg.match.max_ratio, float)
+    assert type(cfg.match.max_ratio) is float and cfg.match.max_ratio == 1.0
 
 
 def test_hash_changes_with_settings():

@@ -9,8 +9,9 @@ import pytest
 
 from mvs_cli.dense import patchmatch as pm
 from mvs_cli.dense.colmap_io import ColmapArrayError, read_colmap_array, write_colmap_array
-from mvs_cli.dense.filtering import DepthView, consistent_views, remove_small_regions
-from mvs_cli.stages.undistort import undistort_maps, undistort_points, undistorted_camera
+from mvs_cli.dense.filtering import consistent_views, remove_small_regions
+from mvs_cli.dense.undistort import undistort_maps, undistort_points, undistorted_camera
+from mvs_cli.depthmap import DepthMap
 
 W, H = 160, 120
 K = np.array([[150.0, 0, W / 2], [0, 150.0, H / 2], [0, 0, 1]])
@@ -168,12 +169,12 @@ def test_colmap_array_round_trip_and_layout(tmp_path):
 def test_consistency_counts_agreeing_sources():
     ref, z, srcs, poses, P_ref, P_srcs = _two_views("plane")
     z_srcs = [render(P, "plane")[1] for P in P_srcs]
-    ref_view = DepthView(z, K, P_ref)
-    good = [DepthView(d, K, P) for d, P in zip(z_srcs, P_srcs, strict=True)]
+    ref_view = DepthMap("ref", z, K, P_ref)
+    good = [DepthMap("src", d, K, P) for d, P in zip(z_srcs, P_srcs, strict=True)]
     count = consistent_views(ref_view, good, 1.0, 0.01)
     inner = count[10:-10, 10:-10]
     assert (inner == 2).mean() > 0.95
-    bad = [DepthView(d * 1.05, K, P) for d, P in zip(z_srcs, P_srcs, strict=True)]
+    bad = [DepthMap("src", d * 1.05, K, P) for d, P in zip(z_srcs, P_srcs, strict=True)]
     assert consistent_views(ref_view, bad, 1.0, 0.01).max() == 0
 
 

@@ -15,10 +15,9 @@ from click.testing import CliRunner
 from mvs_cli.cli import cli
 from mvs_cli.config import load_config
 from mvs_cli.dense.colmap_io import read_colmap_array
-from mvs_cli.dense_eval import evaluate_workspace, summarise
-from mvs_cli.errors import MissingInputError
+from mvs_cli.errors import MissingInputError, NoDepthViewsError
+from mvs_cli.eval.depth import evaluate_workspace, summarise
 from mvs_cli.stages import depth, sfm, undistort
-from mvs_cli.stages.depth import NoDepthViewsError
 from mvs_cli.workspace import Workspace
 
 from conftest import dataset
@@ -135,10 +134,10 @@ def test_cli_depth_eval_reports_means(dense_ws: Workspace, still_life: Path):
 
 @pytest.mark.real
 def test_middlebury_pair_beats_a_bound(tmp_path: Path):
-    from mvs_cli.stages import stereo_eval
+    from mvs_cli.eval import stereo
 
     data = dataset("middlebury_stereo_2014_trainingQ")
-    (result,) = stereo_eval.run(data, tmp_path, load_config(), scenes=["Adirondack"])
+    (result,) = stereo.evaluate(data, tmp_path, load_config(), scenes=["Adirondack"])
     # OpenCV's StereoSGBM gives 0.224 / 0.158 here (missing counted bad); we gave 0.09.
     assert result.bad2_all < 0.15, result
     assert result.bad2_nonocc < 0.12, result

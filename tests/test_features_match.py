@@ -11,8 +11,8 @@ import pytest
 from mvs_cli.config import Extractor, MatchStrategy, load_config
 from mvs_cli.database import open_database, verified_pairs
 from mvs_cli.errors import ImageFolderError
+from mvs_cli.sift import descriptors_to_u8, root_sift
 from mvs_cli.stages import features, match
-from mvs_cli.stages.features import descriptors_to_u8, root_sift
 from mvs_cli.workspace import Workspace
 
 from conftest import planar_views, write_views
@@ -148,7 +148,7 @@ def test_failed_rerun_keeps_the_database(tmp_path: Path, matched_ws):
     with pytest.raises(ImageFolderError):
         features.run(empty, ws, CFG.features)
     assert ws.database_path.read_bytes() == before
-    assert ws.stage_record("match") is not None
+    assert ws.record("match") is not None
 
 
 def test_undecodable_images_leave_too_few(tmp_path: Path):

@@ -15,9 +15,9 @@ from click.testing import CliRunner
 from mvs_cli.cli import cli
 from mvs_cli.config import load_config
 from mvs_cli.errors import MissingInputError
+from mvs_cli.eval.mesh import evaluate_mesh, parse_tau
 from mvs_cli.fusion.plan import BlockGrid, Region, VolumeTooLargeError
 from mvs_cli.fusion.volume import TsdfVolume, _local_voxels
-from mvs_cli.mesh_eval import evaluate_mesh, parse_tau
 from mvs_cli.stages import fuse, mesh
 from mvs_cli.workspace import Workspace
 
@@ -70,8 +70,8 @@ def test_sphere_surface_within_half_a_voxel(sphere_ws: Workspace):
 
 
 def test_sphere_mesh_is_closed_and_coloured(sphere_ws: Workspace):
-    rec = sphere_ws.stage_record("mesh")
-    assert rec["counts"]["watertight"] is True and rec["counts"]["components"] == 1
+    rec = sphere_ws.record("mesh")
+    assert rec.counts["watertight"] is True and rec.counts["components"] == 1
     m = trimesh.load(sphere_ws.mesh_path)
     assert m.is_watertight
     assert abs(m.volume - 4 / 3 * np.pi) / (4 / 3 * np.pi) < 0.01
@@ -92,16 +92,16 @@ def test_exports_read_back(sphere_ws: Workspace):
 def test_fused_points_lie_on_the_sphere(sphere_ws: Workspace):
     cloud = trimesh.load(sphere_ws.fused_cloud_path)
     r = np.linalg.norm(cloud.vertices, axis=1)
-    voxel = sphere_ws.stage_record("fuse")["counts"]["voxel_size"]
+    voxel = sphere_ws.record("fuse").counts["voxel_size"]
     assert len(r) > 5000 and np.percentile(np.abs(r - 1), 99) < 0.5 * voxel
 
 
 def test_mesh_reruns_from_the_saved_volume(sphere_ws: Workspace):
-    before = sphere_ws.stage_record("fuse")["finished_at"]
+    before = sphere_ws.record("fuse").finished_at
     assert mesh.run(sphere_ws, dataclasses.replace(CFG.mesh, formats=("ply", "obj", "glb"))).skipped
     res = mesh.run(sphere_ws, dataclasses.replace(CFG.mesh, target_faces=2000))
     assert not res.skipped and 1800 <= res.counts["faces"] <= 2000
-    assert sphere_ws.stage_record("fuse")["finished_at"] == before
+    assert sphere_ws.record("fuse").finished_at == before
     assert fuse.run(sphere_ws, CFG.fuse).skipped
 
 
@@ -137,7 +137,7 @@ def test_depth_outside_the_region_is_ignored(tmp_path: Path):
     res = fuse.run(ws, cfg)
     cloud = trimesh.load(ws.fused_cloud_path)
     assert np.abs(cloud.vertices).max() < 1.5 + 0.05 * 8
-    free = fuse.run(ws, dataclasses.replace(cfg, bbox=()), force=True)
+    free = fuse.run(ws, dataclasses.replace(cfg, bbox=None), force=True)
     assert free.counts["blocks"] <= 1.3 * res.counts["blocks"]  # robust region: strays left out
 
 
@@ -168,7 +168,7 @@ def test_parse_tau():
 @pytest.fixture(scope="module")
 def gt_ws(still_life: Path, tmp_path_factory) -> Workspace:
     """The sample scene's ground-truth depth maps of its 20 views, fused and meshed."""
-    from mvs_cli.fusion.ground_truth import write_ground_truth_views
+    from mvs_cli.eval.ground_truth import write_ground_truth_views
 
     ws = Workspace(tmp_path_factory.mktemp("gt_fuse") / "ws")
     write_ground_truth_views(
@@ -209,8 +209,10 @@ def test_cli_bad_input(tmp_path: Path, sphere_ws: Workspace):
     assert "mvs depth" in err("fuse", tmp_path / "empty")
     assert "mvs fuse" in err("mesh", tmp_path / "empty")
     root = sphere_ws.root
-    assert "fuse.bbox" in err("fuse", root, "--bbox", "0,0,0,1,1")
-    assert "fuse.bbox" in err("fuse", root, "--bbox", "0,0,0,-1,1,1")
+    assert "--bbox = (0.0, 0.0, 0.0, 1.0, 1.0) must be 6 numbers" in err(
+        "fuse", root, "--bbox", "0,0,0,1,1"
+    )
+    assert "min<max" in err("fuse", root, "--bbox", "0,0,0,-1,1,1")
     assert "--voxel-size" in err("fuse", root, "--voxel-size", "-1")
     line = err("fuse", root, "--voxel-size", "0.0005", "--max-memory-mb", "200", "--force")
     assert "would fit" in line

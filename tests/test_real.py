@@ -45,10 +45,9 @@ def test_lund_sequence(tmp_path: Path):
     ws = Workspace(tmp_path / "ws")
     f, m = _features_and_match(images, ws)
     assert f.counts["images"] == 29 and f.counts["cameras"] == 1
-    rec = ws.stage_record("features")
-    (cam,) = rec["cameras"]
-    assert cam["focal_source"] == "exif_35mm"
-    assert cam["params"][0] == pytest.approx(35 / 36 * 1024, abs=0.1)
+    (cam,) = ws.details("features").cameras
+    assert cam.focal_source == "exif_35mm"
+    assert cam.params[0] == pytest.approx(35 / 36 * 1024, abs=0.1)
     assert m.counts["verified_pairs"] >= 206  # 0.9 x COLMAP's 229
     summary = match_summary(ws.database_path)
     assert summary.images_without_verified_pair == ()

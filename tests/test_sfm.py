@@ -12,13 +12,14 @@ import pytest
 from click.testing import CliRunner
 
 from mvs_cli.cli import cli
+from mvs_cli.colmap_model import load_model
 from mvs_cli.config import SfmEngine, load_config
 from mvs_cli.database import open_database
 from mvs_cli.errors import MissingInputError, UserInputError
+from mvs_cli.eval.sfm import compare_models
 from mvs_cli.sfm.data import load_match_graph
 from mvs_cli.sfm.export import to_reconstruction
 from mvs_cli.sfm.mapper import NativeMapper
-from mvs_cli.sfm_eval import compare_models, load_model
 from mvs_cli.stages import features, match, sfm
 from mvs_cli.workspace import Workspace
 
@@ -152,8 +153,8 @@ def test_sample_scene_both_engines(still_life: Path, still_life_ws: Workspace):
         assert c.position_max_rel < 0.01
     assert errors[SfmEngine.NATIVE] <= errors[SfmEngine.PYCOLMAP] + 0.05
     assert errors[SfmEngine.NATIVE] < 0.05
-    rec = ws.stage_record("sfm")
-    assert rec["engine"] == "native" and rec["counts"]["mean_reprojection_error_px"] < 1.0
+    rec = ws.record("sfm")
+    assert rec.details.engine == "native" and rec.counts["mean_reprojection_error_px"] < 1.0
     assert sfm.run(ws, CFG).skipped  # same inputs and settings
 
     runner = CliRunner()

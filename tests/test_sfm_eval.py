@@ -1,4 +1,4 @@
-"""Tests of mvs_cli.sfm_eval on small seeded synthetic models and the Middlebury ground truth."""
+"""Tests of mvs_cli.eval.sfm on small seeded synthetic models and the Middlebury ground truth."""
 
 from __future__ import annotations
 
@@ -11,19 +11,18 @@ import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvs_cli import sfm_eval as se
-from mvs_cli.errors import UserInputError
-from mvs_cli.sfm_eval import (
+from mvs_cli.colmap_model import load_model
+from mvs_cli.errors import ModelMismatchError, UserInputError
+from mvs_cli.eval.sfm import (
     ModelComparison,
-    ModelMismatchError,
     compare_models,
     exceeds,
     format_comparison,
-    load_model,
     pose_auc,
     relative_pose_errors,
     rotation_angle_deg,
 )
+from mvs_cli.eval.sfm import alignment as se
 
 from conftest import dataset
 

@@ -10,11 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mvs_cli.workspace import atomic_path
-
-
-class ColmapArrayError(ValueError):
-    """A file is not a COLMAP dense array."""
+from mvs_cli.atomic import atomic_path
+from mvs_cli.errors import ColmapArrayError
 
 
 def write_colmap_array(path: Path, array: np.ndarray) -> None:

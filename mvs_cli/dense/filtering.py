@@ -9,34 +9,18 @@ single source (a stereo pair) this is the left-right check.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-
-@dataclass(frozen=True)
-class DepthView:
-    """A depth map with its camera: ``depth`` H x W (0 = none), K (COLMAP), 3x4 pose."""
-
-    depth: np.ndarray
-    K: np.ndarray
-    cam_from_world: np.ndarray
+from mvs_cli.depthmap import DepthMap, backproject
 
 
 def _pixel_grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     H, W = shape
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     return u, v
-
-
-def backproject(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
-    """World points (H, W, 3) of every pixel's depth (COLMAP pixel centres)."""
-    u, v = _pixel_grid(depth.shape)
-    d = depth.astype(np.float64)
-    x_cam = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], axis=-1)
-    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
-    return (x_cam - t) @ R  # R^T (x - t), row vectors
 
 
 def _project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray):
@@ -49,7 +33,7 @@ def _project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray):
 
 
 def consistent_views(
-    ref: DepthView, sources: list[DepthView], max_error_px: float, max_rel_depth: float
+    ref: DepthMap, sources: list[DepthMap], max_error_px: float, max_rel_depth: float
 ) -> np.ndarray:
     """Per reference pixel, how many source depth maps agree with its depth (int array)."""
     H, W = ref.depth.shape
@@ -57,8 +41,8 @@ def consistent_views(
     count = np.zeros((H, W), np.int32)
     if not valid.any():
         return count
-    X = backproject(ref.depth, ref.K, ref.cam_from_world)[valid]
     u0, v0 = _pixel_grid((H, W))
+    X = backproject(ref.K, ref.cam_from_world, u0, v0, ref.depth.astype(np.float64))[valid]
     u0, v0, d0 = u0[valid], v0[valid], ref.depth[valid].astype(np.float64)
     for src in sources:
         Hs, Ws = src.depth.shape
@@ -71,9 +55,7 @@ def consistent_views(
         ds = src.depth[is_, js].astype(np.float64)
         inside &= ds > 0
         # The source's own point at that spot: its ray through (us, vs) at its depth.
-        Ks, Ps = src.K, src.cam_from_world
-        xs = np.stack([(us - Ks[0, 2]) / Ks[0, 0] * ds, (vs - Ks[1, 2]) / Ks[1, 1] * ds, ds], -1)
-        Xs = (xs - Ps[:, 3]) @ Ps[:, :3]
+        Xs = backproject(src.K, src.cam_from_world, us, vs, ds)
         ub, vb, zb = _project(Xs, ref.K, ref.cam_from_world)
         with np.errstate(invalid="ignore"):
             err = np.hypot(ub - u0, vb - v0)
@@ -106,12 +88,15 @@ def remove_small_regions(depth: np.ndarray, min_region_px: int, max_rel_step: fl
 
 @dataclass(frozen=True)
 class FilterSettings:
-    max_cost: float
-    min_consistent_views: int
-    max_error_px: float
-    max_rel_depth: float
-    min_region_px: int
-    region_max_rel_step: float
+    """How raw maps are filtered; :class:`mvs_cli.config.DepthConfig` documents each (the two
+    geometric tolerances are its ``geom_max_error_px`` and ``geom_max_rel_depth``)."""
+
+    max_cost: float = 0.8
+    min_consistent_views: int = 2
+    max_error_px: float = 1.0
+    max_rel_depth: float = 0.01
+    min_region_px: int = 50
+    region_max_rel_step: float = 0.02
     fill_holes: bool = False
 
 
@@ -132,9 +117,9 @@ def fill_along_rows(depth: np.ndarray) -> np.ndarray:
 
 
 def filter_depth(
-    ref: DepthView,
+    ref: DepthMap,
     cost: np.ndarray,
-    sources: list[DepthView],
+    sources: list[DepthMap],
     s: FilterSettings,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The filtered depth (0 where rejected) and a confidence in [0, 1]: the fraction of
@@ -145,7 +130,7 @@ def filter_depth(
     need = min(s.min_consistent_views, len(sources))
     if sources and need > 0:
         count = consistent_views(
-            DepthView(depth, ref.K, ref.cam_from_world), sources, s.max_error_px, s.max_rel_depth
+            replace(ref, depth=depth), sources, s.max_error_px, s.max_rel_depth
         )
         depth[count < need] = 0
         agree = count / len(sources)

@@ -101,7 +101,7 @@ class PatchMatchParams:
     num_levels: int = 2
     coarse_iterations: int = 3
     fine_iterations: int = 1
-    coarse_refinements: int = 4
+    coarse_refinements: int = 3
     fine_refinements: int = 2
     view_selection: bool = True
     depth_perturbation: float = 0.05

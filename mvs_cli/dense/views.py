@@ -15,9 +15,21 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
-from mvs_cli.config import DepthConfig
-
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ViewSettings:
+    """How source views are chosen; :class:`mvs_cli.config.DepthConfig` documents each."""
+
+    num_sources: int = 5
+    min_source_points: int = 10
+    min_tri_angle_deg: float = 2.0
+    max_tri_angle_deg: float = 60.0
+    best_tri_angle_deg: float = 10.0
+    max_scale_ratio: float = 2.0
+    depth_margin: float = 0.25
+    seed_from_points: bool = True
 
 
 @dataclass(frozen=True)
@@ -119,7 +131,7 @@ def source_scores(
     ref: ViewCamera,
     other: ViewCamera,
     xyz_shared: np.ndarray,
-    cfg: DepthConfig,
+    cfg: ViewSettings,
 ) -> float:
     """Score of ``other`` as a source of ``ref`` from the points both see (0 = unusable)."""
     if len(xyz_shared) < cfg.min_source_points:
@@ -147,7 +159,7 @@ def source_scores(
 
 
 def plan_views(
-    rec: pycolmap.Reconstruction, cfg: DepthConfig, names: list[str] | None = None
+    rec: pycolmap.Reconstruction, cfg: ViewSettings, names: list[str] | None = None
 ) -> tuple[list[ViewPlan], list[SkippedView]]:
     """A plan for every registered image (or those in ``names``), sorted by name, and the
     views that cannot get a depth map, with the reason."""

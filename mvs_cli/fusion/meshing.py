@@ -13,12 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mvs_cli.errors import UserInputError
+from mvs_cli.errors import MeshReadError
 from mvs_cli.o3d import open3d
-
-
-class MeshReadError(UserInputError):
-    """A mesh file cannot be read or holds no triangles."""
 
 
 @dataclass(frozen=True)
@@ -67,11 +63,11 @@ def drop_small_components(mesh, min_fraction: float) -> int:
     return int((~keep_label).sum())
 
 
-def decimate(mesh, target_faces: int):
+def decimate(mesh, target_faces: int | None):
     """Quadric decimation (open3d) to about ``target_faces`` faces, colours kept."""
     import trimesh
 
-    if target_faces <= 0 or len(mesh.faces) <= target_faces:
+    if target_faces is None or len(mesh.faces) <= target_faces:
         return mesh
     o3d = open3d()
     legacy = o3d.geometry.TriangleMesh(
@@ -91,7 +87,7 @@ def clean_mesh(
     mesh,
     min_component_fraction: float,
     smooth_iterations: int = 0,
-    target_faces: int = 0,
+    target_faces: int | None = None,
 ):
     """The cleanup of the module docstring; returns (mesh, components dropped)."""
     import trimesh
@@ -111,7 +107,7 @@ def mesh_stats(mesh, dropped: int = 0) -> MeshStats:
 
 def export_mesh(mesh, path: Path) -> None:
     """Write ``mesh`` (format from the suffix: .ply binary, .obj, .glb) atomically."""
-    from mvs_cli.workspace import atomic_path
+    from mvs_cli.atomic import atomic_path
 
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower()

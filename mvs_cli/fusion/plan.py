@@ -13,15 +13,15 @@ Blocks are cubes of ``block_resolution`` voxels a side, addressed by integer key
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mvs_cli.errors import MissingInputError, UserInputError
-from mvs_cli.workspace import depth_map_files
+from mvs_cli.config import FuseConfig
+from mvs_cli.depthmap import DepthMap
+from mvs_cli.errors import MissingInputError, RegionError, VolumeTooLargeError
 
 # Bytes of one voxel: tsdf (float32), weight (float32), colour (3 x float32).
 VOXEL_BYTES = 20
@@ -30,108 +30,6 @@ BLOCK_OVERHEAD_BYTES = 128
 # Bytes per voxel of the temporaries of one integration chunk (coordinates, projections,
 # indices, masks).
 CHUNK_BYTES_PER_VOXEL = 96
-
-
-class DepthMapError(UserInputError):
-    """A depth-map file cannot be read or lacks a key."""
-
-
-class RegionError(UserInputError):
-    """The fusion region (``--bbox`` or the automatic one) is empty or invalid."""
-
-
-class VolumeTooLargeError(UserInputError):
-    """The volume would need more memory than allowed; the message gives a voxel size that fits."""
-
-
-@dataclass(frozen=True)
-class DepthView:
-    """One view's depth map and camera.
-
-    ``depth``: (H, W) float32 z-depth, 0 = none; ``confidence``: (H, W) float32 in [0, 1];
-    ``K``: (3, 3); ``cam_from_world``: (3, 4).
-    """
-
-    name: str
-    depth: np.ndarray
-    confidence: np.ndarray
-    K: np.ndarray
-    cam_from_world: np.ndarray
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.depth.shape  # type: ignore[return-value]
-
-    def world_points(self, step: int = 1) -> np.ndarray:
-        """(N, 3) world points of the valid pixels (every ``step``-th row and column)."""
-        return self.points_at(self.pixel_depths(step), step)
-
-    def pixel_depths(self, step: int = 1) -> np.ndarray:
-        return self.depth[::step, ::step]
-
-    def points_at(self, depth: np.ndarray, step: int = 1, offset: float = 0.0) -> np.ndarray:
-        """World points at ``depth + offset`` along the rays of the pixels of ``depth`` (a
-        ``step``-subsampled map), where ``depth > 0``."""
-        rows, cols = np.nonzero(depth > 0)
-        z = depth[rows, cols].astype(np.float64) + offset
-        u = cols * step + 0.5
-        v = rows * step + 0.5
-        K = self.K
-        x = (u - K[0, 2]) / K[0, 0] * z
-        y = (v - K[1, 2]) / K[1, 1] * z
-        cam = np.stack([x, y, z], axis=1)
-        R, t = self.cam_from_world[:, :3], self.cam_from_world[:, 3]
-        return (cam - t) @ R  # R^T (x_cam - t)
-
-
-def load_depth_view(path: Path, min_confidence: float = 0.0, name: str | None = None) -> DepthView:
-    """A view from ``WS/depth/<name>.npz`` (``depth``, ``K``, ``cam_from_world``, optional
-    ``confidence``: 1 where missing). Depths of lower confidence than ``min_confidence`` are
-    dropped."""
-    path = Path(path)
-    try:
-        with np.load(path) as f:
-            depth = np.asarray(f["depth"], dtype=np.float32)
-            K = np.asarray(f["K"], dtype=np.float64)
-            pose = np.asarray(f["cam_from_world"], dtype=np.float64)
-            stored_name = str(f["name"]) if "name" in f.files else None
-            conf = (
-                np.asarray(f["confidence"], dtype=np.float32)
-                if "confidence" in f.files
-                else (depth > 0).astype(np.float32)
-            )
-    except KeyError as e:
-        raise DepthMapError(f"depth map {path} lacks the key {e.args[0]!r}") from None
-    except (OSError, ValueError) as e:
-        raise DepthMapError(f"cannot read depth map {path}: {e}") from None
-    if depth.ndim != 2 or K.shape != (3, 3) or pose.shape != (3, 4) or conf.shape != depth.shape:
-        raise DepthMapError(
-            f"depth map {path}: {depth.shape=}, {K.shape=}, {pose.shape=}, {conf.shape=} but "
-            "expected (H, W), (3, 3), (3, 4), (H, W)"
-        )
-    bad = ~np.isfinite(depth) | (depth < 0) | (conf <= min_confidence)
-    depth = np.where(bad, 0, depth).astype(np.float32)
-    conf = np.where(depth > 0, np.clip(conf, 0, 1), 0).astype(np.float32)
-    name = name or stored_name
-    if name is None:
-        name = path.name[: -len(".npz")] if path.name.endswith(".npz") else path.stem
-    return DepthView(name, depth, conf, K, pose)
-
-
-def depth_files(depth_dir: Path, names: Iterable[str] | None = None) -> list[Path]:
-    """The depth maps ``<name>.npz`` of a folder (sorted; those of ``names`` only when
-    given). Raises MissingInputError when there are none."""
-    depth_dir = Path(depth_dir)
-    by_name = depth_map_files(depth_dir)
-    if names is not None:
-        wanted = set(names)
-        by_name = {n: p for n, p in by_name.items() if n in wanted}
-    files = list(by_name.values())
-    if not files:
-        raise MissingInputError(
-            f"no depth maps in {depth_dir}: run `mvs depth {depth_dir.parent}` before `mvs fuse`"
-        )
-    return files
 
 
 # ---- region -------------------------------------------------------------------------------
@@ -179,7 +77,7 @@ def robust_region(points: np.ndarray, percentile: float, margin: float, source: 
 
 
 # ---- voxels and blocks ----------------------------------------------------------------------
-def pixel_footprint(view: DepthView) -> float | None:
+def pixel_footprint(view: DepthMap) -> float | None:
     """World size of one pixel at the view's median depth (None without depths)."""
     d = view.depth[view.depth > 0]
     if len(d) == 0:
@@ -235,7 +133,7 @@ class BlockGrid:
         return (np.stack([x, y, z], axis=1) + np.asarray(self.key_lo)).astype(np.int32)
 
 
-def view_block_codes(view: DepthView, grid: BlockGrid, trunc: float) -> np.ndarray:
+def view_block_codes(view: DepthMap, grid: BlockGrid, trunc: float) -> np.ndarray:
     """Codes of the blocks that the truncation band ``depth +- trunc`` of a view passes
     through inside the grid (samples along each ray at most half a block apart)."""
     side = grid.voxel_size * grid.block_resolution
@@ -279,3 +177,128 @@ def memory_budget_bytes(max_memory_mb: float) -> int:
     if avail is not None:
         budget = min(budget, int(0.8 * avail))
     return budget
+
+
+# ---- the plan -----------------------------------------------------------------------------
+@dataclass
+class VolumePlan:
+    """The region, the block grid over it, the blocks of every view and their union."""
+
+    region: Region
+    grid: BlockGrid
+    voxel_source: str
+    view_codes: dict[str, np.ndarray]
+    codes: np.ndarray
+    peak_bytes: int
+    chunk_voxels: int
+
+
+ViewStream = Callable[[], Iterator[DepthMap]]  # each call streams the views once more
+MIN_SPARSE_POINTS = 50  # fewer sparse points: the region comes from the depth maps
+POINTS_PER_VIEW = 4000  # depth points per view kept for a region without sparse points
+
+
+def _survey(views: ViewStream) -> tuple[float | None, np.ndarray]:
+    """Pass 1: median pixel footprint over the views and a sample of depth points."""
+    rng = np.random.default_rng(0)
+    footprints, samples = [], []
+    for view in views():
+        fp = pixel_footprint(view)
+        if fp is not None:
+            footprints.append(fp)
+        pts = view.world_points(step=2)
+        if len(pts) > POINTS_PER_VIEW:
+            pts = pts[rng.choice(len(pts), POINTS_PER_VIEW, replace=False)]
+        samples.append(pts)
+    fp = float(np.median(footprints)) if footprints else None
+    return fp, np.concatenate(samples) if samples else np.zeros((0, 3))
+
+
+def fusion_region(
+    cfg: FuseConfig, sparse_points: np.ndarray | None, depth_points: np.ndarray
+) -> Region:
+    """``--bbox``, else the robust box of the sparse points, else of a sample of depths."""
+    if cfg.bbox is not None:
+        return region_from_bbox(cfg.bbox)
+    pts = sparse_points
+    if pts is not None and len(pts) >= MIN_SPARSE_POINTS:
+        return robust_region(pts, cfg.bbox_percentile, cfg.bbox_margin, "sparse points")
+    return robust_region(depth_points, cfg.bbox_percentile, cfg.bbox_margin, "depth points")
+
+
+def _block_codes(
+    views: ViewStream, cfg: FuseConfig, grid: BlockGrid, limit_blocks: int
+) -> tuple[dict[str, np.ndarray], np.ndarray, bool]:
+    """Pass 2: each view's block codes and their union; stops early (returning True) once the
+    union exceeds ``limit_blocks``."""
+    trunc = cfg.trunc_voxels * grid.voxel_size
+    per_view: dict[str, np.ndarray] = {}
+    union = np.zeros(0, np.int64)
+    for view in views():
+        codes = view_block_codes(view, grid, trunc)
+        per_view[view.name] = codes
+        union = np.union1d(union, codes)
+        if len(union) > limit_blocks:
+            return per_view, union, True
+    return per_view, union, False
+
+
+def plan_volume(
+    views: ViewStream,
+    sparse_points: np.ndarray | None,
+    cfg: FuseConfig,
+    budget_bytes: int | None = None,
+) -> VolumePlan:
+    """Region, voxel size and blocks of the volume of the depth maps ``views`` streams;
+    raises VolumeTooLargeError (with a voxel size that would fit) when its estimated peak
+    memory exceeds the budget."""
+    footprint, depth_points = _survey(views)
+    region = fusion_region(cfg, sparse_points, depth_points)
+    if cfg.voxel_size is not None:
+        voxel, source = cfg.voxel_size, "--voxel-size"
+    else:
+        if footprint is None:
+            raise MissingInputError(
+                "the depth maps hold no depth: nothing to fuse "
+                "(check `mvs depth-eval` or the depth settings)"
+            )
+        voxel, source = cfg.voxel_factor_px * footprint, f"{cfg.voxel_factor_px} px footprints"
+    budget = memory_budget_bytes(cfg.max_memory_mb) if budget_bytes is None else budget_bytes
+    # Integration chunks take at most a quarter of the budget.
+    chunk = int(min(cfg.chunk_voxels, max(4096, budget // (4 * CHUNK_BYTES_PER_VOXEL))))
+
+    def fits(v: float) -> tuple[bool, BlockGrid, Any, int]:
+        grid = BlockGrid.over(region, v, cfg.block_resolution)
+        fixed = peak_bytes(0, cfg.block_resolution, chunk)
+        limit = max(0, (budget - fixed) // (peak_bytes(1, cfg.block_resolution, 0)))
+        per_view, union, stopped = _block_codes(views, cfg, grid, limit)
+        need = peak_bytes(len(union), cfg.block_resolution, chunk)
+        return (not stopped and need <= budget), grid, (per_view, union), need
+
+    try:
+        ok, grid, (per_view, union), need = fits(voxel)
+    except VolumeTooLargeError:
+        ok, need, grid = False, None, None
+    if ok:
+        return VolumePlan(region, grid, source, per_view, union, need, chunk)
+    # Find a voxel size that fits: blocks of a surface grow as 1 / voxel^2.
+    suggestion, found = voxel, False
+    for _ in range(12):
+        suggestion *= 2.0 if need is None else max(1.2, 1.1 * np.sqrt(need / max(budget, 1)))
+        try:
+            ok2, _, _, need = fits(suggestion)
+        except VolumeTooLargeError:
+            ok2, need = False, None
+        if ok2:
+            found = True
+            break
+    hint = (
+        f"--voxel-size {float(f'{suggestion:.3g}') * 1.01:.3g} would fit"
+        if found
+        else f"no voxel size up to {suggestion:.3g} fits"
+    )
+    raise VolumeTooLargeError(
+        f"the volume at voxel size {voxel:.4g} ({source}) needs more than the "
+        f"{budget / 1e6:.0f} MB allowed (fuse.max_memory_mb or available memory); "
+        f"{hint} (or give a smaller --bbox)"
+    )

@@ -21,16 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from mvs_cli.fusion.plan import BlockGrid, DepthView, Region
+from mvs_cli.depthmap import DepthMap
+from mvs_cli.errors import VolumeFileError
+from mvs_cli.fusion.plan import BlockGrid, Region
 from mvs_cli.o3d import open3d
 
 VOLUME_FILE = "volume.npz"
 SPEC_FILE = "volume.json"
 FORMAT_VERSION = 1
-
-
-class VolumeFileError(Exception):
-    """A saved volume cannot be read (the stage turns it into a MissingInputError)."""
 
 
 @dataclass(frozen=True)
@@ -134,7 +132,7 @@ class TsdfVolume:
 
     def integrate(
         self,
-        view: DepthView,
+        view: DepthMap,
         codes: np.ndarray,
         colour: np.ndarray | None,
         chunk_voxels: int = 4_000_000,

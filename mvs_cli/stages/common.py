@@ -1,40 +1,17 @@
-"""What every stage shares: its result, input hashing, COLMAP's log redirection."""
+"""What several stages share: COLMAP's log redirection, progress bars, the original images."""
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import logging
 import sys
-from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 from mvs_cli.images import ExifCamera, ImageInfo
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class StageResult:
-    """What ``run()`` returns: the stage, whether it was skipped as up to date, its counts."""
-
-    stage: str
-    skipped: bool
-    wall_time_s: float
-    counts: dict[str, Any] = field(default_factory=dict)
-    outputs: tuple[Path, ...] = ()
-    warnings: tuple[str, ...] = ()
-
-
-def hash_items(items: Iterable[Any]) -> str:
-    h = hashlib.sha256()
-    for item in items:
-        h.update(repr(item).encode())
-        h.update(b"\0")
-    return h.hexdigest()[:16]
 
 
 @contextlib.contextmanager
@@ -65,13 +42,17 @@ def progress_enabled() -> bool | None:
 def image_infos(ws: Workspace) -> dict[str, ImageInfo]:
     """The images as `mvs features` read them (size and EXIF orientation), for point colours;
     empty when the image folder has gone."""
-    rec = ws.stage_record("features") or {}
-    folder = Path(rec.get("image_dir", ""))
-    geometry = rec.get("image_geometry", {})
-    if not folder.is_dir():
+    rec = ws.details("features")
+    if rec is None or not Path(rec.image_dir).is_dir():
         return {}
+    folder, geometry = Path(rec.image_dir), rec.image_geometry
     return {
         name: ImageInfo(name, folder / name, w, h, orientation, ExifCamera(), 0, 0)
         for name, (w, h, orientation) in geometry.items()
         if (folder / name).is_file()
     }
+
+
+def threads(n: int | None) -> int:
+    """pycolmap's thread count for a setting where None means all cores (pycolmap's -1)."""
+    return -1 if n is None else n

@@ -5,9 +5,9 @@ worker use the remaining cores):
 
 1. PatchMatch (:mod:`mvs_cli.dense.patchmatch`) per view with its source views
    (:mod:`mvs_cli.dense.views`) into ``WS/depth_raw/<name>.npz``;
-2. filtering (:mod:`mvs_cli.dense.filtering`) against the raw maps of the sources into
-   ``WS/depth/<name>.npz`` (``depth``, ``normal``, ``confidence``, ``K``, ``cam_from_world``,
-   ``size``), a preview ``WS/depth/<name>.png`` and COLMAP's layout in ``WS/dense/stereo/``.
+2. filtering (:mod:`mvs_cli.dense.filtering`) against the raw maps of the sources into the
+   view's depth map (:mod:`mvs_cli.depthmap`: depth, normal, confidence and camera), a preview
+   and COLMAP's layout of it, all through the workspace.
 
 Each file records a fingerprint of its inputs and settings: a rerun recomputes only the views
 whose fingerprint changed, and views finished before an interruption are kept.
@@ -17,106 +17,78 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
-import hashlib
 import logging
 import multiprocessing
 import os
 import time
-import zipfile
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-from mvs_cli.config import DepthConfig, config_hash, to_plain
+from mvs_cli.config import DepthConfig, pick
+from mvs_cli.dense.filtering import FilterSettings
 from mvs_cli.dense.patchmatch import PatchMatchParams, patchmatch, relative_poses
-from mvs_cli.dense.views import ViewCamera, ViewPlan, plan_views
-from mvs_cli.errors import MissingInputError, UserInputError
-from mvs_cli.stages.common import StageResult, hash_items, progress_enabled
-from mvs_cli.workspace import StageRecord, Workspace, atomic_path
+from mvs_cli.dense.views import ViewCamera, ViewPlan, ViewSettings, plan_views
+from mvs_cli.depthmap import DepthMap
+from mvs_cli.errors import NoDepthViewsError, UserInputError
+from mvs_cli.records import DepthRecord
+from mvs_cli.stages.common import progress_enabled
+from mvs_cli.stages.lifecycle import (
+    Context,
+    Needs,
+    Outcome,
+    Stage,
+    StageResult,
+    hash_items,
+    run_stage,
+)
+from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
 
-STAGE = "depth"
-FORMAT_VERSION = 1
-
-
-class NoDepthViewsError(UserInputError):
-    """No view of the model can get a depth map."""
+FORMAT_VERSION = 1  # of the fingerprints: a change recomputes every view
 
 
 def patchmatch_params(cfg: DepthConfig) -> PatchMatchParams:
-    fields = {f.name for f in dataclasses.fields(PatchMatchParams)}
-    return PatchMatchParams(**{k: v for k, v in to_plain(cfg).items() if k in fields})
+    return pick(PatchMatchParams, cfg)
 
 
-def _filter_settings(cfg: DepthConfig):
-    from mvs_cli.dense.filtering import FilterSettings
-
-    return FilterSettings(
-        cfg.max_cost,
-        cfg.min_consistent_views,
-        cfg.geom_max_error_px,
-        cfg.geom_max_rel_depth,
-        cfg.min_region_px,
-        cfg.region_max_rel_step,
-        cfg.fill_holes,
+def filter_settings(cfg: DepthConfig) -> FilterSettings:
+    return pick(
+        FilterSettings, cfg, max_error_px="geom_max_error_px", max_rel_depth="geom_max_rel_depth"
     )
+
+
+def view_settings(cfg: DepthConfig) -> ViewSettings:
+    return pick(ViewSettings, cfg)
 
 
 # ---- tasks (picklable; run in worker processes) ---------------------------------------------
 @dataclass(frozen=True)
 class RawTask:
+    ws: Workspace
     plan: ViewPlan
-    image_dir: Path
-    out: Path
     params: PatchMatchParams
     fingerprint: str
 
 
 @dataclass(frozen=True)
 class FilterTask:
+    ws: Workspace
     ref: ViewCamera
-    raw: Path
-    source_raws: tuple[Path, ...]
-    settings: Any
-    out: Path
-    preview: Path
-    colmap_depth: Path
-    colmap_normal: Path
+    sources: tuple[str, ...]
+    settings: FilterSettings
     fingerprint: str
 
 
-def _load_gray(path: Path) -> np.ndarray:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise MissingInputError(f"cannot read undistorted image {path}: rerun `mvs undistort`")
-    return img.astype(np.float32) / 255.0
-
-
-def _stored_fingerprint(path: Path) -> str | None:
-    try:
-        with np.load(path) as f:
-            return str(f["fingerprint"])
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
-        return None  # missing or damaged: computed again
-
-
-def _save_npz(path: Path, compress: bool = True, **arrays: Any) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        (np.savez_compressed if compress else np.savez)(f, **arrays)
-
-
 def compute_raw(task: RawTask) -> tuple[str, float]:
-    """PatchMatch of one view into its raw file; returns (name, seconds)."""
+    """PatchMatch of one view into its raw map; returns (name, seconds)."""
     t0 = time.perf_counter()
-    plan = task.plan
-    ref = _load_gray(task.image_dir / plan.ref.name)
-    srcs = [_load_gray(task.image_dir / s.name) for s in plan.sources]
+    plan, ws = task.plan, task.ws
+    ref = ws.load_undistorted_gray(plan.ref.name)
+    srcs = [ws.load_undistorted_gray(s.name) for s in plan.sources]
     poses = relative_poses(plan.ref.cam_from_world, [s.cam_from_world for s in plan.sources])
     result = patchmatch(
         ref,
@@ -128,17 +100,19 @@ def compute_raw(task: RawTask) -> tuple[str, float]:
         task.params,
         seeds_cam=plan.seeds_cam,
     )
-    _save_npz(  # uncompressed: written once, read by every view it is a source of
-        task.out,
-        compress=False,
-        depth=result.depth,
-        normal=result.normal,
-        cost=result.cost,
-        K=plan.ref.K,
-        cam_from_world=plan.ref.cam_from_world,
-        depth_range=np.array(plan.depth_range),
-        sources=np.array([s.name for s in plan.sources]),
-        fingerprint=np.array(task.fingerprint),
+    ws.save_depth_map(
+        DepthMap(
+            plan.ref.name,
+            result.depth,
+            plan.ref.K,
+            plan.ref.cam_from_world,
+            normal=result.normal,
+            cost=result.cost,
+            depth_range=plan.depth_range,
+            sources=tuple(s.name for s in plan.sources),
+            fingerprint=task.fingerprint,
+        ),
+        raw=True,
     )
     return plan.ref.name, time.perf_counter() - t0
 
@@ -161,38 +135,31 @@ def preview_image(depth: np.ndarray) -> np.ndarray:
 
 def compute_filtered(task: FilterTask) -> tuple[str, float]:
     """Filter one raw map against its sources' raw maps; returns (name, valid fraction)."""
-    from PIL import Image
+    from mvs_cli.dense.filtering import filter_depth
 
-    from mvs_cli.dense.colmap_io import write_colmap_array
-    from mvs_cli.dense.filtering import DepthView, filter_depth
-
-    settings = task.settings
-    with np.load(task.raw) as f:
-        depth, normal, cost = f["depth"], f["normal"], f["cost"]
+    settings, ws = task.settings, task.ws
+    raw = ws.load_depth_map(task.ref.name, raw=True)
     sources = []
-    for path in task.source_raws:
-        with np.load(path) as f:
-            d = np.where(f["cost"] <= settings.max_cost, f["depth"], 0)
-            sources.append(DepthView(d, f["K"], f["cam_from_world"]))
-    ref = DepthView(depth, task.ref.K, task.ref.cam_from_world)
-    filtered, confidence = filter_depth(ref, cost, sources, settings)
-    normal = np.where((filtered > 0)[..., None], normal, 0).astype(np.float32)
-    _save_npz(
-        task.out,
-        depth=filtered,
-        normal=normal,
-        confidence=confidence,
-        K=task.ref.K,
-        cam_from_world=task.ref.cam_from_world,
-        size=np.array([task.ref.width_px, task.ref.height_px]),
-        fingerprint=np.array(task.fingerprint),
-        format_version=np.array(FORMAT_VERSION),
-        name=np.array(task.ref.name),
+    for name in task.sources:
+        src = ws.load_depth_map(name, raw=True)
+        d = np.where(src.cost <= settings.max_cost, src.depth, 0)
+        sources.append(dataclasses.replace(src, depth=d))
+    ref = DepthMap(raw.name, raw.depth, task.ref.K, task.ref.cam_from_world)
+    filtered, confidence = filter_depth(ref, raw.cost, sources, settings)
+    normal = np.where((filtered > 0)[..., None], raw.normal, 0).astype(np.float32)
+    ws.save_depth_map(
+        DepthMap(
+            task.ref.name,
+            filtered,
+            task.ref.K,
+            task.ref.cam_from_world,
+            normal=normal,
+            confidence=confidence,
+            fingerprint=task.fingerprint,
+        )
     )
-    with atomic_path(task.preview) as tmp:
-        Image.fromarray(preview_image(filtered)).save(tmp, format="PNG")
-    write_colmap_array(task.colmap_depth, filtered)
-    write_colmap_array(task.colmap_normal, normal)
+    ws.save_depth_preview(task.ref.name, preview_image(filtered))
+    ws.save_colmap_depth(task.ref.name, filtered, normal)
     return task.ref.name, float((filtered > 0).mean())
 
 
@@ -259,28 +226,17 @@ def _cores() -> int:
     return n
 
 
-def _image_digest(path: Path, cache: dict[Path, str]) -> str:
-    """Hash of an undistorted image's bytes (its content, not its file time: copies of a
-    workspace and reruns of `mvs undistort` that write the same pixels keep their maps)."""
-    if path not in cache:
-        try:
-            cache[path] = hashlib.sha1(path.read_bytes()).hexdigest()
-        except FileNotFoundError:
-            raise MissingInputError(
-                f"undistorted image {path} is missing: rerun `mvs undistort`"
-            ) from None
-    return cache[path]
-
-
 def _raw_fingerprint(
-    plan: ViewPlan, image_dir: Path, params: PatchMatchParams, digests: dict[Path, str]
+    ws: Workspace, plan: ViewPlan, params: PatchMatchParams, digests: dict[str, str]
 ) -> str:
     def cam(v: ViewCamera):
+        if v.name not in digests:
+            digests[v.name] = ws.undistorted_image_digest(v.name)
         return (
             v.name,
             v.K.round(9).tolist(),
             v.cam_from_world.round(12).tolist(),
-            _image_digest(image_dir / v.name, digests),
+            digests[v.name],
         )
 
     seeds = plan.seeds_cam
@@ -296,42 +252,17 @@ def _raw_fingerprint(
     )
 
 
-def _write_colmap_configs(ws: Workspace, plans: list[ViewPlan]) -> None:
-    """fusion.cfg (the views to fuse) and patch-match.cfg (their sources), as COLMAP's."""
-    ws.stereo_dir.mkdir(parents=True, exist_ok=True)
-    with atomic_path(ws.stereo_dir / "fusion.cfg") as tmp:
-        tmp.write_text("".join(f"{p.ref.name}\n" for p in plans))
-    with atomic_path(ws.stereo_dir / "patch-match.cfg") as tmp:
-        tmp.write_text(
-            "".join(f"{p.ref.name}\n{', '.join(s.name for s in p.sources)}\n" for p in plans)
-        )
-
-
-def run(
-    ws: Workspace, cfg: DepthConfig, force: bool = False, names: list[str] | None = None
-) -> StageResult:
-    """Depth maps for the views of ``WS/dense`` (all, or those in ``names``)."""
-    import pycolmap
-
-    t0 = time.perf_counter()
-    if ws.stage_record("undistort") is None or not ws.dense_sparse_dir.is_dir():
-        raise MissingInputError(
-            f"no undistorted images in {ws.root}: run `mvs undistort {ws.root}` before `mvs depth`"
-        )
-    ws.ensure_writable()
-    h_in = hash_items([ws.fingerprint("undistort") or "", sorted(names or [])])
-    h_cfg = config_hash(cfg)
-    if not force and ws.is_up_to_date(STAGE, h_in, h_cfg):
-        rec = ws.stage_record(STAGE) or {}
-        return StageResult(STAGE, True, 0.0, rec.get("counts", {}), (ws.depth_dir,))
-
-    rec = pycolmap.Reconstruction(str(ws.dense_sparse_dir))
+def action(ctx: Context) -> Outcome:
+    """Depth maps for the views of ``WS/dense`` (all, or those in ``ctx.params["names"]``)."""
+    ws, cfg, force = ctx.ws, ctx.cfg, ctx.force
+    names = ctx.params.get("names")
+    rec = ws.load_dense_model(ctx.stage)
     known = {rec.images[i].name for i in rec.reg_image_ids()}
     if names:
         unknown = sorted(set(names) - known)
         if unknown:
             raise UserInputError(f"--image: {unknown[0]} is not a registered view of the model")
-    all_plans, skipped = plan_views(rec, cfg)
+    all_plans, skipped = plan_views(rec, view_settings(cfg))
     plans = all_plans
     if names:
         wanted = set(names)
@@ -345,22 +276,20 @@ def run(
             f"no view of {ws.dense_sparse_dir} can get a depth map ({reason}); "
             "check the orientation (`mvs sfm`) and the overlap of the photos"
         )
-    image_dir = ws.dense_images_dir
     params = patchmatch_params(cfg)
     cores = _cores()
-    workers = cores if cfg.num_workers <= 0 else cfg.num_workers
+    workers = cores if cfg.num_workers is None else cfg.num_workers
 
     # Pass 1: PatchMatch, for the views whose raw result is missing or stale. Every view's
     # fingerprint is known, so that a view computed alone (`--image`) is still checked against
     # the sources whose raw results from earlier runs are up to date.
-    digests: dict[Path, str] = {}
-    raw_fp = {p.ref.name: _raw_fingerprint(p, image_dir, params, digests) for p in all_plans}
-    raw_tasks = []
-    for plan in plans:
-        fp = raw_fp[plan.ref.name]
-        path = ws.depth_raw_path(plan.ref.name)
-        if force or _stored_fingerprint(path) != fp:
-            raw_tasks.append(RawTask(plan, image_dir, path, params, fp))
+    digests: dict[str, str] = {}
+    raw_fp = {p.ref.name: _raw_fingerprint(ws, p, params, digests) for p in all_plans}
+    raw_tasks = [
+        RawTask(ws, plan, params, raw_fp[plan.ref.name])
+        for plan in plans
+        if force or ws.depth_fingerprint(plan.ref.name, raw=True) != raw_fp[plan.ref.name]
+    ]
     times: dict[str, float] = {}
     pass1_s = 0.0
     if raw_tasks:
@@ -371,12 +300,12 @@ def run(
         pass1_s = time.perf_counter() - t1
 
     # Pass 2: filtering against the sources' raw maps.
-    settings = _filter_settings(cfg)
+    settings = filter_settings(cfg)
     # Raw maps to check against: this run's, and others' still up to date (each read once).
     planned = {p.ref.name for p in plans}
     others = {s.name for p in plans for s in p.sources if s.name not in planned}
     current = planned | {
-        n for n in others if n in raw_fp and _stored_fingerprint(ws.depth_raw_path(n)) == raw_fp[n]
+        n for n in others if n in raw_fp and ws.depth_fingerprint(n, raw=True) == raw_fp[n]
     }
     filter_tasks = []
     for plan in plans:
@@ -391,42 +320,23 @@ def run(
                 len(plan.sources),
             )
         fp = hash_items([raw_fp[name], [raw_fp[s] for s in srcs], dataclasses.asdict(settings)])
-        if not force and _stored_fingerprint(ws.depth_path(name)) == fp:
+        if not force and ws.depth_fingerprint(name) == fp:
             continue
-        filter_tasks.append(
-            FilterTask(
-                plan.ref,
-                ws.depth_raw_path(name),
-                tuple(ws.depth_raw_path(s) for s in srcs),
-                settings,
-                ws.depth_path(name),
-                ws.depth_preview_path(name),
-                ws.colmap_depth_path(name),
-                ws.colmap_normal_path(name),
-                fp,
-            )
-        )
+        filter_tasks.append(FilterTask(ws, plan.ref, tuple(srcs), settings, fp))
     n = max(1, min(workers, len(filter_tasks)))
     _run_pool(compute_filtered, filter_tasks, n, max(1, cores // n), "filter")
 
     # Views of earlier runs that are not views any more must not be fused.
     if names is None:
-        for name, path in ws.depth_maps().items():
+        for name in ws.depth_maps():
             if name not in planned:
-                for stale in (
-                    path,
-                    ws.depth_preview_path(name),
-                    ws.colmap_depth_path(name),
-                    ws.colmap_normal_path(name),
-                ):
-                    stale.unlink(missing_ok=True)
+                ws.remove_depth_view(name)
     existing = ws.depth_maps()
-    _write_colmap_configs(ws, [p for p in all_plans if p.ref.name in existing])
+    ws.save_colmap_stereo_configs(
+        {p.ref.name: [s.name for s in p.sources] for p in all_plans if p.ref.name in existing}
+    )
 
-    valid = []
-    for plan in plans:
-        with np.load(ws.depth_path(plan.ref.name)) as f:
-            valid.append(float((f["depth"] > 0).mean()))
+    valid = [float((ws.load_depth_map(p.ref.name).depth > 0).mean()) for p in plans]
     pixels = [p.ref.width_px * p.ref.height_px for p in plans]
     computed = [p for p in plans if p.ref.name in times]
     counts: dict[str, Any] = {
@@ -439,31 +349,32 @@ def run(
         mpix = sum(p.ref.width_px * p.ref.height_px / 1e6 for p in computed)
         counts["s_per_view"] = round(pass1_s / len(computed), 2)
         counts["s_per_view_mpix"] = round(pass1_s / mpix, 2)
-    wall = time.perf_counter() - t0
-    extra = {
-        "skipped_views": {s.name: s.reason for s in skipped},
-        "sources": {p.ref.name: [s.name for s in p.sources] for p in plans},
-        "depth_ranges": {p.ref.name: [round(x, 6) for x in p.depth_range] for p in plans},
-        "max_pixels": int(max(pixels)),
-    }
-    ws.record_stage(
-        StageRecord(
-            STAGE,
-            to_plain(cfg),
-            h_cfg,
-            h_in,
-            [str(ws.depth_dir.relative_to(ws.root))],
-            wall,
-            counts,
-            extra,
-        )
+    details = DepthRecord(
+        skipped_views={s.name: s.reason for s in skipped},
+        sources={p.ref.name: [s.name for s in p.sources] for p in plans},
+        depth_ranges={p.ref.name: [round(x, 6) for x in p.depth_range] for p in plans},
+        max_pixels=int(max(pixels)),
     )
-    ws.invalidate("fuse", "mesh")
-    return StageResult(
-        STAGE,
-        False,
-        wall,
-        counts,
-        (ws.depth_dir,),
-        tuple(f"{s.name}: {s.reason}" for s in skipped),
-    )
+    warnings = tuple(f"{s.name}: {s.reason}" for s in skipped)
+    return Outcome(counts, [ws.depth_dir], details, warnings)
+
+
+def prepare(ctx: Context) -> list[Any]:
+    return [sorted(ctx.params.get("names") or [])]
+
+
+STAGE = Stage(
+    "depth",
+    "depth",
+    action,
+    after=("undistort",),
+    requires=(Needs("undistort", "undistorted images", "mvs undistort {ws}"),),
+    prepare=prepare,
+)
+
+
+def run(
+    ws: Workspace, cfg: DepthConfig, force: bool = False, names: list[str] | None = None
+) -> StageResult:
+    """Depth maps for the views of ``WS/dense`` (all, or those in ``names``)."""
+    return run_stage(STAGE, ws, cfg, force, names=names)

@@ -10,16 +10,17 @@ images). The vocabulary tree is built offline from the workspace's own descripto
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 import pycolmap
 
-from mvs_cli.config import MatchConfig, MatchStrategy, config_hash, to_plain
+from mvs_cli.config import MatchConfig, MatchStrategy
 from mvs_cli.database import match_summary, open_database
 from mvs_cli.errors import UserInputError
-from mvs_cli.stages.common import StageResult, colmap_log, hash_items
-from mvs_cli.workspace import StageRecord, Workspace, atomic_path
+from mvs_cli.records import MatchRecord
+from mvs_cli.stages.common import colmap_log, threads
+from mvs_cli.stages.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
+from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +30,7 @@ STAGE = "match"
 def _matching_options(cfg: MatchConfig) -> pycolmap.FeatureMatchingOptions:
     o = pycolmap.FeatureMatchingOptions()
     o.use_gpu = False
-    o.num_threads = cfg.num_threads
+    o.num_threads = threads(cfg.num_threads)
     o.max_num_matches = cfg.max_num_matches
     o.guided_matching = cfg.guided_matching
     o.sift.max_ratio = cfg.max_ratio
@@ -69,26 +70,17 @@ def build_vocab_tree(ws: Workspace, db_path, cfg: MatchConfig) -> tuple[int, int
     index = pycolmap.VisualIndex.create(128, 64)
     opts = pycolmap.VisualIndex.BuildOptions()
     opts.num_visual_words = words
-    opts.num_threads = cfg.num_threads
+    opts.num_threads = threads(cfg.num_threads)
     pycolmap.set_random_seed(cfg.seed)
     index.build(opts, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, train))
-    with atomic_path(ws.vocab_tree_path) as tmp:
+    with ws.new_vocab_tree() as tmp:
         index.write(str(tmp))
     return words, len(train)
 
 
-def run(ws: Workspace, cfg: MatchConfig, force: bool = False) -> StageResult:
-    """Match the images of ``ws``'s database and write verified two-view geometries."""
-    t0 = time.perf_counter()
-    ws.require_database(STAGE)
-    ws.ensure_writable()
-    upstream = ws.fingerprint("features") or ""
-    h_in, h_cfg = hash_items([upstream]), config_hash(cfg)
-    if not force and ws.is_up_to_date(STAGE, h_in, h_cfg):
-        log.debug("match: up to date in %s (use --force to redo)", ws.root)
-        rec = ws.stage_record(STAGE) or {}
-        return StageResult(STAGE, True, 0.0, rec.get("counts", {}), (ws.database_path,))
-
+def action(ctx: Context) -> Outcome:
+    """Match the images of the database and write verified two-view geometries."""
+    ws, cfg = ctx.ws, ctx.cfg
     with open_database(ws.database_path) as db:
         n_images = db.num_images()
     if n_images < 2:
@@ -96,9 +88,9 @@ def run(ws: Workspace, cfg: MatchConfig, force: bool = False) -> StageResult:
 
     pycolmap.set_random_seed(cfg.seed)
     mopts, vopts = _matching_options(cfg), _verification_options(cfg)
-    extra: dict = {"strategy": cfg.strategy.value}
-    ws.invalidate(STAGE)
-    with ws.updating_database() as tmp_db, colmap_log(ws, STAGE):
+    vocab: tuple[int | None, int | None] = (None, None)
+    ws.invalidate(ctx.stage)
+    with ws.updating_database() as tmp_db, colmap_log(ws, ctx.stage):
         with open_database(tmp_db) as db:  # a rerun matches afresh
             db.clear_matches()
             db.clear_two_view_geometries()
@@ -111,20 +103,16 @@ def run(ws: Workspace, cfg: MatchConfig, force: bool = False) -> StageResult:
             popts.overlap = cfg.sequential_overlap
             popts.quadratic_overlap = cfg.sequential_quadratic_overlap
             if cfg.sequential_loop_detection:
-                extra["vocab_words"], extra["vocab_train_descriptors"] = build_vocab_tree(
-                    ws, tmp_db, cfg
-                )
+                vocab = build_vocab_tree(ws, tmp_db, cfg)
                 popts.loop_detection = True
                 popts.vocab_tree_path = ws.vocab_tree_path
             pycolmap.match_sequential(str(tmp_db), mopts, popts, vopts, pycolmap.Device.cpu)
         else:
-            extra["vocab_words"], extra["vocab_train_descriptors"] = build_vocab_tree(
-                ws, tmp_db, cfg
-            )
+            vocab = build_vocab_tree(ws, tmp_db, cfg)
             popts = pycolmap.VocabTreePairingOptions()
             popts.num_images = min(cfg.retrieval_num_images + 1, n_images)
             popts.vocab_tree_path = ws.vocab_tree_path
-            popts.num_threads = cfg.num_threads
+            popts.num_threads = threads(cfg.num_threads)
             pycolmap.match_vocabtree(str(tmp_db), mopts, popts, vopts, pycolmap.Device.cpu)
         summary = match_summary(tmp_db, cfg.min_num_inliers)
 
@@ -142,16 +130,30 @@ def run(ws: Workspace, cfg: MatchConfig, force: bool = False) -> StageResult:
             len(summary.images_without_verified_pair),
             names,
         )
-    extra["unmatched_images"] = list(summary.images_without_verified_pair)
-    wall = time.perf_counter() - t0
-    ws.record_stage(
-        StageRecord(STAGE, to_plain(cfg), h_cfg, h_in, [ws.database_path.name], wall, counts, extra)
+    details = MatchRecord(
+        strategy=cfg.strategy.value,
+        unmatched_images=list(summary.images_without_verified_pair),
+        vocab_words=vocab[0],
+        vocab_train_descriptors=vocab[1],
     )
     log.debug(
-        "match (%s): %d verified pairs of %d matched (%.1f s)",
+        "match (%s): %d verified pairs of %d matched",
         cfg.strategy.value,
         counts["verified_pairs"],
         counts["matched_pairs"],
-        wall,
     )
-    return StageResult(STAGE, False, wall, counts, (ws.database_path,))
+    return Outcome(counts, [ws.database_path], details)
+
+
+STAGE = Stage(
+    "match",
+    "match",
+    action,
+    after=("features",),
+    requires=(Needs("features", "feature database", "mvs features IMAGES {ws}"),),
+)
+
+
+def run(ws: Workspace, cfg: MatchConfig, force: bool = False) -> StageResult:
+    """Match the images of ``ws``'s database and write verified two-view geometries."""
+    return run_stage(STAGE, ws, cfg, force)

@@ -11,36 +11,22 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from mvs_cli.config import MeshConfig, MeshFormat, config_hash, to_plain
+from mvs_cli.config import MeshConfig, MeshFormat
 from mvs_cli.errors import MissingInputError
-from mvs_cli.fusion.meshing import build_mesh, clean_mesh, export_mesh, mesh_stats
-from mvs_cli.stages.common import StageResult, hash_items
-from mvs_cli.workspace import StageRecord, Workspace
+from mvs_cli.fusion.meshing import build_mesh, clean_mesh, mesh_stats
+from mvs_cli.records import NoDetails
+from mvs_cli.stages.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
+from mvs_cli.workspace import Workspace
 
-STAGE = "mesh"
+
+def prepare(ctx: Context) -> list[Any]:
+    return [ctx.ws.volume_signature()]
 
 
-def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
-    """Mesh the volume of ``WS/fused`` into ``WS/mesh/``."""
-    from mvs_cli.fusion.volume import TsdfVolume, VolumeFileError
-
-    t0 = time.perf_counter()
-    fp = ws.fingerprint("fuse")
-    if fp is None or not (ws.fused_dir / "volume.npz").is_file():
-        raise MissingInputError(
-            f"no fused volume in {ws.fused_dir}: run `mvs fuse {ws.root}` before `mvs mesh`"
-        )
-    ws.ensure_writable()
+def action(ctx: Context) -> Outcome:
+    ws, cfg = ctx.ws, ctx.cfg
     formats = sorted({MeshFormat(x) for x in (MeshFormat.PLY, *cfg.formats)})
-    h_in = hash_items([fp, (ws.fused_dir / "volume.npz").stat().st_mtime_ns])
-    h_cfg = config_hash(cfg)
-    if not force and ws.is_up_to_date(STAGE, h_in, h_cfg):
-        rec = ws.stage_record(STAGE) or {}
-        return StageResult(STAGE, True, 0.0, rec.get("counts", {}), (ws.mesh_path,))
-    try:
-        volume = TsdfVolume.load(ws.fused_dir)
-    except VolumeFileError as e:
-        raise MissingInputError(f"{e}: rerun `mvs fuse {ws.root} --force`") from None
+    volume = ws.load_volume()
     t1 = time.perf_counter()
     v, f, c = volume.extract_mesh(cfg.min_weight)
     del volume
@@ -50,17 +36,11 @@ def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
             f"the volume in {ws.fused_dir} has no surface with weight >= {cfg.min_weight} "
             "(mesh.min_weight); check the depth maps and the fusion region"
         )
-    mesh = build_mesh(v, f, c)
     mesh, dropped = clean_mesh(
-        mesh, cfg.min_component_fraction, cfg.smooth_iterations, cfg.target_faces
+        build_mesh(v, f, c), cfg.min_component_fraction, cfg.smooth_iterations, cfg.target_faces
     )
     stats = mesh_stats(mesh, dropped)
-    outputs = []
-    for fmt in formats:
-        path = ws.mesh_export_path(fmt.value)
-        export_mesh(mesh, path)
-        outputs.append(str(path.relative_to(ws.root)))
-    wall = time.perf_counter() - t0
+    outputs = [ws.save_mesh(mesh, fmt.value) for fmt in formats]
     counts: dict[str, Any] = {
         "vertices": stats.vertices,
         "faces": stats.faces,
@@ -69,5 +49,19 @@ def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
         "watertight": stats.watertight,
         "extract_s": round(t_extract, 2),
     }
-    ws.record_stage(StageRecord(STAGE, to_plain(cfg), h_cfg, h_in, outputs, wall, counts))
-    return StageResult(STAGE, False, wall, counts, tuple(ws.root / p for p in outputs))
+    return Outcome(counts, outputs, NoDetails())
+
+
+STAGE = Stage(
+    "mesh",
+    "mesh",
+    action,
+    after=("fuse",),
+    requires=(Needs("fuse", "fused volume", "mvs fuse {ws}"),),
+    prepare=prepare,
+)
+
+
+def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
+    """Mesh the volume of ``WS/fused`` into ``WS/mesh/``."""
+    return run_stage(STAGE, ws, cfg, force)

@@ -12,7 +12,6 @@ import dataclasses
 import logging
 import shutil
 import threading
-import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -20,30 +19,28 @@ from typing import Any
 import pycolmap
 from tqdm import tqdm
 
-from mvs_cli.config import SfmConfig, SfmEngine, config_hash, to_plain
-from mvs_cli.errors import MissingInputError, UserInputError
+from mvs_cli.colmap_model import load_model
+from mvs_cli.config import SfmConfig, SfmEngine
+from mvs_cli.errors import KnownPosesError, ModelFileError, UserInputError
 from mvs_cli.images import ImageInfo
+from mvs_cli.records import SfmRecord
 from mvs_cli.sfm.data import MatchGraph, load_match_graph
 from mvs_cli.sfm.export import keypoint_colors, mapper_reconstruction, track_colors
 from mvs_cli.sfm.geometry import from_rigid
 from mvs_cli.sfm.mapper import NativeMapper
-from mvs_cli.sfm_eval import ModelComparison, compare_models, load_model
-from mvs_cli.stages.common import (
+from mvs_cli.stages.common import colmap_log, image_infos, progress_enabled, threads
+from mvs_cli.stages.lifecycle import (
+    Context,
+    Needs,
+    Outcome,
+    Stage,
     StageResult,
-    colmap_log,
     hash_items,
-    image_infos,
-    progress_enabled,
+    run_stage,
 )
-from mvs_cli.workspace import StageRecord, Workspace, atomic_dir
+from mvs_cli.workspace import SparseFolder, Workspace
 
 log = logging.getLogger(__name__)
-
-STAGE = "sfm"
-
-
-class KnownPosesError(UserInputError):
-    """The --known-poses model cannot be used with this workspace."""
 
 
 def model_stats(rec: pycolmap.Reconstruction) -> dict[str, Any]:
@@ -63,17 +60,16 @@ def model_stats(rec: pycolmap.Reconstruction) -> dict[str, Any]:
 def _fixed_cameras(ws: Workspace, cfg: SfmConfig) -> set[int]:
     if cfg.refine_given_intrinsics:
         return set()
-    rec = ws.stage_record("features") or {}
-    return {c["camera_id"] for c in rec.get("cameras", []) if c.get("params_fixed")}
-
-
-def _model_dir(ws: Workspace, engine: str):
-    """A temporary folder for the models; it replaces ``WS/sparse/<engine>`` on success."""
-    return atomic_dir(ws.sparse_dir(engine, 0).parent)
+    rec = ws.details("features")
+    return set() if rec is None else rec.fixed_camera_ids()
 
 
 def _run_native(
-    ws: Workspace, graph: MatchGraph, cfg: SfmConfig, out: Path, infos: dict[str, ImageInfo]
+    ws: Workspace,
+    graph: MatchGraph,
+    cfg: SfmConfig,
+    out: SparseFolder,
+    infos: dict[str, ImageInfo],
 ) -> list[dict[str, Any]]:
     bar = tqdm(total=len(graph.image_ids), desc="sfm", unit="img", disable=progress_enabled())
 
@@ -99,8 +95,7 @@ def _run_native(
     stats = []
     for k, model in enumerate(models):
         rec = mapper_reconstruction(mapper, model, colors)
-        (out / str(k)).mkdir()
-        rec.write_binary(str(out / str(k)))
+        out.save_model(k, rec)
         stats.append(model_stats(rec))
     return stats
 
@@ -111,7 +106,7 @@ def _pycolmap_options(cfg: SfmConfig, fixed: set[int]) -> pycolmap.IncrementalPi
     o.multiple_models = cfg.multiple_models
     o.min_model_size = cfg.min_model_size
     o.random_seed = cfg.seed
-    o.num_threads = cfg.num_threads
+    o.num_threads = threads(cfg.num_threads)
     o.extract_colors = True
     o.ba_refine_focal_length = cfg.refine_focal_length
     o.ba_refine_principal_point = cfg.refine_principal_point
@@ -133,13 +128,11 @@ def _pycolmap_options(cfg: SfmConfig, fixed: set[int]) -> pycolmap.IncrementalPi
     return o
 
 
-def _run_pycolmap(ws: Workspace, cfg: SfmConfig, out: Path) -> list[dict[str, Any]]:
-    rec_features = ws.stage_record("features") or {}
-    image_dir = rec_features.get("image_dir", ".")
-    raw = out / "raw"
-    raw.mkdir()
+def _run_pycolmap(ws: Workspace, cfg: SfmConfig, out: SparseFolder) -> list[dict[str, Any]]:
+    image_dir = ws.details("features").image_dir
+    raw = out.scratch("raw")
     pycolmap.set_random_seed(cfg.seed)
-    with colmap_log(ws, STAGE):
+    with colmap_log(ws, "sfm"):
         models = pycolmap.incremental_mapping(
             str(ws.database_path),
             image_dir,
@@ -155,8 +148,7 @@ def _run_pycolmap(ws: Workspace, cfg: SfmConfig, out: Path) -> list[dict[str, An
         )
     stats = []
     for k, rec in enumerate(ordered):
-        (out / str(k)).mkdir()
-        rec.write_binary(str(out / str(k)))
+        out.save_model(k, rec)
         stats.append(model_stats(rec))
     return stats
 
@@ -165,7 +157,7 @@ def load_known_model(path: Path) -> pycolmap.Reconstruction:
     """The --known-poses model (text or binary), or a KnownPosesError naming it."""
     try:
         return load_model(Path(path))
-    except UserInputError as e:
+    except ModelFileError as e:
         raise KnownPosesError(f"--known-poses: {e}") from None
 
 
@@ -174,7 +166,7 @@ def _run_known(
     graph: MatchGraph,
     cfg: SfmConfig,
     known: Path,
-    out: Path,
+    out: SparseFolder,
     infos: dict[str, ImageInfo],
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     rec = load_known_model(known)
@@ -224,8 +216,7 @@ def _run_known(
     )
     model = mapper.triangulate_known(poses, cameras)
     rec_out = mapper_reconstruction(mapper, model, track_colors(graph, [model], infos))
-    (out / "0").mkdir()
-    rec_out.write_binary(str(out / "0"))
+    out.save_model(0, rec_out)
     return [model_stats(rec_out)], {
         "known_poses": str(known.resolve()),
         "known_poses_missing": missing,
@@ -239,29 +230,19 @@ def _known_hash(known: Path | None) -> str:
     return hash_items([(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files])
 
 
-def run(
-    ws: Workspace, cfg: SfmConfig, force: bool = False, known_poses: Path | None = None
-) -> StageResult:
-    """Orient the images of ``ws`` with ``cfg.engine``; or, with ``known_poses``, triangulate
-    points for the given cameras. Returns the counts of the largest model."""
-    t0 = time.perf_counter()
-    ws.require_database(STAGE)
-    if ws.stage_record("match") is None:
-        raise MissingInputError(
-            f"no verified matches in {ws.root}: run `mvs match {ws.root}` before `mvs sfm`"
-        )
-    if known_poses is not None:
-        load_known_model(known_poses)  # validate before touching anything
-        if cfg.engine is not SfmEngine.NATIVE:
+def prepare(ctx: Context) -> list[Any]:
+    known = ctx.params.get("known_poses")
+    if known is not None:
+        load_known_model(known)  # validate before touching anything
+        if ctx.cfg.engine is not SfmEngine.NATIVE:
             raise KnownPosesError("--known-poses works with --engine native only")
-    ws.ensure_writable()
-    engine = cfg.engine.value
-    h_in = hash_items([ws.fingerprint("match") or "", _known_hash(known_poses)])
-    h_cfg = config_hash(cfg)
-    if not force and ws.is_up_to_date(STAGE, h_in, h_cfg):  # the config hash holds the engine
-        rec = ws.stage_record(STAGE) or {}
-        return StageResult(STAGE, True, 0.0, rec.get("counts", {}), (ws.sparse_dir(engine, 0),))
+    return [_known_hash(known)]
 
+
+def action(ctx: Context) -> Outcome:
+    ws, cfg = ctx.ws, ctx.cfg
+    known_poses = ctx.params.get("known_poses")
+    engine = cfg.engine.value
     graph = None
     if known_poses is not None or cfg.engine is SfmEngine.NATIVE:
         graph = load_match_graph(ws.database_path, cfg.min_num_matches)
@@ -270,50 +251,39 @@ def run(
                 f"no image pair in {ws.database_path} has {cfg.min_num_matches} or more "
                 "verified matches: nothing to orient"
             )
-    extra: dict[str, Any] = {"engine": engine}
+    more: dict[str, Any] = {}
     infos = image_infos(ws)
-    with _model_dir(ws, engine) as out:
+    with ws.replacing_sparse(engine) as out:
         if known_poses is not None:
             stats, more = _run_known(ws, graph, cfg, Path(known_poses), out, infos)
-            extra.update(more)
         elif cfg.engine is SfmEngine.NATIVE:
             stats = _run_native(ws, graph, cfg, out, infos)
         else:
             stats = _run_pycolmap(ws, cfg, out)
-    features_rec = ws.stage_record("features") or {}
-    total = int(features_rec.get("counts", {}).get("images", 0))
-    counts = {
-        "models": len(stats),
-        "images": total,
-        **stats[0],
-    }
-    extra["models"] = stats
-    wall = time.perf_counter() - t0
-    outputs = [str(ws.sparse_dir(engine, k).relative_to(ws.root)) for k in range(len(stats))]
-    ws.record_stage(StageRecord(STAGE, to_plain(cfg), h_cfg, h_in, outputs, wall, counts, extra))
-    return StageResult(
-        STAGE, False, wall, counts, tuple(ws.sparse_dir(engine, k) for k in range(len(stats)))
-    )
+    features = ws.record("features")
+    total = int(features.counts.get("images", 0)) if features is not None else 0
+    counts = {"models": len(stats), "images": total, **stats[0]}
+    details = SfmRecord(engine=engine, models=stats, **more)
+    return Outcome(counts, [ws.sparse_dir(engine, k) for k in range(len(stats))], details)
 
 
-def run_check(
-    ws: Workspace, cfg: SfmConfig, force: bool = False
-) -> tuple[StageResult, StageResult, ModelComparison]:
-    """Run both engines and compare their largest models (the other engine first, so that
-    the workspace's ``sfm`` record is the configured engine's). Returns (configured engine's
-    result, other engine's result, comparison of the other's model against the configured)."""
-    other = SfmEngine.PYCOLMAP if cfg.engine is SfmEngine.NATIVE else SfmEngine.NATIVE
-    res_other = run(ws, dataclasses.replace(cfg, engine=other), force=force)
-    res_main = run(ws, cfg, force=force)
-    comparison = compare_models(
-        load_model(ws.sparse_dir(cfg.engine.value, 0)), load_model(ws.sparse_dir(other.value, 0))
-    )
-    data = ws.load_manifest()
-    data["stages"][STAGE]["check"] = {
-        "reference": cfg.engine.value,
-        "compared": other.value,
-        "counts": {cfg.engine.value: res_main.counts, other.value: res_other.counts},
-        "comparison": comparison.to_dict(),
-    }
-    ws.write_manifest(data)
-    return res_main, res_other, comparison
+STAGE = Stage(
+    "sfm",
+    "sfm",
+    action,
+    after=("match",),
+    requires=(
+        Needs("features", "feature database", "mvs features IMAGES {ws}"),
+        Needs("match", "verified matches", "mvs match {ws}"),
+    ),
+    prepare=prepare,
+)
+
+
+def run(
+    ws: Workspace, cfg: SfmConfig, force: bool = False, known_poses: Path | None = None
+) -> StageResult:
+    """Orient the images of ``ws`` with ``cfg.engine``; or, with ``known_poses``, triangulate
+    points for the given cameras. Returns the counts of the largest model (the config hash holds
+    the engine, so each engine's run is its own)."""
+    return run_stage(STAGE, ws, cfg, force, known_poses=known_poses)

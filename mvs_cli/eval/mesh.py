@@ -28,15 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from mvs_cli.errors import UserInputError
+from mvs_cli.errors import ToleranceError, UserInputError
 from mvs_cli.fusion.meshing import MeshReadError, load_mesh
 from mvs_cli.o3d import open3d
 
 DEFAULT_TAUS = ("0.5%", "1%")
-
-
-class ToleranceError(UserInputError):
-    """A --tau value is neither a positive number nor a positive percentage."""
 
 
 @dataclass(frozen=True)
@@ -148,7 +144,7 @@ def visible_mask(points: np.ndarray, mesh, rec) -> np.ndarray:
 def apply_alignment(mesh, model, gt_rec):
     """Move ``mesh`` (made in ``model``'s frame) into the frame of ``gt_rec`` by the
     similarity aligning the model's cameras to the ground truth's; returns the scale."""
-    from mvs_cli.sfm_eval import compare_models
+    from mvs_cli.eval.sfm import compare_models
 
     al = compare_models(gt_rec, model).alignment
     s, R, t = float(al["scale"]), np.asarray(al["rotation"]), np.asarray(al["translation"])
@@ -177,7 +173,7 @@ def evaluate_mesh(
 ) -> MeshScores:
     """Scores of the module docstring; writes the mesh coloured by its distance to the
     ground truth to ``error_ply`` (blue 0 .. red at the first tolerance) when given."""
-    from mvs_cli.sfm_eval import load_model
+    from mvs_cli.colmap_model import load_model
 
     parsed = [(t, *parse_tau(t)) for t in taus]
     if align is not None and gt_cameras is None:

@@ -1,19 +1,20 @@
 """A workspace whose depth maps are ground truth (for measuring the fusion's own error).
 
 Writes ``WS/depth/<name>.npz`` from ground-truth depth maps (``<name>.npz``, key ``depth``)
-and the ground truth's PINHOLE cameras, with confidence 1 wherever there is depth, and links
-or copies the images into ``WS/dense/images``: everything ``mvs fuse`` reads.
+and the ground truth's PINHOLE cameras, with confidence 1 wherever there is depth, and copies
+the images into ``WS/dense/images``: everything ``mvs fuse`` reads.
 """
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
 
+from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import UserInputError
-from mvs_cli.workspace import Workspace, atomic_path
+from mvs_cli.eval.depth import load_gt_depth
+from mvs_cli.workspace import Workspace
 
 
 def write_ground_truth_views(
@@ -28,8 +29,6 @@ def write_ground_truth_views(
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(gt_model))
-    ws.depth_dir.mkdir(parents=True, exist_ok=True)
-    ws.dense_images_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for image in sorted(rec.images.values(), key=lambda im: im.name):
         if names is not None and image.name not in names:
@@ -40,17 +39,16 @@ def write_ground_truth_views(
         cam = rec.cameras[image.camera_id]
         if cam.model.name not in ("PINHOLE", "SIMPLE_PINHOLE"):
             raise UserInputError(f"{gt_model}: camera of {image.name} is {cam.model.name}")
-        with np.load(gt_file) as f:
-            depth = np.asarray(f["depth"], dtype=np.float32)
-        with atomic_path(ws.depth_path(image.name)) as tmp, open(tmp, "wb") as out:
-            np.savez(
-                out,
-                depth=depth,
+        depth = load_gt_depth(gt_file).astype(np.float32)
+        ws.save_depth_map(
+            DepthMap(
+                image.name,
+                depth,
+                cam.calibration_matrix(),
+                image.cam_from_world().matrix(),
                 confidence=(depth > 0).astype(np.float32),
-                K=cam.calibration_matrix(),
-                cam_from_world=image.cam_from_world().matrix(),
-                size=np.array([depth.shape[1], depth.shape[0]]),
             )
-        shutil.copyfile(Path(images_dir) / image.name, ws.dense_images_dir / image.name)
+        )
+        ws.save_undistorted_copy(Path(images_dir) / image.name, image.name)
         written.append(image.name)
     return written

@@ -1,34 +1,25 @@
-"""Scoring depth maps against ground truth: ``mvs depth-eval`` and ``mvs stereo-eval``.
+"""Scoring depth maps against ground truth: ``mvs depth-eval``.
 
 Depth maps (``mvs depth-eval``): per view, over the pixels with a ground-truth depth, the
 fraction whose estimate lies within 0.5 %, 1 % and 2 % of the truth (a missing estimate counts
 as a miss), the completeness (the fraction with any estimate), the same tolerances over the
 pixels that have an estimate (accuracy), and the median relative error. The workspace must be
 oriented in the ground truth's frame (``mvs sfm --known-poses``).
-
-Stereo pairs (``mvs stereo-eval``, Middlebury 2014): the depth of ``im0`` converted to
-disparity ``d = f * baseline / Z - doffs`` and scored as bad-2.0, the fraction of pixels with a
-finite ground truth whose error exceeds 2 px, a missing value counted as bad; over all pixels
-and over the non-occluded mask.
 """
 
 from __future__ import annotations
 
-import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mvs_cli.errors import MissingInputError, UserInputError
-from mvs_cli.workspace import depth_map_files
+from mvs_cli.errors import GroundTruthError, MissingInputError
+from mvs_cli.eval.tables import align_columns
+from mvs_cli.workspace import Workspace
 
 TOLERANCES = (0.005, 0.01, 0.02)
-
-
-class GroundTruthError(UserInputError):
-    """Ground truth missing or unreadable."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +69,8 @@ def load_gt_depth(path: Path) -> np.ndarray:
         if path.suffix == ".npy":
             return np.load(path).astype(np.float64)
         if path.suffix == ".pfm":
+            from mvs_cli.eval.stereo import read_pfm
+
             return read_pfm(path)
     except (OSError, KeyError, ValueError) as e:
         raise GroundTruthError(f"cannot read ground-truth depth {path}: {e}") from None
@@ -91,21 +84,20 @@ def _gt_file(gt_dir: Path, name: str) -> Path | None:
     return None
 
 
-def evaluate_workspace(depth_dir: Path, gt_dir: Path) -> list[DepthScore]:
-    """Scores of every depth map in ``depth_dir`` with a ground truth in ``gt_dir``."""
-    depth_dir, gt_dir = Path(depth_dir), Path(gt_dir)
+def evaluate_workspace(ws: Workspace, gt_dir: Path) -> list[DepthScore]:
+    """Scores of every depth map of ``ws`` with a ground truth in ``gt_dir``."""
+    gt_dir = Path(gt_dir)
     if not gt_dir.is_dir():
         raise GroundTruthError(f"--gt-depth: {gt_dir} is not a folder")
-    files = depth_map_files(depth_dir)
+    files = ws.depth_maps()
     if not files:
-        raise MissingInputError(f"no depth maps in {depth_dir}: run `mvs depth` first")
+        raise MissingInputError(f"no depth maps in {ws.depth_dir}: run `mvs depth` first")
     scores = []
-    for name, path in files.items():
+    for name in files:
         gt_path = _gt_file(gt_dir, name)
         if gt_path is None:
             continue
-        with np.load(path) as f:
-            depth = f["depth"]
+        depth = ws.load_depth_map(name).depth
         scores.append(score_depth(name, depth, load_gt_depth(gt_path)))
     if not scores:
         raise GroundTruthError(
@@ -131,12 +123,6 @@ def scores_to_dict(scores: list[DepthScore]) -> dict[str, Any]:
     return {"mean": summarise(scores), "views": [asdict(s) for s in scores]}
 
 
-def align_columns(rows: list[list[str]]) -> str:
-    """Rows of cells as text, each column left-aligned to its widest cell."""
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
-
-
 def format_scores(scores: list[DepthScore]) -> str:
     keys = list(scores[0].within)
     head = ["view", "complete"] + [f"within {k}" for k in keys] + [f"acc {k}" for k in keys]
@@ -157,65 +143,3 @@ def format_scores(scores: list[DepthScore]) -> str:
         + [f"{m['median_rel_error']:.4f}"]
     )
     return align_columns(rows)
-
-
-# ---- Middlebury 2014 stereo ----------------------------------------------------------------
-def read_pfm(path: Path) -> np.ndarray:
-    """A PFM image as float64, top row first (PFM stores the bottom row first)."""
-    with open(path, "rb") as f:
-        kind = f.readline().strip()
-        if kind not in (b"Pf", b"PF"):
-            raise ValueError(f"{path} is not a PFM file")
-        w, h = (int(x) for x in f.readline().split())
-        scale = float(f.readline())
-        data = np.fromfile(f, dtype="<f4" if scale < 0 else ">f4")
-    channels = 3 if kind == b"PF" else 1
-    img = data.reshape(h, w, channels) if channels == 3 else data.reshape(h, w)
-    return np.flipud(img).astype(np.float64)
-
-
-@dataclass(frozen=True)
-class StereoCalib:
-    f_px: float
-    baseline: float
-    doffs: float
-    ndisp: int
-    width_px: int
-    height_px: int
-
-
-def read_calib(path: Path) -> StereoCalib:
-    """Middlebury 2014 ``calib.txt``."""
-    text = Path(path).read_text()
-    values = dict(re.findall(r"(\w+)\s*=\s*([^\n]+)", text))
-    try:
-        f_px = float(values["cam0"].strip(" []").split()[0])
-        return StereoCalib(
-            f_px,
-            float(values["baseline"]),
-            float(values["doffs"]),
-            int(float(values["ndisp"])),
-            int(values["width"]),
-            int(values["height"]),
-        )
-    except (KeyError, ValueError, IndexError) as e:
-        raise GroundTruthError(f"{path}: not a Middlebury calib.txt ({e})") from None
-
-
-def depth_to_disparity(depth: np.ndarray, calib: StereoCalib) -> np.ndarray:
-    """d = f * baseline / Z - doffs; NaN where there is no depth."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(depth > 0, calib.f_px * calib.baseline / depth - calib.doffs, np.nan)
-
-
-def bad_pixels(
-    disparity: np.ndarray, gt: np.ndarray, mask: np.ndarray | None, threshold_px: float = 2.0
-) -> float:
-    """Fraction of pixels with a finite ground truth (within ``mask``) whose disparity error
-    exceeds ``threshold_px``; a missing (NaN) disparity counts as bad."""
-    valid = np.isfinite(gt)
-    if mask is not None:
-        valid &= mask
-    err = np.abs(disparity - gt)
-    bad = ~np.isfinite(err) | (err > threshold_px)
-    return float(bad[valid].mean()) if valid.any() else float("nan")

@@ -1,11 +1,14 @@
 """``mvs stereo-eval DATASET_DIR --work DIR``: two-view depth on Middlebury 2014 pairs, scored.
 
+The depth of ``im0`` converted to disparity ``d = f * baseline / Z - doffs`` and scored as
+bad-2.0, the fraction of pixels with a finite ground truth whose error exceeds 2 px, a missing
+value counted as bad; over all pixels and over the non-occluded mask.
+
 For each scene folder (``im0.png``, ``im1.png``, ``calib.txt``, ``disp0GT.pfm``,
-``mask0nocc.png``, ``gt_colmap/``) the workspace ``DIR/<scene>/`` is built with the ordinary
-stages: features and matching of the two images, ``sfm --known-poses gt_colmap`` (so the
-cameras are the ground truth's), undistortion, and depth maps for both views (im1's map is what
-the left-right check of im0 compares against). The depth of ``im0.png`` is then converted to
-disparity and scored as bad-2.0.
+``mask0nocc.png``, ``gt_colmap/``) the workspace ``DIR/<scene>/`` is built with the pipeline
+(:func:`mvs_cli.pipeline.run_pipeline`): features and matching of the two images,
+``sfm --known-poses gt_colmap`` (so the cameras are the ground truth's), undistortion, and
+depth maps for both views (im1's map is what the left-right check of im0 compares against).
 
 Two views have their own settings (:func:`two_view_config`): the cost is the single source's,
 and the consistency filter is the left-right check with that source.
@@ -16,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,15 +28,9 @@ from typing import Any
 import numpy as np
 
 from mvs_cli.config import CameraMode, DepthConfig, PipelineConfig
-from mvs_cli.dense_eval import (
-    GroundTruthError,
-    align_columns,
-    bad_pixels,
-    depth_to_disparity,
-    read_calib,
-    read_pfm,
-)
-from mvs_cli.stages import depth, features, match, sfm, undistort
+from mvs_cli.errors import GroundTruthError
+from mvs_cli.eval.tables import align_columns
+from mvs_cli.pipeline import run_pipeline
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -122,18 +120,18 @@ def evaluate_scene(
     ws = Workspace(Path(work) / scene.name)
     ws.ensure_writable()
     images = _image_folder(scene, ws.root)
-    fcfg = dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE)
-    features.run(images, ws, fcfg, force=force)
-    match.run(ws, cfg.match, force=force)
-    sfm.run(ws, cfg.sfm, force=force, known_poses=scene / "gt_colmap")
-    undistort.run(ws, cfg.undistort, force=force)
+    cfg = dataclasses.replace(
+        cfg,
+        features=dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE),
+        depth=two_view_config(cfg.depth),
+    )
+    params = {"sfm": {"known_poses": scene / "gt_colmap"}}
+    run_pipeline(ws, cfg, images, until="undistort", force=force, params=params)
     t1 = time.perf_counter()
-    depth.run(ws, two_view_config(cfg.depth), force=force)
+    run_pipeline(ws, cfg, start="depth", until="depth", force=force)
     depth_s = time.perf_counter() - t1
-    path = ws.depth_path("im0.png")
-    with np.load(path) as f:
-        z = f["depth"]
-        K = f["K"]
+    im0 = ws.load_depth_map("im0.png")
+    z, K = im0.depth, im0.K
     calib = read_calib(scene / "calib.txt")
     gt = read_pfm(scene / "disp0GT.pfm")
     if z.shape != gt.shape:
@@ -159,7 +157,7 @@ def evaluate_scene(
     )
 
 
-def run(
+def evaluate(
     dataset_dir: Path,
     work: Path,
     cfg: PipelineConfig,
@@ -199,3 +197,65 @@ def format_results(results: list[StereoResult]) -> str:
             ]
         )
     return align_columns(rows)
+
+
+# ---- Middlebury 2014 files and scores ------------------------------------------------------
+def read_pfm(path: Path) -> np.ndarray:
+    """A PFM image as float64, top row first (PFM stores the bottom row first)."""
+    with open(path, "rb") as f:
+        kind = f.readline().strip()
+        if kind not in (b"Pf", b"PF"):
+            raise ValueError(f"{path} is not a PFM file")
+        w, h = (int(x) for x in f.readline().split())
+        scale = float(f.readline())
+        data = np.fromfile(f, dtype="<f4" if scale < 0 else ">f4")
+    channels = 3 if kind == b"PF" else 1
+    img = data.reshape(h, w, channels) if channels == 3 else data.reshape(h, w)
+    return np.flipud(img).astype(np.float64)
+
+
+@dataclass(frozen=True)
+class StereoCalib:
+    f_px: float
+    baseline: float
+    doffs: float
+    ndisp: int
+    width_px: int
+    height_px: int
+
+
+def read_calib(path: Path) -> StereoCalib:
+    """Middlebury 2014 ``calib.txt``."""
+    text = Path(path).read_text()
+    values = dict(re.findall(r"(\w+)\s*=\s*([^\n]+)", text))
+    try:
+        f_px = float(values["cam0"].strip(" []").split()[0])
+        return StereoCalib(
+            f_px,
+            float(values["baseline"]),
+            float(values["doffs"]),
+            int(float(values["ndisp"])),
+            int(values["width"]),
+            int(values["height"]),
+        )
+    except (KeyError, ValueError, IndexError) as e:
+        raise GroundTruthError(f"{path}: not a Middlebury calib.txt ({e})") from None
+
+
+def depth_to_disparity(depth: np.ndarray, calib: StereoCalib) -> np.ndarray:
+    """d = f * baseline / Z - doffs; NaN where there is no depth."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(depth > 0, calib.f_px * calib.baseline / depth - calib.doffs, np.nan)
+
+
+def bad_pixels(
+    disparity: np.ndarray, gt: np.ndarray, mask: np.ndarray | None, threshold_px: float = 2.0
+) -> float:
+    """Fraction of pixels with a finite ground truth (within ``mask``) whose disparity error
+    exceeds ``threshold_px``; a missing (NaN) disparity counts as bad."""
+    valid = np.isfinite(gt)
+    if mask is not None:
+        valid &= mask
+    err = np.abs(disparity - gt)
+    bad = ~np.isfinite(err) | (err > threshold_px)
+    return float(bad[valid].mean()) if valid.any() else float("nan")

@@ -1,0 +1,158 @@
+"""The one stage lifecycle: check inputs, fingerprint, skip, run, record, invalidate downstream.
+
+A stage is declared once as a :class:`Stage`: its name, its config section, the stages it reads
+(``after``), and two functions, ``prepare`` (check the inputs before anything is written, and
+say what besides the upstream records the result depends on) and ``action`` (the work; it
+returns an :class:`Outcome`). :func:`run_stage` does the rest for every stage alike:
+
+1. each upstream stage must have a record, else a MissingInputError naming the command;
+2. ``prepare``; the workspace must be writable;
+3. the fingerprint: the upstream records' run ids and what ``prepare`` returned (the input
+   hash), and the hash of the section's settings that change outputs (the config hash);
+4. skip when the stage's record has both hashes and its outputs are there (unless ``force``);
+5. otherwise ``action``, then the record (settings, hashes, outputs, wall time, counts,
+   details), and every stage downstream of it forgotten (their inputs just changed).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mvs_cli.config import config_hash, to_plain
+from mvs_cli.records import NoDetails, StageRecord
+from mvs_cli.workspace import Workspace
+
+log = logging.getLogger(__name__)
+
+
+def hash_items(items: Iterable[Any]) -> str:
+    h = hashlib.sha256()
+    for item in items:
+        h.update(repr(item).encode())
+        h.update(b"\0")
+    return h.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What running a stage returns: whether it was skipped as up to date, its counts."""
+
+    stage: str
+    skipped: bool
+    wall_time_s: float
+    counts: dict[str, Any] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+
+@dataclass
+class Context:
+    """What a stage's ``prepare`` and ``action`` see: the workspace, the section's settings,
+    the run's parameters (``image_dir``, ``known_poses``, ``names``), and ``state``, what
+    ``prepare`` left for ``action``."""
+
+    ws: Workspace
+    cfg: Any
+    params: dict[str, Any]
+    stage: str
+    force: bool = False  # per-view stages redo every view too
+    state: Any = None
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a stage's action produced: counts, the files or folders it wrote (recorded; a later
+    run is up to date only while they are all there), its typed details, warnings."""
+
+    counts: dict[str, Any]
+    outputs: list[Path]
+    details: Any = field(default_factory=NoDetails)
+    warnings: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Needs:
+    """An upstream stage whose record must exist: "no ``what`` in WS: run ``how`` first"
+    (``how`` may hold ``{ws}``)."""
+
+    stage: str
+    what: str
+    how: str
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the pipeline table."""
+
+    name: str
+    section: str  # its config section
+    action: Callable[[Context], Outcome]
+    after: tuple[str, ...] = ()  # stages whose outputs it uses: it is stale when they rerun
+    requires: tuple[Needs, ...] = ()  # of those, the ones whose record must exist
+    prepare: Callable[[Context], list[Any]] | None = None
+
+    def config_hash(self, cfg: Any) -> str:
+        return config_hash(cfg)
+
+
+def downstream(stage: str, stages: Iterable[Stage]) -> list[str]:
+    """Every stage that reads ``stage``'s outputs, directly or not."""
+    stages = list(stages)
+    out: list[str] = []
+    frontier = [stage]
+    while frontier:
+        current = frontier.pop()
+        for s in stages:
+            if current in s.after and s.name not in out:
+                out.append(s.name)
+                frontier.append(s.name)
+    return out
+
+
+def run_stage(
+    stage: Stage, ws: Workspace, cfg: Any, force: bool = False, **params: Any
+) -> StageResult:
+    """Run ``stage`` on ``ws`` with the settings ``cfg`` (its section), or skip it when its
+    record says it is up to date (see the module docstring)."""
+    from mvs_cli.pipeline import ALL_STAGES
+
+    t0 = time.perf_counter()
+    upstream = []
+    for need in stage.requires:
+        rec = ws.require(need.stage, stage.name, need.what, need.how.format(ws=ws.root))
+        upstream.append(rec.run_id)
+    ctx = Context(ws, cfg, params, stage.name, force)
+    extra = stage.prepare(ctx) if stage.prepare is not None else []
+    ws.ensure_writable()
+    h_in, h_cfg = hash_items([*upstream, *extra]), stage.config_hash(cfg)
+    old = ws.record(stage.name)
+    if (
+        not force
+        and old is not None
+        and (old.input_hash, old.config_hash) == (h_in, h_cfg)
+        and ws.outputs_present(old)
+    ):
+        log.debug("%s: up to date in %s (use --force to redo)", stage.name, ws.root)
+        return StageResult(stage.name, True, 0.0, old.counts)
+
+    outcome = stage.action(ctx)
+    wall = time.perf_counter() - t0
+    ws.save_record(
+        StageRecord(
+            stage=stage.name,
+            config=to_plain(cfg),
+            config_hash=h_cfg,
+            input_hash=h_in,
+            outputs=[ws.relative(p) for p in outcome.outputs],
+            wall_time_s=wall,
+            counts=outcome.counts,
+            details=outcome.details,
+        )
+    )
+    ws.invalidate(*downstream(stage.name, ALL_STAGES))
+    return StageResult(stage.name, False, wall, outcome.counts, tuple(outcome.warnings))
