@@ -30,7 +30,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
@@ -46,6 +45,14 @@ from mvs_cli.sfm.geometry import (
     to_rigid,
     triangulate_midpoint,
 )
+from mvs_cli.sfm.model import (
+    Model,
+    Observations,
+    add_time,
+    copy_camera,
+    new_model,
+    segments,
+)
 
 SMALL_BA_RESIDUALS = 50_000  # below this many residuals bundle adjustment runs on one thread
 
@@ -54,53 +61,6 @@ log = logging.getLogger(__name__)
 
 class NoInitialPairError(UserInputError):
     """No image pair is good enough to start a model."""
-
-
-@dataclass
-class Model:
-    """One reconstructed model: poses, refined cameras and triangulated tracks.
-
-    ``X[t]`` is valid where ``triangulated[t]``; ``inlier[g]`` says whether the keypoint with
-    global index ``g`` currently observes its track's point (only for registered images).
-    """
-
-    poses: dict[int, np.ndarray]
-    cameras: dict[int, pycolmap.Camera]
-    X: np.ndarray
-    triangulated: np.ndarray
-    inlier: np.ndarray
-    # the bundle adjuster's pycolmap.Reconstruction, kept across adjustments and brought up
-    # to date before each one (see NativeMapper._sync): point id per track (-1: none),
-    # observations it holds (per global keypoint), tracks whose X changed outside it
-    rec: pycolmap.Reconstruction | None = None
-    rec_point: np.ndarray | None = None
-    rec_inlier: np.ndarray | None = None
-    moved: np.ndarray | None = None
-
-    @property
-    def num_images(self) -> int:
-        return len(self.poses)
-
-    @property
-    def num_points(self) -> int:
-        return int(self.triangulated.sum())
-
-
-def _segments(sorted_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.unique(sorted_ids, return_inverse=True)`` for a sorted array, without sorting."""
-    if len(sorted_ids) == 0:
-        return sorted_ids[:0], np.zeros(0, dtype=np.int64)
-    new = np.r_[True, sorted_ids[1:] != sorted_ids[:-1]]
-    return sorted_ids[new], np.cumsum(new) - 1
-
-
-def _copy_camera(cam: pycolmap.Camera) -> pycolmap.Camera:
-    c = pycolmap.Camera.create_from_model_name(
-        cam.camera_id, cam.model.name, 1.0, cam.width, cam.height
-    )
-    c.params = list(cam.params)
-    c.has_prior_focal_length = cam.has_prior_focal_length
-    return c
 
 
 class NativeMapper:
@@ -125,33 +85,12 @@ class NativeMapper:
         self.fixed_intrinsics = set(fixed_intrinsics)
         self.progress = progress
         self.rng = np.random.default_rng(cfg.seed)
-        self.order, self.starts = graph.track_observations()
-        self.obs_track = graph.track_of[self.order]
-        self.obs_image = graph.image_of[self.order]
-        self.obs_xy = (
-            np.concatenate([graph.keypoints[i] for i in graph.image_ids])[self.order]
-            if len(self.order)
-            else np.zeros((0, 2))
-        )
-        camera_of = np.zeros(int(graph.image_ids.max()) + 1, dtype=np.int64)
-        for i, cid in graph.camera_of.items():
-            camera_of[i] = cid
-        self._obs_camera = camera_of[self.obs_image]
-        self._num_ids = int(graph.image_ids.max()) + 1
+        self.obs = Observations(graph)
         self.timings: dict[str, float] = {}
 
     # ------------------------------------------------------------------ helpers
-    def _timed(self, key: str, t0: float) -> None:
-        self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
-
     def _refine_intrinsics(self, camera_id: int) -> bool:
         return camera_id not in self.fixed_intrinsics
-
-    def _obs_in(self, model: Model) -> np.ndarray:
-        """Mask over observations (sorted by track) whose image is registered."""
-        reg = np.zeros(self._num_ids, dtype=bool)
-        reg[list(model.poses)] = True
-        return reg[self.obs_image]
 
     # ------------------------------------------------------------------ triangulation
     def _pose_arrays(self, model: Model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -162,8 +101,8 @@ class NativeMapper:
         cached = self.__dict__.get("_pose_cache")
         if cached is not None and cached[0] is model and cached[1] == key:
             return cached[2]
-        R = np.broadcast_to(np.eye(3), (self._num_ids, 3, 3)).copy()
-        t = np.zeros((self._num_ids, 3))
+        R = np.broadcast_to(np.eye(3), (self.obs.num_ids, 3, 3)).copy()
+        t = np.zeros((self.obs.num_ids, 3))
         for i, pose in model.poses.items():
             R[i], t[i] = pose[:, :3], pose[:, 3]
         centres = -np.einsum("nji,nj->ni", R, t)  # c = -R^T t
@@ -173,24 +112,24 @@ class NativeMapper:
 
     def _centres(self, model: Model, idx: np.ndarray) -> np.ndarray:
         """Camera centres of observations ``idx``."""
-        return self._pose_arrays(model)[2][self.obs_image[idx]]
+        return self._pose_arrays(model)[2][self.obs.image[idx]]
 
     def _cam_rays(self, model: Model, idx: np.ndarray) -> np.ndarray:
         """Unit rays in the camera frame of observations ``idx`` (computed when first asked
         for, cached while their camera's parameters stay the same)."""
         cache = self.__dict__.setdefault("_ray_cache", {})
-        rays = self.__dict__.setdefault("_rays_cam", np.zeros((len(self.order), 3)))
-        valid = self.__dict__.setdefault("_rays_valid", np.zeros(len(self.order), dtype=bool))
-        cams = self._obs_camera[idx]
+        rays = self.__dict__.setdefault("_rays_cam", np.zeros((len(self.obs.order), 3)))
+        valid = self.__dict__.setdefault("_rays_valid", np.zeros(len(self.obs.order), dtype=bool))
+        cams = self.obs.camera[idx]
         for cid in np.unique(cams).tolist():
             key = tuple(model.cameras[cid].params)
             if cache.get(cid) != key:
-                valid[self._obs_camera == cid] = False
+                valid[self.obs.camera == cid] = False
                 cache[cid] = key
         todo = idx[~valid[idx]]
-        for cid in np.unique(self._obs_camera[todo]).tolist():
-            sel = todo[self._obs_camera[todo] == cid]
-            xy = np.ascontiguousarray(self.obs_xy[sel])
+        for cid in np.unique(self.obs.camera[todo]).tolist():
+            sel = todo[self.obs.camera[todo] == cid]
+            xy = np.ascontiguousarray(self.obs.xy[sel])
             rays[sel] = model.cameras[cid].cam_ray_from_img(xy)
             valid[sel] = True
         return rays[idx]
@@ -198,7 +137,7 @@ class NativeMapper:
     def _rays(self, model: Model, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World rays (origins, unit directions) of observations ``idx``."""
         R, _, centres = self._pose_arrays(model)
-        img = self.obs_image[idx]
+        img = self.obs.image[idx]
         dirs = np.einsum("mji,mj->mi", R[img], self._cam_rays(model, idx))  # R^T d
         return centres[img], dirs
 
@@ -207,16 +146,16 @@ class NativeMapper:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Reprojection error (px) and depth of observations ``idx`` against points ``X``."""
         R, t, _ = self._pose_arrays(model)
-        img = self.obs_image[idx]
+        img = self.obs.image[idx]
         Xc = np.einsum("mij,mj->mi", R[img], X) + t[img]
         depth = Xc[:, 2]
         safe = np.where(depth[:, None] > 1e-12, Xc, np.array([0.0, 0.0, 1.0]))
         err = np.full(len(idx), np.inf)
-        cams = self._obs_camera[idx]
+        cams = self.obs.camera[idx]
         for cid in np.unique(cams):
             sel = cams == cid
             xy = model.cameras[int(cid)].img_from_cam(np.ascontiguousarray(safe[sel]), False)
-            err[sel] = np.linalg.norm(np.asarray(xy) - self.obs_xy[idx[sel]], axis=1)
+            err[sel] = np.linalg.norm(np.asarray(xy) - self.obs.xy[idx[sel]], axis=1)
         err[~np.isfinite(err) | (depth <= 1e-12)] = np.inf
         return err, depth
 
@@ -229,15 +168,15 @@ class NativeMapper:
             sel = np.zeros_like(cand)
             sel[tracks] = True
             cand &= sel
-        obs = self._obs_in(model) & cand[self.obs_track]
-        counts = np.bincount(self.obs_track[obs], minlength=self.g.num_tracks)
-        obs &= counts[self.obs_track] >= 2
+        obs = self.obs.registered(model) & cand[self.obs.track]
+        counts = np.bincount(self.obs.track[obs], minlength=self.g.num_tracks)
+        obs &= counts[self.obs.track] >= 2
         if not obs.any():
-            self._timed("triangulate", t0)
+            add_time(self.timings, "triangulate", t0)
             return 0
         idx = np.flatnonzero(obs)
         # work on the candidate tracks only, numbered 0 .. T - 1
-        tracks_used, local = _segments(self.obs_track[idx])
+        tracks_used, local = segments(self.obs.track[idx])
         T = len(tracks_used)
         keep = np.ones(len(idx), dtype=bool)
         for _ in range(2):  # triangulate, drop outlying rays, triangulate again
@@ -261,26 +200,26 @@ class NativeMapper:
         if model.moved is not None:
             model.moved[tracks_new] = True
         good_obs = idx[s][new_local[local[s]]]
-        model.inlier[self.order[good_obs]] = True
-        self._timed("triangulate", t0)
+        model.inlier[self.obs.order[good_obs]] = True
+        add_time(self.timings, "triangulate", t0)
         return len(tracks_new)
 
     def complete_tracks(self, model: Model, images: list[int] | None = None) -> int:
         """Add observations of existing points in registered images (optionally only in
         ``images``) that reproject within the threshold. Returns how many were added."""
         t0 = time.perf_counter()
-        obs = self._obs_in(model) & model.triangulated[self.obs_track]
-        obs &= ~model.inlier[self.order]
+        obs = self.obs.registered(model) & model.triangulated[self.obs.track]
+        obs &= ~model.inlier[self.obs.order]
         if images is not None:
-            obs &= np.isin(self.obs_image, images)
+            obs &= np.isin(self.obs.image, images)
         idx = np.flatnonzero(obs)
         if len(idx) == 0:
-            self._timed("complete", t0)
+            add_time(self.timings, "complete", t0)
             return 0
-        err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
+        err, depth = self._reproject(model, idx, model.X[self.obs.track[idx]])
         good = idx[(err <= self.cfg.max_reproj_error_px) & (depth > 0)]
-        model.inlier[self.order[good]] = True
-        self._timed("complete", t0)
+        model.inlier[self.obs.order[good]] = True
+        add_time(self.timings, "complete", t0)
         return len(good)
 
     def filter(self, model: Model, tracks: np.ndarray | None = None) -> tuple[int, int]:
@@ -290,14 +229,14 @@ class NativeMapper:
         Returns (observations dropped, points dropped)."""
         t0 = time.perf_counter()
         considered = model.triangulated if tracks is None else model.triangulated & tracks
-        obs = self._obs_in(model) & considered[self.obs_track]
-        obs &= model.inlier[self.order]
+        obs = self.obs.registered(model) & considered[self.obs.track]
+        obs &= model.inlier[self.obs.order]
         idx = np.flatnonzero(obs)
-        err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
+        err, depth = self._reproject(model, idx, model.X[self.obs.track[idx]])
         bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
-        model.inlier[self.order[bad]] = False
+        model.inlier[self.obs.order[bad]] = False
         keep = idx[(err <= self.cfg.max_reproj_error_px) & (depth > 0)]
-        tracks_used, local = _segments(self.obs_track[keep])
+        tracks_used, local = segments(self.obs.track[keep])
         n_ok = np.zeros(self.g.num_tracks, dtype=np.int64)
         n_ok[tracks_used] = np.bincount(local, minlength=len(tracks_used))
         origins = self._centres(model, keep)
@@ -305,8 +244,8 @@ class NativeMapper:
         angle[tracks_used] = max_pair_angle(local, origins, model.X[tracks_used], len(tracks_used))
         drop = considered & ((n_ok < 2) | (angle < np.deg2rad(self.cfg.tri_min_angle_deg)))
         model.triangulated &= ~drop
-        model.inlier[self.order[drop[self.obs_track]]] = False
-        self._timed("filter", t0)
+        model.inlier[self.obs.order[drop[self.obs.track]]] = False
+        add_time(self.timings, "filter", t0)
         return len(bad), int(drop.sum())
 
     # ------------------------------------------------------------------ bundle adjustment
@@ -325,7 +264,7 @@ class NativeMapper:
         for i in sorted(model.poses):
             cid = g.camera_of[i]
             if not rec.exists_camera(cid):
-                rec.add_camera_with_trivial_rig(_copy_camera(model.cameras[cid]))
+                rec.add_camera_with_trivial_rig(copy_camera(model.cameras[cid]))
             else:
                 rec.camera(cid).params = model.cameras[cid].params
             if not rec.exists_image(i):
@@ -336,34 +275,34 @@ class NativeMapper:
             else:
                 rec.frame(rec.image(i).frame_id).rig_from_world = to_rigid(model.poses[i])
 
-        obs_inl = model.inlier[self.order]
-        n_inl = np.bincount(self.obs_track[obs_inl], minlength=g.num_tracks)
+        obs_inl = model.inlier[self.obs.order]
+        n_inl = np.bincount(self.obs.track[obs_inl], minlength=g.num_tracks)
         want = model.triangulated & (n_inl >= max(2, min_track_length))
         drop = (pid >= 0) & (~want | model.moved)
         for t in np.flatnonzero(drop).tolist():
             rec.delete_point3D(int(pid[t]))
         if drop.any():
             pid[drop] = -1
-            model.rec_inlier[self.order[drop[self.obs_track]]] = False
+            model.rec_inlier[self.obs.order[drop[self.obs.track]]] = False
         model.moved[:] = False
-        in_rec = model.rec_inlier[self.order]
+        in_rec = model.rec_inlier[self.obs.order]
 
         # observations of kept points that came or went
         kept = pid >= 0
-        sel = kept[self.obs_track]
-        img, kp = self.obs_image, g.kp_of[self.order]
+        sel = kept[self.obs.track]
+        img, kp = self.obs.image, g.kp_of[self.obs.order]
         for k in np.flatnonzero(sel & obs_inl & ~in_rec).tolist():
             rec.add_observation(
-                int(pid[self.obs_track[k]]), pycolmap.TrackElement(int(img[k]), int(kp[k]))
+                int(pid[self.obs.track[k]]), pycolmap.TrackElement(int(img[k]), int(kp[k]))
             )
         for k in np.flatnonzero(sel & ~obs_inl & in_rec).tolist():
             rec.delete_observation(int(img[k]), int(kp[k]))
-        model.rec_inlier[self.order[sel]] = obs_inl[sel]
+        model.rec_inlier[self.obs.order[sel]] = obs_inl[sel]
 
         # new points
-        idx = np.flatnonzero((want & ~kept)[self.obs_track] & obs_inl)
+        idx = np.flatnonzero((want & ~kept)[self.obs.track] & obs_inl)
         if len(idx):
-            tracks = self.obs_track[idx]
+            tracks = self.obs.track[idx]
             img_l, kp_l = img[idx].tolist(), kp[idx].tolist()
             bounds = np.flatnonzero(np.diff(tracks)) + 1
             starts = np.r_[0, bounds].tolist()
@@ -375,7 +314,7 @@ class NativeMapper:
                     track.add_element(img_l[k], kp_l[k])
                 t = int(tracks[s])
                 pid[t] = rec.add_point3D(X[t], track)
-            model.rec_inlier[self.order[idx]] = True
+            model.rec_inlier[self.obs.order[idx]] = True
         return rec
 
     def reconstruction(self, model: Model) -> pycolmap.Reconstruction:
@@ -403,19 +342,19 @@ class NativeMapper:
         rec = self._sync(model, min_track_length)
         pid = model.rec_point
         images = sorted(variable | constant)
-        obs = model.rec_inlier[self.order]
-        n = np.bincount(self.obs_track[obs], minlength=self.g.num_tracks)
+        obs = model.rec_inlier[self.obs.order]
+        n = np.bincount(self.obs.track[obs], minlength=self.g.num_tracks)
         use = (pid >= 0) & (n >= max(2, min_track_length))
         reg = np.zeros(int(self.g.image_ids.max()) + 1, dtype=bool)
         reg[sorted(variable) if variable else images] = True
         seen = np.zeros(self.g.num_tracks, dtype=bool)
-        seen[self.obs_track[obs & reg[self.obs_image]]] = True
+        seen[self.obs.track[obs & reg[self.obs.image]]] = True
         use &= seen
         if only is not None and not variable:
             use &= only
         points = np.flatnonzero(use)
         if len(points) == 0:
-            self._timed("bundle_adjust", t0)
+            add_time(self.timings, "bundle_adjust", t0)
             return use
 
         config = pycolmap.BundleAdjustmentConfig()
@@ -461,7 +400,7 @@ class NativeMapper:
         opts.ceres.solver_options.num_threads = 1 if small else self.cfg.num_threads
         t_solve = time.perf_counter()
         summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
-        self._timed("ba_solve", t_solve)
+        add_time(self.timings, "ba_solve", t_solve)
         log.debug(
             "BA %d+%d images, %d points: %s",
             len(variable),
@@ -478,7 +417,7 @@ class NativeMapper:
         X = model.X
         for t, p in zip(points.tolist(), pid[points].tolist(), strict=True):
             X[t] = rec.point3D(p).xyz
-        self._timed("bundle_adjust", t0)
+        add_time(self.timings, "bundle_adjust", t0)
         return use
 
     def global_ba(self, model: Model, final: bool = False) -> None:
@@ -519,18 +458,18 @@ class NativeMapper:
     def local_ba(self, model: Model, image_id: int) -> None:
         """Adjust ``image_id`` and the images sharing most points with it; the other images
         that observe those points are held constant."""
-        obs = self._obs_in(model) & model.triangulated[self.obs_track]
-        obs &= model.inlier[self.order]
+        obs = self.obs.registered(model) & model.triangulated[self.obs.track]
+        obs &= model.inlier[self.obs.order]
         mine = np.zeros(self.g.num_tracks, dtype=bool)
-        mine[self.obs_track[obs & (self.obs_image == image_id)]] = True
-        shared = obs & mine[self.obs_track] & (self.obs_image != image_id)
-        ids, counts = np.unique(self.obs_image[shared], return_counts=True)
+        mine[self.obs.track[obs & (self.obs.image == image_id)]] = True
+        shared = obs & mine[self.obs.track] & (self.obs.image != image_id)
+        ids, counts = np.unique(self.obs.image[shared], return_counts=True)
         order = np.argsort(-counts, kind="stable")
         local = {image_id} | {int(i) for i in ids[order[: self.cfg.local_ba_num_images]]}
         # images observing the local points but outside the local set stay fixed
         pts = np.zeros(self.g.num_tracks, dtype=bool)
-        pts[self.obs_track[obs & np.isin(self.obs_image, sorted(local))]] = True
-        others = {int(i) for i in np.unique(self.obs_image[obs & pts[self.obs_track]])}
+        pts[self.obs.track[obs & np.isin(self.obs.image, sorted(local))]] = True
+        others = {int(i) for i in np.unique(self.obs.image[obs & pts[self.obs.track]])}
         constant = others - local
         if len(local) == len(model.poses):
             constant = set()
@@ -548,11 +487,11 @@ class NativeMapper:
     def _filter_image(self, model: Model, image_id: int) -> int:
         """Drop the observations in ``image_id`` above the reprojection threshold or behind the
         camera (the points keep their other observations, two at least). Returns how many."""
-        obs = (self.obs_image == image_id) & model.triangulated[self.obs_track]
-        idx = np.flatnonzero(obs & model.inlier[self.order])
-        err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
+        obs = (self.obs.image == image_id) & model.triangulated[self.obs.track]
+        idx = np.flatnonzero(obs & model.inlier[self.obs.order])
+        err, depth = self._reproject(model, idx, model.X[self.obs.track[idx]])
         bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
-        model.inlier[self.order[bad]] = False
+        model.inlier[self.obs.order[bad]] = False
         return len(bad)
 
     def _interim_track_length(self, model: Model) -> int:
@@ -562,15 +501,6 @@ class NativeMapper:
         return 3 if model.num_images >= 4 else 2
 
     # ------------------------------------------------------------------ initialisation
-    def _new_model(self) -> Model:
-        return Model(
-            poses={},
-            cameras={cid: _copy_camera(c) for cid, c in self.g.cameras.items()},
-            X=np.zeros((self.g.num_tracks, 3)),
-            triangulated=np.zeros(self.g.num_tracks, dtype=bool),
-            inlier=np.zeros(len(self.g.track_of), dtype=bool),
-        )
-
     def _pair_candidates(self, used: set[int]) -> list[tuple[float, PairData]]:
         out = []
         for p in self.g.pairs:
@@ -602,7 +532,7 @@ class NativeMapper:
             return None
         if np.rad2deg(geom.tri_angle) < min_angle_deg:
             return None
-        model = self._new_model()
+        model = new_model(self.g)
         model.poses[i] = np.c_[np.eye(3), np.zeros(3)]
         model.poses[j] = from_rigid(geom.cam2_from_cam1)
         n = self.triangulate(model)
@@ -652,27 +582,27 @@ class NativeMapper:
 
     # ------------------------------------------------------------------ registration
     def _next_images(self, model: Model, used: set[int]) -> list[tuple[float, int]]:
-        obs = model.triangulated[self.obs_track]
+        obs = model.triangulated[self.obs.track]
         scores = []
         for image_id in self.g.image_ids:
             i = int(image_id)
             if i in model.poses or i in used:
                 continue
-            sel = obs & (self.obs_image == i)
+            sel = obs & (self.obs.image == i)
             n = int(sel.sum())
             if n < self.cfg.abs_pose_min_num_inliers:
                 continue
             cam = self.g.cameras[self.g.camera_of[i]]
-            scores.append((pyramid_score(self.obs_xy[sel], cam.width, cam.height), i))
+            scores.append((pyramid_score(self.obs.xy[sel], cam.width, cam.height), i))
         scores.sort(key=lambda x: -x[0])
         return scores
 
     def register(self, model: Model, image_id: int) -> bool:
         """Estimate the pose of ``image_id`` from its 2D-3D correspondences."""
         t0 = time.perf_counter()
-        sel = np.flatnonzero(model.triangulated[self.obs_track] & (self.obs_image == image_id))
-        points2D = self.obs_xy[sel]
-        points3D = model.X[self.obs_track[sel]]
+        sel = np.flatnonzero(model.triangulated[self.obs.track] & (self.obs.image == image_id))
+        points2D = self.obs.xy[sel]
+        points3D = model.X[self.obs.track[sel]]
         cid = self.g.camera_of[image_id]
         cam = model.cameras[cid]
         shared = any(self.g.camera_of[i] == cid for i in model.poses)
@@ -687,7 +617,7 @@ class NativeMapper:
         ref.refine_focal_length = refine and self.cfg.refine_focal_length
         ref.refine_extra_params = refine and self.cfg.refine_extra_params
         res = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, cam, est, ref)
-        self._timed("register", t0)
+        add_time(self.timings, "register", t0)
         if res is None:
             return False
         mask = np.asarray(res["inlier_mask"]).reshape(-1)
@@ -697,7 +627,7 @@ class NativeMapper:
         ):
             return False
         model.poses[image_id] = from_rigid(res["cam_from_world"])
-        model.inlier[self.order[sel[mask]]] = True
+        model.inlier[self.obs.order[sel[mask]]] = True
         return True
 
     def _global_due(self, model: Model, last_global: int) -> bool:
@@ -722,7 +652,7 @@ class NativeMapper:
                     continue
                 added = True
                 self.complete_tracks(model, [image_id])
-                mine = np.unique(self.obs_track[self.obs_image == image_id])
+                mine = np.unique(self.obs.track[self.obs.image == image_id])
                 self.triangulate(model, mine)
                 if self._global_due(model, last_global):
                     self.global_ba(model)
@@ -749,10 +679,10 @@ class NativeMapper:
         self, poses: dict[int, np.ndarray], cameras: dict[int, pycolmap.Camera]
     ) -> Model:
         """Keep the given poses and cameras fixed; triangulate, refine points only, filter."""
-        model = self._new_model()
+        model = new_model(self.g)
         model.poses = {i: p.copy() for i, p in poses.items()}
         for cid, cam in cameras.items():
-            model.cameras[cid] = _copy_camera(cam)
+            model.cameras[cid] = copy_camera(cam)
         fixed = set(model.poses)
         for _ in range(2):
             self.triangulate(model)
