@@ -40,10 +40,8 @@ from mvs_cli.sfm.data import MatchGraph, PairData
 from mvs_cli.sfm.geometry import (
     from_rigid,
     grid_coverage,
-    max_pair_angle,
     pyramid_score,
     to_rigid,
-    triangulate_midpoint,
 )
 from mvs_cli.sfm.model import (
     Model,
@@ -51,8 +49,8 @@ from mvs_cli.sfm.model import (
     add_time,
     copy_camera,
     new_model,
-    segments,
 )
+from mvs_cli.sfm.triangulation import Triangulator
 
 SMALL_BA_RESIDUALS = 50_000  # below this many residuals bundle adjustment runs on one thread
 
@@ -87,166 +85,11 @@ class NativeMapper:
         self.rng = np.random.default_rng(cfg.seed)
         self.obs = Observations(graph)
         self.timings: dict[str, float] = {}
+        self.tri = Triangulator(self.obs, graph.num_tracks, cfg, self.timings)
 
     # ------------------------------------------------------------------ helpers
     def _refine_intrinsics(self, camera_id: int) -> bool:
         return camera_id not in self.fixed_intrinsics
-
-    # ------------------------------------------------------------------ triangulation
-    def _pose_arrays(self, model: Model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(R, t, centres) indexed by image id: (max_id + 1, 3, 3), (max_id + 1, 3) and
-        (max_id + 1, 3); identity for unregistered images."""
-        # every pose update stores a new array, so their ids tell whether the cache is current
-        key = tuple((i, id(p)) for i, p in model.poses.items())
-        cached = self.__dict__.get("_pose_cache")
-        if cached is not None and cached[0] is model and cached[1] == key:
-            return cached[2]
-        R = np.broadcast_to(np.eye(3), (self.obs.num_ids, 3, 3)).copy()
-        t = np.zeros((self.obs.num_ids, 3))
-        for i, pose in model.poses.items():
-            R[i], t[i] = pose[:, :3], pose[:, 3]
-        centres = -np.einsum("nji,nj->ni", R, t)  # c = -R^T t
-        # the pose arrays stay referenced, so that their ids are not reused
-        self._pose_cache = (model, key, (R, t, centres), list(model.poses.values()))
-        return R, t, centres
-
-    def _centres(self, model: Model, idx: np.ndarray) -> np.ndarray:
-        """Camera centres of observations ``idx``."""
-        return self._pose_arrays(model)[2][self.obs.image[idx]]
-
-    def _cam_rays(self, model: Model, idx: np.ndarray) -> np.ndarray:
-        """Unit rays in the camera frame of observations ``idx`` (computed when first asked
-        for, cached while their camera's parameters stay the same)."""
-        cache = self.__dict__.setdefault("_ray_cache", {})
-        rays = self.__dict__.setdefault("_rays_cam", np.zeros((len(self.obs.order), 3)))
-        valid = self.__dict__.setdefault("_rays_valid", np.zeros(len(self.obs.order), dtype=bool))
-        cams = self.obs.camera[idx]
-        for cid in np.unique(cams).tolist():
-            key = tuple(model.cameras[cid].params)
-            if cache.get(cid) != key:
-                valid[self.obs.camera == cid] = False
-                cache[cid] = key
-        todo = idx[~valid[idx]]
-        for cid in np.unique(self.obs.camera[todo]).tolist():
-            sel = todo[self.obs.camera[todo] == cid]
-            xy = np.ascontiguousarray(self.obs.xy[sel])
-            rays[sel] = model.cameras[cid].cam_ray_from_img(xy)
-            valid[sel] = True
-        return rays[idx]
-
-    def _rays(self, model: Model, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World rays (origins, unit directions) of observations ``idx``."""
-        R, _, centres = self._pose_arrays(model)
-        img = self.obs.image[idx]
-        dirs = np.einsum("mji,mj->mi", R[img], self._cam_rays(model, idx))  # R^T d
-        return centres[img], dirs
-
-    def _reproject(
-        self, model: Model, idx: np.ndarray, X: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Reprojection error (px) and depth of observations ``idx`` against points ``X``."""
-        R, t, _ = self._pose_arrays(model)
-        img = self.obs.image[idx]
-        Xc = np.einsum("mij,mj->mi", R[img], X) + t[img]
-        depth = Xc[:, 2]
-        safe = np.where(depth[:, None] > 1e-12, Xc, np.array([0.0, 0.0, 1.0]))
-        err = np.full(len(idx), np.inf)
-        cams = self.obs.camera[idx]
-        for cid in np.unique(cams):
-            sel = cams == cid
-            xy = model.cameras[int(cid)].img_from_cam(np.ascontiguousarray(safe[sel]), False)
-            err[sel] = np.linalg.norm(np.asarray(xy) - self.obs.xy[idx[sel]], axis=1)
-        err[~np.isfinite(err) | (depth <= 1e-12)] = np.inf
-        return err, depth
-
-    def triangulate(self, model: Model, tracks: np.ndarray | None = None) -> int:
-        """Triangulate untriangulated tracks (all, or those in ``tracks``) that have at least
-        two observations in registered images. Returns the number of new points."""
-        t0 = time.perf_counter()
-        cand = ~model.triangulated
-        if tracks is not None:
-            sel = np.zeros_like(cand)
-            sel[tracks] = True
-            cand &= sel
-        obs = self.obs.registered(model) & cand[self.obs.track]
-        counts = np.bincount(self.obs.track[obs], minlength=self.g.num_tracks)
-        obs &= counts[self.obs.track] >= 2
-        if not obs.any():
-            add_time(self.timings, "triangulate", t0)
-            return 0
-        idx = np.flatnonzero(obs)
-        # work on the candidate tracks only, numbered 0 .. T - 1
-        tracks_used, local = segments(self.obs.track[idx])
-        T = len(tracks_used)
-        keep = np.ones(len(idx), dtype=bool)
-        for _ in range(2):  # triangulate, drop outlying rays, triangulate again
-            s = np.flatnonzero(keep)
-            origins, dirs = self._rays(model, idx[s])
-            X, ok = triangulate_midpoint(local[s], origins, dirs, T)
-            err, depth = self._reproject(model, idx[s], np.nan_to_num(X[local[s]]))
-            good = (err <= self.cfg.max_reproj_error_px) & (depth > 0) & ok[local[s]]
-            if good.all():
-                break
-            keep[s[~good]] = False
-        s = np.flatnonzero(keep)
-        n_ok = np.bincount(local[s], minlength=T)
-        origins = self._centres(model, idx[s])
-        angle = max_pair_angle(local[s], origins, np.nan_to_num(X), T)
-        new_local = (n_ok >= 2) & (angle >= np.deg2rad(self.cfg.tri_min_angle_deg))
-        new_local &= np.isfinite(X).all(axis=1)
-        tracks_new = tracks_used[new_local]
-        model.X[tracks_new] = X[new_local]
-        model.triangulated[tracks_new] = True
-        if model.moved is not None:
-            model.moved[tracks_new] = True
-        good_obs = idx[s][new_local[local[s]]]
-        model.inlier[self.obs.order[good_obs]] = True
-        add_time(self.timings, "triangulate", t0)
-        return len(tracks_new)
-
-    def complete_tracks(self, model: Model, images: list[int] | None = None) -> int:
-        """Add observations of existing points in registered images (optionally only in
-        ``images``) that reproject within the threshold. Returns how many were added."""
-        t0 = time.perf_counter()
-        obs = self.obs.registered(model) & model.triangulated[self.obs.track]
-        obs &= ~model.inlier[self.obs.order]
-        if images is not None:
-            obs &= np.isin(self.obs.image, images)
-        idx = np.flatnonzero(obs)
-        if len(idx) == 0:
-            add_time(self.timings, "complete", t0)
-            return 0
-        err, depth = self._reproject(model, idx, model.X[self.obs.track[idx]])
-        good = idx[(err <= self.cfg.max_reproj_error_px) & (depth > 0)]
-        model.inlier[self.obs.order[good]] = True
-        add_time(self.timings, "complete", t0)
-        return len(good)
-
-    def filter(self, model: Model, tracks: np.ndarray | None = None) -> tuple[int, int]:
-        """Drop observations above the reprojection threshold or behind their camera, then
-        points with fewer than two observations or too small a triangulation angle; only
-        among ``tracks`` (a mask over tracks) when given.
-        Returns (observations dropped, points dropped)."""
-        t0 = time.perf_counter()
-        considered = model.triangulated if tracks is None else model.triangulated & tracks
-        obs = self.obs.registered(model) & considered[self.obs.track]
-        obs &= model.inlier[self.obs.order]
-        idx = np.flatnonzero(obs)
-        err, depth = self._reproject(model, idx, model.X[self.obs.track[idx]])
-        bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
-        model.inlier[self.obs.order[bad]] = False
-        keep = idx[(err <= self.cfg.max_reproj_error_px) & (depth > 0)]
-        tracks_used, local = segments(self.obs.track[keep])
-        n_ok = np.zeros(self.g.num_tracks, dtype=np.int64)
-        n_ok[tracks_used] = np.bincount(local, minlength=len(tracks_used))
-        origins = self._centres(model, keep)
-        angle = np.zeros(self.g.num_tracks)
-        angle[tracks_used] = max_pair_angle(local, origins, model.X[tracks_used], len(tracks_used))
-        drop = considered & ((n_ok < 2) | (angle < np.deg2rad(self.cfg.tri_min_angle_deg)))
-        model.triangulated &= ~drop
-        model.inlier[self.obs.order[drop[self.obs.track]]] = False
-        add_time(self.timings, "filter", t0)
-        return len(bad), int(drop.sum())
 
     # ------------------------------------------------------------------ bundle adjustment
     def _sync(self, model: Model, min_track_length: int = 2) -> pycolmap.Reconstruction:
@@ -441,9 +284,9 @@ class NativeMapper:
             min_track_length=self._interim_track_length(model),
         )
         inlier = model.inlier.copy()
-        self.filter(model)
-        self.triangulate(model)
-        self.complete_tracks(model)
+        self.tri.filter(model)
+        self.tri.triangulate(model)
+        self.tri.complete_tracks(model)
         if final:
             # the points the adjustment left out (two-view ones) or whose observations have
             # changed since (new, completed, filtered)
@@ -453,7 +296,7 @@ class NativeMapper:
             self.bundle_adjust(
                 model, set(), images, refine_intrinsics=False, final=True, only=~refined | changed
             )
-            self.filter(model)
+            self.tri.filter(model)
 
     def local_ba(self, model: Model, image_id: int) -> None:
         """Adjust ``image_id`` and the images sharing most points with it; the other images
@@ -473,7 +316,7 @@ class NativeMapper:
         constant = others - local
         if len(local) == len(model.poses):
             constant = set()
-        self._filter_image(model, image_id)  # its PnP inliers above the threshold go first
+        self.tri.filter_image(model, image_id)  # its PnP inliers above the threshold go first
         self.bundle_adjust(
             model,
             local,
@@ -482,17 +325,7 @@ class NativeMapper:
             robust=False,
             min_track_length=self._interim_track_length(model),
         )
-        self.filter(model, pts)  # only the local points moved
-
-    def _filter_image(self, model: Model, image_id: int) -> int:
-        """Drop the observations in ``image_id`` above the reprojection threshold or behind the
-        camera (the points keep their other observations, two at least). Returns how many."""
-        obs = (self.obs.image == image_id) & model.triangulated[self.obs.track]
-        idx = np.flatnonzero(obs & model.inlier[self.obs.order])
-        err, depth = self._reproject(model, idx, model.X[self.obs.track[idx]])
-        bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
-        model.inlier[self.obs.order[bad]] = False
-        return len(bad)
+        self.tri.filter(model, pts)  # only the local points moved
 
     def _interim_track_length(self, model: Model) -> int:
         """Points that adjustments before the final one use: those seen three times or more
@@ -535,11 +368,11 @@ class NativeMapper:
         model = new_model(self.g)
         model.poses[i] = np.c_[np.eye(3), np.zeros(3)]
         model.poses[j] = from_rigid(geom.cam2_from_cam1)
-        n = self.triangulate(model)
+        n = self.tri.triangulate(model)
         if n < min(min_inliers, 50):
             return None
         self.bundle_adjust(model, {i, j}, set(), refine_intrinsics=False)
-        self.filter(model)
+        self.tri.filter(model)
         if model.num_points < min(min_inliers, 50):
             return None
         log.debug(
@@ -651,9 +484,9 @@ class NativeMapper:
                     trials[image_id] = trials.get(image_id, 0) + 1
                     continue
                 added = True
-                self.complete_tracks(model, [image_id])
+                self.tri.complete_tracks(model, [image_id])
                 mine = np.unique(self.obs.track[self.obs.image == image_id])
-                self.triangulate(model, mine)
+                self.tri.triangulate(model, mine)
                 if self._global_due(model, last_global):
                     self.global_ba(model)
                     last_global = model.num_images
@@ -685,11 +518,11 @@ class NativeMapper:
             model.cameras[cid] = copy_camera(cam)
         fixed = set(model.poses)
         for _ in range(2):
-            self.triangulate(model)
-            self.complete_tracks(model)
-            self.filter(model)
+            self.tri.triangulate(model)
+            self.tri.complete_tracks(model)
+            self.tri.filter(model)
             self.bundle_adjust(model, set(), fixed, refine_intrinsics=False)
-            self.filter(model)
+            self.tri.filter(model)
         return model
 
     # ------------------------------------------------------------------ driver
