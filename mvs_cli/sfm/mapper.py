@@ -28,7 +28,6 @@ adjustment (only what changed), and written out at the end.
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -38,18 +37,9 @@ from mvs_cli.config import SfmConfig
 from mvs_cli.errors import UserInputError
 from mvs_cli.sfm.bundle import BundleAdjuster
 from mvs_cli.sfm.data import MatchGraph, PairData
-from mvs_cli.sfm.geometry import (
-    from_rigid,
-    grid_coverage,
-    pyramid_score,
-)
-from mvs_cli.sfm.model import (
-    Model,
-    Observations,
-    add_time,
-    copy_camera,
-    new_model,
-)
+from mvs_cli.sfm.geometry import from_rigid, grid_coverage
+from mvs_cli.sfm.model import Model, Observations, copy_camera, new_model
+from mvs_cli.sfm.registration import Registrar
 from mvs_cli.sfm.triangulation import Triangulator
 
 log = logging.getLogger(__name__)
@@ -80,17 +70,13 @@ class NativeMapper:
         self.cfg = cfg
         self.fixed_intrinsics = set(fixed_intrinsics)
         self.progress = progress
-        self.rng = np.random.default_rng(cfg.seed)
         self.obs = Observations(graph)
         self.timings: dict[str, float] = {}
         self.tri = Triangulator(self.obs, graph.num_tracks, cfg, self.timings)
         self.ba = BundleAdjuster(
             graph, self.obs, self.tri, cfg, self.fixed_intrinsics, self.timings
         )
-
-    # ------------------------------------------------------------------ helpers
-    def _refine_intrinsics(self, camera_id: int) -> bool:
-        return camera_id not in self.fixed_intrinsics
+        self.reg = Registrar(graph, self.obs, cfg, self.fixed_intrinsics, self.timings)
 
     # ------------------------------------------------------------------ initialisation
     def _pair_candidates(self, used: set[int]) -> list[tuple[float, PairData]]:
@@ -172,56 +158,7 @@ class NativeMapper:
             "intrinsics (--camera-params)"
         )
 
-    # ------------------------------------------------------------------ registration
-    def _next_images(self, model: Model, used: set[int]) -> list[tuple[float, int]]:
-        obs = model.triangulated[self.obs.track]
-        scores = []
-        for image_id in self.g.image_ids:
-            i = int(image_id)
-            if i in model.poses or i in used:
-                continue
-            sel = obs & (self.obs.image == i)
-            n = int(sel.sum())
-            if n < self.cfg.abs_pose_min_num_inliers:
-                continue
-            cam = self.g.cameras[self.g.camera_of[i]]
-            scores.append((pyramid_score(self.obs.xy[sel], cam.width, cam.height), i))
-        scores.sort(key=lambda x: -x[0])
-        return scores
-
-    def register(self, model: Model, image_id: int) -> bool:
-        """Estimate the pose of ``image_id`` from its 2D-3D correspondences."""
-        t0 = time.perf_counter()
-        sel = np.flatnonzero(model.triangulated[self.obs.track] & (self.obs.image == image_id))
-        points2D = self.obs.xy[sel]
-        points3D = model.X[self.obs.track[sel]]
-        cid = self.g.camera_of[image_id]
-        cam = model.cameras[cid]
-        shared = any(self.g.camera_of[i] == cid for i in model.poses)
-        refine = self._refine_intrinsics(cid) and not shared
-        # the estimator's own RANSAC defaults (100 to 10000 trials, confidence 0.99999);
-        # pycolmap.RANSACOptions() would start at 1000 trials, several times slower
-        est = pycolmap.AbsolutePoseEstimationOptions()
-        est.ransac.max_error = self.cfg.abs_pose_max_error_px
-        est.ransac.min_inlier_ratio = 0.1
-        est.ransac.random_seed = int(self.rng.integers(2**31 - 1))
-        ref = pycolmap.AbsolutePoseRefinementOptions()
-        ref.refine_focal_length = refine and self.cfg.refine_focal_length
-        ref.refine_extra_params = refine and self.cfg.refine_extra_params
-        res = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, cam, est, ref)
-        add_time(self.timings, "register", t0)
-        if res is None:
-            return False
-        mask = np.asarray(res["inlier_mask"]).reshape(-1)
-        n = int(mask.sum())
-        if n < self.cfg.abs_pose_min_num_inliers or n < self.cfg.abs_pose_min_inlier_ratio * len(
-            sel
-        ):
-            return False
-        model.poses[image_id] = from_rigid(res["cam_from_world"])
-        model.inlier[self.obs.order[sel[mask]]] = True
-        return True
-
+    # ------------------------------------------------------------------ growth
     def _global_due(self, model: Model, last_global: int) -> bool:
         """Whether the model (``last_global`` images at the last global adjustment) is due
         one now."""
@@ -236,10 +173,10 @@ class NativeMapper:
         total = len(self.g.image_ids)
         while True:
             added = False
-            for _, image_id in self._next_images(model, used):
+            for _, image_id in self.reg.next_images(model, used):
                 if trials.get(image_id, 0) >= self.cfg.max_reg_trials:
                     continue
-                if not self.register(model, image_id):
+                if not self.reg.register(model, image_id):
                     trials[image_id] = trials.get(image_id, 0) + 1
                     continue
                 added = True
