@@ -135,14 +135,35 @@ class SfmConfig:
     init_min_num_inliers: int = _f(100, "initial pair: least verified inliers, count")
     init_min_tri_angle_deg: float = _f(16.0, "initial pair: median triangulation angle, deg")
     init_max_pairs: int = _f(50, "initial pair: candidates tried before relaxing, count")
+    init_min_num_points: int = _f(
+        50, "initial pair: least points before and after adjustment (<= least inliers), count"
+    )
+    init_relax_steps: int = _f(
+        4, "initial pair: threshold levels tried, the first as set, then relaxed, count"
+    )
+    init_relax_factor: float = _f(
+        0.5, "initial pair: each relaxation scales least inliers and angle by this, ratio"
+    )
+    init_relax_min_num_inliers: int = _f(
+        15, "initial pair: relaxing lowers the least inliers no further than this, count"
+    )
     abs_pose_max_error_px: float = _f(12.0, "registration: RANSAC reprojection threshold, px")
     abs_pose_min_num_inliers: int = _f(30, "registration: least 2D-3D inliers, count")
     abs_pose_min_inlier_ratio: float = _f(0.25, "registration: least inlier fraction")
+    abs_pose_ransac_min_inlier_ratio: float = _f(
+        0.1, "registration: RANSAC's assumed least inlier fraction (bounds its trials)"
+    )
     max_reg_trials: int = _f(2, "registration attempts per image between model growths, count")
     tri_min_angle_deg: float = _f(1.5, "triangulation: least angle between two rays, deg")
+    tri_num_passes: int = _f(
+        2, "triangulation: passes, each dropping rays above max_reproj_error_px, count"
+    )
     max_reproj_error_px: float = _f(4.0, "observations above this reprojection error drop, px")
     local_ba_num_images: int = _f(6, "local bundle adjustment: neighbours of a new image, count")
     global_ba_ratio: float = _f(1.1, "global bundle adjustment when the model grew by this ratio")
+    global_ba_first_images: int = _f(
+        5, "global bundle adjustment after every registration up to this many images, count"
+    )
     ba_max_iterations: int = _f(50, "final bundle adjustment: most solver iterations, count")
     ba_interim_max_iterations: int = _f(
         25, "local and intermediate bundle adjustments: most solver iterations, count"
@@ -153,6 +174,15 @@ class SfmConfig:
     ba_function_tolerance: float = _f(1e-6, "bundle adjustment: stop at this relative cost change")
     ba_interim_function_tolerance: float = _f(
         1e-4, "local and intermediate adjustments: stop at this relative cost change"
+    )
+    ba_interim_min_track_length: int = _f(
+        3, "local and intermediate adjustments: points seen this many times or more, count"
+    )
+    ba_interim_track_min_images: int = _f(
+        4, "interim adjustments: that track length from this many images on (all before), count"
+    )
+    ba_single_thread_max_residuals: int = _f(
+        50_000, "bundle adjustment: problems below this many residuals use one thread, count"
     )
     ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale, px")
     refine_focal_length: bool = _f(True, "refine focal lengths (unless intrinsics were given)")
@@ -355,6 +385,7 @@ def _bbox_ok(bbox: tuple[float, ...]) -> bool:
 def _validate(cfg: PipelineConfig, source: str) -> None:
     f, m, u, d = cfg.features, cfg.match, cfg.undistort, cfg.depth
     fu, me = cfg.fuse, cfg.mesh
+    s = cfg.sfm
     checks = [
         (f.max_image_size_px >= 64, "features.max_image_size_px", f.max_image_size_px, ">= 64"),
         (f.max_num_features >= 16, "features.max_num_features", f.max_num_features, ">= 16"),
@@ -385,6 +416,46 @@ def _validate(cfg: PipelineConfig, source: str) -> None:
         (m.min_num_inliers >= 5, "match.min_num_inliers", m.min_num_inliers, ">= 5"),
         (m.max_error_px > 0, "match.max_error_px", m.max_error_px, "> 0"),
         (0 < m.ransac_confidence < 1, "match.ransac_confidence", m.ransac_confidence, "in (0, 1)"),
+        (s.init_min_num_points >= 1, "sfm.init_min_num_points", s.init_min_num_points, ">= 1"),
+        (s.init_relax_steps >= 1, "sfm.init_relax_steps", s.init_relax_steps, ">= 1"),
+        (0 < s.init_relax_factor <= 1, "sfm.init_relax_factor", s.init_relax_factor, "in (0, 1]"),
+        (
+            s.init_relax_min_num_inliers >= 5,
+            "sfm.init_relax_min_num_inliers",
+            s.init_relax_min_num_inliers,
+            ">= 5",
+        ),
+        (
+            0 < s.abs_pose_ransac_min_inlier_ratio <= 1,
+            "sfm.abs_pose_ransac_min_inlier_ratio",
+            s.abs_pose_ransac_min_inlier_ratio,
+            "in (0, 1]",
+        ),
+        (s.tri_num_passes >= 1, "sfm.tri_num_passes", s.tri_num_passes, ">= 1"),
+        (
+            s.global_ba_first_images >= 0,
+            "sfm.global_ba_first_images",
+            s.global_ba_first_images,
+            ">= 0",
+        ),
+        (
+            s.ba_interim_min_track_length >= 2,
+            "sfm.ba_interim_min_track_length",
+            s.ba_interim_min_track_length,
+            ">= 2",
+        ),
+        (
+            s.ba_interim_track_min_images >= 2,
+            "sfm.ba_interim_track_min_images",
+            s.ba_interim_track_min_images,
+            ">= 2",
+        ),
+        (
+            s.ba_single_thread_max_residuals >= 0,
+            "sfm.ba_single_thread_max_residuals",
+            s.ba_single_thread_max_residuals,
+            ">= 0",
+        ),
         (u.max_image_size_px >= 32, "undistort.max_image_size_px", u.max_image_size_px, ">= 32"),
         (1 <= u.jpeg_quality <= 100, "undistort.jpeg_quality", u.jpeg_quality, "in 1-100"),
         (1 <= d.num_sources <= 16, "depth.num_sources", d.num_sources, "in 1-16"),

@@ -25,8 +25,6 @@ from mvs_cli.sfm.geometry import from_rigid, to_rigid
 from mvs_cli.sfm.model import Model, Observations, add_time, copy_camera
 from mvs_cli.sfm.triangulation import Triangulator
 
-SMALL_BA_RESIDUALS = 50_000  # below this many residuals bundle adjustment runs on one thread
-
 log = logging.getLogger(__name__)
 
 
@@ -207,8 +205,9 @@ class BundleAdjuster:
             # solver iterations; the final adjustment runs to ba_function_tolerance
             tolerance = max(tolerance, self.cfg.ba_interim_function_tolerance)
         opts.ceres.solver_options.function_tolerance = tolerance
-        # small problems solve faster on one thread (no thread start-up per iteration)
-        small = 2 * int(n[points].sum()) < SMALL_BA_RESIDUALS
+        # small problems solve faster on one thread (no thread start-up per iteration); two
+        # residuals per observation
+        small = 2 * int(n[points].sum()) < self.cfg.ba_single_thread_max_residuals
         opts.ceres.solver_options.num_threads = 1 if small else self.cfg.num_threads
         t_solve = time.perf_counter()
         summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
@@ -297,7 +296,13 @@ class BundleAdjuster:
         self.tri.filter(model, pts)  # only the local points moved
 
     def interim_track_length(self, model: Model) -> int:
-        """Points that adjustments before the final one use: those seen three times or more
-        once the model has four images (two-view points add little to the poses but half the
-        cost); the final adjustment refines every point."""
-        return 3 if model.num_images >= 4 else 2
+        """Points that adjustments before the final one use: those seen
+        ``ba_interim_min_track_length`` times or more once the model has
+        ``ba_interim_track_min_images`` images (two-view points add little to the poses but half
+        the cost), every point before; the final adjustment refines every point."""
+        cfg = self.cfg
+        return (
+            cfg.ba_interim_min_track_length
+            if model.num_images >= cfg.ba_interim_track_min_images
+            else 2
+        )

@@ -113,12 +113,13 @@ class NativeMapper:
         model = new_model(self.g)
         model.poses[i] = np.c_[np.eye(3), np.zeros(3)]
         model.poses[j] = from_rigid(geom.cam2_from_cam1)
+        min_points = min(min_inliers, self.cfg.init_min_num_points)
         n = self.tri.triangulate(model)
-        if n < min(min_inliers, 50):
+        if n < min_points:
             return None
         self.ba.adjust(model, {i, j}, set(), refine_intrinsics=False)
         self.tri.filter(model)
-        if model.num_points < min(min_inliers, 50):
+        if model.num_points < min_points:
             return None
         log.debug(
             "initial pair %s / %s: %d points, median angle %.1f deg",
@@ -138,13 +139,15 @@ class NativeMapper:
                 "from afar or a pure rotation): try photos taken while moving around the "
                 "scene, not only turning the camera"
             )
-        min_inl, min_ang = self.cfg.init_min_num_inliers, self.cfg.init_min_tri_angle_deg
-        for step in range(4):
-            for _, pair in cands[: self.cfg.init_max_pairs]:
+        cfg = self.cfg
+        min_inl, min_ang = cfg.init_min_num_inliers, cfg.init_min_tri_angle_deg
+        for step in range(cfg.init_relax_steps):
+            for _, pair in cands[: cfg.init_max_pairs]:
                 model = self._try_initial_pair(pair, min_inl, min_ang)
                 if model is not None:
                     return model
-            min_inl, min_ang = max(15, min_inl // 2), min_ang / 2
+            min_inl = max(cfg.init_relax_min_num_inliers, int(min_inl * cfg.init_relax_factor))
+            min_ang = min_ang * cfg.init_relax_factor
             log.debug(
                 "no initial pair at step %d; relaxing to %d inliers, %.1f deg",
                 step,
@@ -163,7 +166,7 @@ class NativeMapper:
         """Whether the model (``last_global`` images at the last global adjustment) is due
         one now."""
         n = model.num_images
-        return n >= self.cfg.global_ba_ratio * last_global or n <= 5
+        return n >= self.cfg.global_ba_ratio * last_global or n <= self.cfg.global_ba_first_images
 
     def grow(self, model: Model, used: set[int]) -> None:
         """Register images into ``model`` until none can be added, even after a global

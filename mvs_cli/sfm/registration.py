@@ -81,7 +81,7 @@ class Registrar:
         # pycolmap.RANSACOptions() would start at 1000 trials, several times slower
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.ransac.max_error = cfg.abs_pose_max_error_px
-        est.ransac.min_inlier_ratio = 0.1
+        est.ransac.min_inlier_ratio = cfg.abs_pose_ransac_min_inlier_ratio
         est.ransac.random_seed = int(self.rng.integers(2**31 - 1))
         ref = pycolmap.AbsolutePoseRefinementOptions()
         ref.refine_focal_length = refine and cfg.refine_focal_length

@@ -130,7 +130,7 @@ class Triangulator:
         tracks_used, local = segments(obs.track[idx])
         T = len(tracks_used)
         keep = np.ones(len(idx), dtype=bool)
-        for _ in range(2):  # triangulate, drop outlying rays, triangulate again
+        for _ in range(cfg.tri_num_passes):  # triangulate, drop outlying rays, triangulate again
             s = np.flatnonzero(keep)
             origins, dirs = self.rays(model, idx[s])
             X, ok = triangulate_midpoint(local[s], origins, dirs, T)
