@@ -14,10 +14,10 @@ from click.testing import CliRunner
 from mvs_cli.cli import cli
 from mvs_cli.config import SfmEngine, load_config
 from mvs_cli.database import open_database
-from mvs_cli.errors import MissingInputError, UserInputError
+from mvs_cli.errors import ConfigError, MissingInputError, UserInputError
 from mvs_cli.sfm.data import load_match_graph
 from mvs_cli.sfm.export import to_reconstruction
-from mvs_cli.sfm.mapper import NativeMapper
+from mvs_cli.sfm.mapper import NativeMapper, NoInitialPairError
 from mvs_cli.sfm_eval import compare_models, load_model
 from mvs_cli.stages import features, match, sfm
 from mvs_cli.workspace import Workspace
@@ -97,6 +97,47 @@ def test_native_is_deterministic(synth):
     assert a.poses.keys() == b.poses.keys()
     for i in a.poses:
         assert np.array_equal(a.poses[i], b.poses[i])
+
+
+def test_initial_pair_relaxation_follows_the_settings(synth):
+    """Far too many inliers asked for: the default relaxation (halving, 4 steps) never gets
+    down to a pair's count (400 points at most); a steep factor does, at the third level
+    (1e6, then 1000, then the floor of 15), and only if that many levels are tried."""
+    path, _ = synth
+    graph = load_match_graph(path)
+    strict = dataclasses.replace(CFG, init_min_num_inliers=1_000_000)
+    with pytest.raises(NoInitialPairError, match="no initial image pair found"):
+        NativeMapper(graph, strict).run()
+    steep = dataclasses.replace(strict, init_relax_factor=0.001)
+    (model,) = NativeMapper(graph, steep).run()
+    assert model.num_images == 12
+    with pytest.raises(NoInitialPairError, match="no initial image pair found"):
+        NativeMapper(graph, dataclasses.replace(steep, init_relax_steps=2)).run()
+
+
+def test_mapper_settings_defaults_and_checks():
+    s = load_config().sfm
+    assert (s.init_min_num_points, s.init_relax_steps, s.init_relax_factor) == (50, 4, 0.5)
+    assert (s.init_relax_min_num_inliers, s.abs_pose_ransac_min_inlier_ratio) == (15, 0.1)
+    assert (s.tri_num_passes, s.global_ba_first_images) == (2, 5)
+    assert (s.ba_interim_min_track_length, s.ba_interim_track_min_images) == (3, 4)
+    assert s.ba_single_thread_max_residuals == 50_000
+    bad = {
+        "init_min_num_points": (0, ">= 1"),
+        "init_relax_steps": (0, ">= 1"),
+        "init_relax_factor": (1.5, r"in \(0, 1\]"),
+        "init_relax_min_num_inliers": (4, ">= 5"),
+        "abs_pose_ransac_min_inlier_ratio": (0, r"in \(0, 1\]"),
+        "tri_num_passes": (0, ">= 1"),
+        "global_ba_first_images": (-1, ">= 0"),
+        "ba_interim_min_track_length": (1, ">= 2"),
+        "ba_interim_track_min_images": (1, ">= 2"),
+        "ba_single_thread_max_residuals": (-1, ">= 0"),
+    }
+    for key, (value, rule) in bad.items():
+        with pytest.raises(ConfigError, match=rf"sfm\.{key} = .* must be {rule}"):
+            load_config(overrides={"sfm": {key: value}})
+    assert load_config(overrides={"sfm": {"init_relax_factor": 1}}).sfm.init_relax_factor == 1.0
 
 
 def test_disconnected_groups_give_two_models(tmp_path: Path):
