@@ -1,28 +1,38 @@
-"""Our incremental structure from motion (the ``native`` engine).
+"""Our incremental structure from motion (the ``native`` engine): the main loop.
+
+:class:`NativeMapper` chooses the initial pair, grows each model and retries when it stalls;
+the steps it composes live beside it: :mod:`mvs_cli.sfm.model` (the model state and the
+observation tables), :mod:`mvs_cli.sfm.triangulation` (triangulation, track completion,
+filtering), :mod:`mvs_cli.sfm.bundle` (bundle adjustment and its pycolmap.Reconstruction),
+:mod:`mvs_cli.sfm.registration` (next view, absolute pose). Settings are ``sfm.*``
+(:class:`~mvs_cli.config.SfmConfig`).
 
 The decisions are ours; pycolmap supplies building blocks only (relative pose from the verified
 two-view geometry, P3P/PnP RANSAC with refinement, Ceres bundle adjustment, camera models):
 
 1. initial pair: many verified inliers, well spread over both images, a configuration that
    allows a pose (not planar or pure rotation), and a large median triangulation angle;
-   thresholds relax step by step when no pair passes;
+   thresholds relax step by step when no pair passes (``init_relax_steps`` levels, each
+   scaled by ``init_relax_factor``);
 2. next-best view: the unregistered image seeing the most triangulated tracks, weighted by their
    spread (COLMAP's visibility pyramid); robust absolute pose, refined;
 3. after each registration: track completion (observations of existing points in the new
    image), triangulation of the tracks it makes possible, local bundle adjustment of the image
    and its best-connected neighbours (the images sharing their points held constant), filtering;
 4. global bundle adjustment (refining focal length and distortion per camera) whenever the
-   model has grown by ``global_ba_ratio`` (and for the first five images), followed by
-   retriangulation of tracks that failed before and filtering by reprojection error and
-   triangulation angle; adjustments before the last use a plain loss on points seen three
-   times or more and stop at a 1e-4 relative cost change, the last one a soft-L1 loss, then
-   the points it left out (two-view) or whose observations changed with the cameras fixed;
+   model has grown by ``global_ba_ratio`` (and for the first ``global_ba_first_images``
+   images), followed by retriangulation of tracks that failed before and filtering by
+   reprojection error and triangulation angle; adjustments before the last use a plain loss on
+   points seen ``ba_interim_min_track_length`` times or more and stop at
+   ``ba_interim_function_tolerance``, the last one a soft-L1 loss, then the points it left out
+   (two-view) or whose observations changed with the cameras fixed;
 5. when no image can be added, one global adjustment with retriangulation and another try;
    then a new model starts from the unused images (disconnected groups give several models).
 
 Tracks come from :mod:`mvs_cli.sfm.data` (connected components of all verified matches). Each
 model keeps one pycolmap.Reconstruction for the bundle adjuster, brought up to date before each
-adjustment (only what changed), and written out at the end.
+adjustment (only what changed), and written out at the end (:meth:`NativeMapper.reconstruction`).
+``Model`` is importable from here as before.
 """
 
 from __future__ import annotations
@@ -42,6 +52,8 @@ from mvs_cli.sfm.model import Model, Observations, copy_camera, new_model
 from mvs_cli.sfm.registration import Registrar
 from mvs_cli.sfm.triangulation import Triangulator
 
+__all__ = ["Model", "NativeMapper", "NoInitialPairError"]
+
 log = logging.getLogger(__name__)
 
 
@@ -57,6 +69,11 @@ class NativeMapper:
         cfg: the ``sfm`` configuration.
         fixed_intrinsics: camera ids whose intrinsics stay as given.
         progress: called with (registered images, total images) after each registration.
+
+    Its parts, sharing the observation tables ``obs`` and the ``timings`` (seconds per step):
+    ``tri`` (:class:`~mvs_cli.sfm.triangulation.Triangulator`), ``ba``
+    (:class:`~mvs_cli.sfm.bundle.BundleAdjuster`) and ``reg``
+    (:class:`~mvs_cli.sfm.registration.Registrar`).
     """
 
     def __init__(
