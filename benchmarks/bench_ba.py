@@ -1,6 +1,6 @@
 """Bundle adjustment solver: pycolmap's Ceres bundle adjuster against scipy's ``least_squares``.
 
-The SfM engine (``mvs_cli.sfm.mapper.NativeMapper.bundle_adjust``) needs one solver; this
+The SfM engine (``mvs_cli.sfm.bundle.BundleAdjuster.adjust``) needs one solver; this
 measures both on real problems and writes the measurement down.
 
 Problems: the final model of our own pipeline (``features`` + ``match`` + ``sfm``, preset
@@ -751,7 +751,7 @@ def conclusion(problems: Sequence[ProblemResult]) -> str:
         return (
             "**Conclusion.** On these problems scipy's `least_squares` (analytic Jacobian) was "
             f"faster than pycolmap's bundle adjuster at no higher cost: {numbers}. The engine "
-            "(`NativeMapper.bundle_adjust`) calls pycolmap; these numbers argue for switching."
+            "(`BundleAdjuster.adjust`) calls pycolmap; these numbers argue for switching."
         )
     closer = all(
         np.median(rotation_diff_deg(p.ceres_1.R, p.optimum.R))
@@ -766,7 +766,7 @@ def conclusion(problems: Sequence[ProblemResult]) -> str:
     slow = span([p.scipy_analytic.wall_s / p.ceres_1.wall_s for p in problems], "{:.0f}")
     fd_gain = span([p.scipy_fd.wall_s / p.scipy_analytic.wall_s for p in problems], "{:.1f}")
     return (
-        "**Conclusion.** The engine (`NativeMapper.bundle_adjust`) uses pycolmap's Ceres "
+        "**Conclusion.** The engine (`BundleAdjuster.adjust`) uses pycolmap's Ceres "
         "bundle adjuster (`pycolmap.create_default_bundle_adjuster(...).solve()`), and the "
         f"measurement supports it: {numbers}. Both solvers bring the perturbed start back to "
         "the model's error level, but pycolmap takes fewer iterations, reaches "
@@ -791,7 +791,7 @@ def markdown_section(
         SECTION_TITLE,
         "",
         f"`{cmd}` — the same bundle adjustment solved by pycolmap's Ceres bundle adjuster "
-        "(what `mvs_cli.sfm.mapper.NativeMapper.bundle_adjust` calls) and by scipy's sparse "
+        "(what `mvs_cli.sfm.bundle.BundleAdjuster.adjust` calls) and by scipy's sparse "
         "`least_squares`, to choose the engine's solver by measurement.",
         "",
         "Problems: the final model of our pipeline (`features` + `match` + `sfm`, preset "
