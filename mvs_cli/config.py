@@ -244,6 +244,25 @@ class SfmConfig(_Section):
         16.0, "initial pair: median triangulation angle", "deg", gt=0, lt=90
     )
     init_max_pairs: int = _f(50, "initial pair: candidates tried before relaxing", "count", ge=1)
+    init_min_num_points: int = _f(
+        50,
+        "initial pair: least points before and after adjustment (<= least inliers)",
+        "count",
+        ge=1,
+    )
+    init_relax_steps: int = _f(
+        4, "initial pair: threshold levels tried, the first as set, then relaxed", "count", ge=1
+    )
+    init_relax_factor: float = _f(
+        0.5,
+        "initial pair: each relaxation scales least inliers and angle by this",
+        "ratio",
+        gt=0,
+        le=1,
+    )
+    init_relax_min_num_inliers: int = _f(
+        15, "initial pair: relaxing lowers the least inliers no further than this", "count", ge=5
+    )
     abs_pose_max_error_px: float = _f(
         12.0, "registration: RANSAC reprojection threshold", "px", gt=0
     )
@@ -251,11 +270,21 @@ class SfmConfig(_Section):
     abs_pose_min_inlier_ratio: float = _f(
         0.25, "registration: least inlier fraction", "fraction", gt=0, le=1
     )
+    abs_pose_ransac_min_inlier_ratio: float = _f(
+        0.1,
+        "registration: RANSAC's assumed least inlier fraction (bounds its trials)",
+        "fraction",
+        gt=0,
+        le=1,
+    )
     max_reg_trials: int = _f(
         2, "registration attempts per image between model growths", "count", ge=1
     )
     tri_min_angle_deg: float = _f(
         1.5, "triangulation: least angle between two rays", "deg", ge=0, lt=90
+    )
+    tri_num_passes: int = _f(
+        2, "triangulation: passes, each dropping rays above max_reproj_error_px", "count", ge=1
     )
     max_reproj_error_px: float = _f(
         4.0, "observations above this reprojection error drop", "px", gt=0
@@ -265,6 +294,12 @@ class SfmConfig(_Section):
     )
     global_ba_ratio: float = _f(
         1.1, "global bundle adjustment when the model grew by this ratio", "ratio", gt=1
+    )
+    global_ba_first_images: int = _f(
+        5,
+        "global bundle adjustment after every registration up to this many images",
+        "count",
+        ge=0,
     )
     ba_max_iterations: int = _f(
         50, "final bundle adjustment: most solver iterations", "count", ge=1
@@ -284,6 +319,25 @@ class SfmConfig(_Section):
         "ratio",
         gt=0,
         lt=1,
+    )
+    ba_interim_min_track_length: int = _f(
+        3,
+        "local and intermediate adjustments: points seen this many times or more",
+        "count",
+        ge=2,
+    )
+    ba_interim_track_min_images: int = _f(
+        4,
+        "interim adjustments: that track length from this many images on (all before)",
+        "count",
+        ge=2,
+    )
+    ba_single_thread_max_residuals: int = _f(
+        50_000,
+        "bundle adjustment: problems below this many residuals use one thread",
+        "count",
+        ge=0,
+        hashed=False,
     )
     ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale", "px", gt=0)
     refine_focal_length: bool = _f(True, "refine focal lengths (unless intrinsics were given)")

@@ -1,106 +1,60 @@
-"""Our incremental structure from motion (the ``native`` engine).
+"""Our incremental structure from motion (the ``native`` engine): the main loop.
+
+:class:`NativeMapper` chooses the initial pair, grows each model and retries when it stalls;
+the steps it composes live beside it: :mod:`mvs_cli.sfm.model` (the model state and the
+observation tables), :mod:`mvs_cli.sfm.triangulation` (triangulation, track completion,
+filtering), :mod:`mvs_cli.sfm.bundle` (bundle adjustment and its pycolmap.Reconstruction),
+:mod:`mvs_cli.sfm.registration` (next view, absolute pose). Settings are ``sfm.*``
+(:class:`~mvs_cli.config.SfmConfig`).
 
 The decisions are ours; pycolmap supplies building blocks only (relative pose from the verified
 two-view geometry, P3P/PnP RANSAC with refinement, Ceres bundle adjustment, camera models):
 
 1. initial pair: many verified inliers, well spread over both images, a configuration that
    allows a pose (not planar or pure rotation), and a large median triangulation angle;
-   thresholds relax step by step when no pair passes;
+   thresholds relax step by step when no pair passes (``init_relax_steps`` levels, each
+   scaled by ``init_relax_factor``);
 2. next-best view: the unregistered image seeing the most triangulated tracks, weighted by their
    spread (COLMAP's visibility pyramid); robust absolute pose, refined;
 3. after each registration: track completion (observations of existing points in the new
    image), triangulation of the tracks it makes possible, local bundle adjustment of the image
    and its best-connected neighbours (the images sharing their points held constant), filtering;
 4. global bundle adjustment (refining focal length and distortion per camera) whenever the
-   model has grown by ``global_ba_ratio`` (and for the first five images), followed by
-   retriangulation of tracks that failed before and filtering by reprojection error and
-   triangulation angle; adjustments before the last use a plain loss on points seen three
-   times or more and stop at a 1e-4 relative cost change, the last one a soft-L1 loss, then
-   the points it left out (two-view) or whose observations changed with the cameras fixed;
+   model has grown by ``global_ba_ratio`` (and for the first ``global_ba_first_images``
+   images), followed by retriangulation of tracks that failed before and filtering by
+   reprojection error and triangulation angle; adjustments before the last use a plain loss on
+   points seen ``ba_interim_min_track_length`` times or more and stop at
+   ``ba_interim_function_tolerance``, the last one a soft-L1 loss, then the points it left out
+   (two-view) or whose observations changed with the cameras fixed;
 5. when no image can be added, one global adjustment with retriangulation and another try;
    then a new model starts from the unused images (disconnected groups give several models).
 
 Tracks come from :mod:`mvs_cli.sfm.data` (connected components of all verified matches). Each
 model keeps one pycolmap.Reconstruction for the bundle adjuster, brought up to date before each
-adjustment (only what changed), and written out at the end.
+adjustment (only what changed), and written out at the end (:meth:`NativeMapper.reconstruction`).
+``Model`` is importable from here as before.
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
 
 from mvs_cli.config import SfmConfig
-from mvs_cli.errors import UserInputError
+from mvs_cli.errors import NoInitialPairError
+from mvs_cli.sfm.bundle import BundleAdjuster
 from mvs_cli.sfm.data import MatchGraph, PairData
-from mvs_cli.sfm.geometry import (
-    from_rigid,
-    grid_coverage,
-    max_pair_angle,
-    pyramid_score,
-    to_rigid,
-    triangulate_midpoint,
-)
+from mvs_cli.sfm.geometry import from_rigid, grid_coverage
+from mvs_cli.sfm.model import Model, Observations, copy_camera, new_model
+from mvs_cli.sfm.registration import Registrar
+from mvs_cli.sfm.triangulation import Triangulator
 
-SMALL_BA_RESIDUALS = 50_000  # below this many residuals bundle adjustment runs on one thread
+__all__ = ["Model", "NativeMapper", "NoInitialPairError"]
 
 log = logging.getLogger(__name__)
-
-
-class NoInitialPairError(UserInputError):
-    """No image pair is good enough to start a model."""
-
-
-@dataclass
-class Model:
-    """One reconstructed model: poses, refined cameras and triangulated tracks.
-
-    ``X[t]`` is valid where ``triangulated[t]``; ``inlier[g]`` says whether the keypoint with
-    global index ``g`` currently observes its track's point (only for registered images).
-    """
-
-    poses: dict[int, np.ndarray]
-    cameras: dict[int, pycolmap.Camera]
-    X: np.ndarray
-    triangulated: np.ndarray
-    inlier: np.ndarray
-    # the bundle adjuster's pycolmap.Reconstruction, kept across adjustments and brought up
-    # to date before each one (see NativeMapper._sync): point id per track (-1: none),
-    # observations it holds (per global keypoint), tracks whose X changed outside it
-    rec: pycolmap.Reconstruction | None = None
-    rec_point: np.ndarray | None = None
-    rec_inlier: np.ndarray | None = None
-    moved: np.ndarray | None = None
-
-    @property
-    def num_images(self) -> int:
-        return len(self.poses)
-
-    @property
-    def num_points(self) -> int:
-        return int(self.triangulated.sum())
-
-
-def _segments(sorted_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.unique(sorted_ids, return_inverse=True)`` for a sorted array, without sorting."""
-    if len(sorted_ids) == 0:
-        return sorted_ids[:0], np.zeros(0, dtype=np.int64)
-    new = np.r_[True, sorted_ids[1:] != sorted_ids[:-1]]
-    return sorted_ids[new], np.cumsum(new) - 1
-
-
-def _copy_camera(cam: pycolmap.Camera) -> pycolmap.Camera:
-    c = pycolmap.Camera.create_from_model_name(
-        cam.camera_id, cam.model.name, 1.0, cam.width, cam.height
-    )
-    c.params = list(cam.params)
-    c.has_prior_focal_length = cam.has_prior_focal_length
-    return c
 
 
 class NativeMapper:
@@ -111,6 +65,11 @@ class NativeMapper:
         cfg: the ``sfm`` configuration.
         fixed_intrinsics: camera ids whose intrinsics stay as given.
         progress: called with (registered images, total images) after each registration.
+
+    Its parts, sharing the observation tables ``obs`` and the ``timings`` (seconds per step):
+    ``tri`` (:class:`~mvs_cli.sfm.triangulation.Triangulator`), ``ba``
+    (:class:`~mvs_cli.sfm.bundle.BundleAdjuster`) and ``reg``
+    (:class:`~mvs_cli.sfm.registration.Registrar`).
     """
 
     def __init__(
@@ -124,453 +83,15 @@ class NativeMapper:
         self.cfg = cfg
         self.fixed_intrinsics = set(fixed_intrinsics)
         self.progress = progress
-        self.rng = np.random.default_rng(cfg.seed)
-        self.order, self.starts = graph.track_observations()
-        self.obs_track = graph.track_of[self.order]
-        self.obs_image = graph.image_of[self.order]
-        self.obs_xy = (
-            np.concatenate([graph.keypoints[i] for i in graph.image_ids])[self.order]
-            if len(self.order)
-            else np.zeros((0, 2))
-        )
-        camera_of = np.zeros(int(graph.image_ids.max()) + 1, dtype=np.int64)
-        for i, cid in graph.camera_of.items():
-            camera_of[i] = cid
-        self._obs_camera = camera_of[self.obs_image]
-        self._num_ids = int(graph.image_ids.max()) + 1
+        self.obs = Observations(graph)
         self.timings: dict[str, float] = {}
-
-    # ------------------------------------------------------------------ helpers
-    def _timed(self, key: str, t0: float) -> None:
-        self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
-
-    def _refine_intrinsics(self, camera_id: int) -> bool:
-        return camera_id not in self.fixed_intrinsics
-
-    def _obs_in(self, model: Model) -> np.ndarray:
-        """Mask over observations (sorted by track) whose image is registered."""
-        reg = np.zeros(self._num_ids, dtype=bool)
-        reg[list(model.poses)] = True
-        return reg[self.obs_image]
-
-    # ------------------------------------------------------------------ triangulation
-    def _pose_arrays(self, model: Model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(R, t, centres) indexed by image id: (max_id + 1, 3, 3), (max_id + 1, 3) and
-        (max_id + 1, 3); identity for unregistered images."""
-        # every pose update stores a new array, so their ids tell whether the cache is current
-        key = tuple((i, id(p)) for i, p in model.poses.items())
-        cached = self.__dict__.get("_pose_cache")
-        if cached is not None and cached[0] is model and cached[1] == key:
-            return cached[2]
-        R = np.broadcast_to(np.eye(3), (self._num_ids, 3, 3)).copy()
-        t = np.zeros((self._num_ids, 3))
-        for i, pose in model.poses.items():
-            R[i], t[i] = pose[:, :3], pose[:, 3]
-        centres = -np.einsum("nji,nj->ni", R, t)  # c = -R^T t
-        # the pose arrays stay referenced, so that their ids are not reused
-        self._pose_cache = (model, key, (R, t, centres), list(model.poses.values()))
-        return R, t, centres
-
-    def _centres(self, model: Model, idx: np.ndarray) -> np.ndarray:
-        """Camera centres of observations ``idx``."""
-        return self._pose_arrays(model)[2][self.obs_image[idx]]
-
-    def _cam_rays(self, model: Model, idx: np.ndarray) -> np.ndarray:
-        """Unit rays in the camera frame of observations ``idx`` (computed when first asked
-        for, cached while their camera's parameters stay the same)."""
-        cache = self.__dict__.setdefault("_ray_cache", {})
-        rays = self.__dict__.setdefault("_rays_cam", np.zeros((len(self.order), 3)))
-        valid = self.__dict__.setdefault("_rays_valid", np.zeros(len(self.order), dtype=bool))
-        cams = self._obs_camera[idx]
-        for cid in np.unique(cams).tolist():
-            key = tuple(model.cameras[cid].params)
-            if cache.get(cid) != key:
-                valid[self._obs_camera == cid] = False
-                cache[cid] = key
-        todo = idx[~valid[idx]]
-        for cid in np.unique(self._obs_camera[todo]).tolist():
-            sel = todo[self._obs_camera[todo] == cid]
-            xy = np.ascontiguousarray(self.obs_xy[sel])
-            rays[sel] = model.cameras[cid].cam_ray_from_img(xy)
-            valid[sel] = True
-        return rays[idx]
-
-    def _rays(self, model: Model, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World rays (origins, unit directions) of observations ``idx``."""
-        R, _, centres = self._pose_arrays(model)
-        img = self.obs_image[idx]
-        dirs = np.einsum("mji,mj->mi", R[img], self._cam_rays(model, idx))  # R^T d
-        return centres[img], dirs
-
-    def _reproject(
-        self, model: Model, idx: np.ndarray, X: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Reprojection error (px) and depth of observations ``idx`` against points ``X``."""
-        R, t, _ = self._pose_arrays(model)
-        img = self.obs_image[idx]
-        Xc = np.einsum("mij,mj->mi", R[img], X) + t[img]
-        depth = Xc[:, 2]
-        safe = np.where(depth[:, None] > 1e-12, Xc, np.array([0.0, 0.0, 1.0]))
-        err = np.full(len(idx), np.inf)
-        cams = self._obs_camera[idx]
-        for cid in np.unique(cams):
-            sel = cams == cid
-            xy = model.cameras[int(cid)].img_from_cam(np.ascontiguousarray(safe[sel]), False)
-            err[sel] = np.linalg.norm(np.asarray(xy) - self.obs_xy[idx[sel]], axis=1)
-        err[~np.isfinite(err) | (depth <= 1e-12)] = np.inf
-        return err, depth
-
-    def triangulate(self, model: Model, tracks: np.ndarray | None = None) -> int:
-        """Triangulate untriangulated tracks (all, or those in ``tracks``) that have at least
-        two observations in registered images. Returns the number of new points."""
-        t0 = time.perf_counter()
-        cand = ~model.triangulated
-        if tracks is not None:
-            sel = np.zeros_like(cand)
-            sel[tracks] = True
-            cand &= sel
-        obs = self._obs_in(model) & cand[self.obs_track]
-        counts = np.bincount(self.obs_track[obs], minlength=self.g.num_tracks)
-        obs &= counts[self.obs_track] >= 2
-        if not obs.any():
-            self._timed("triangulate", t0)
-            return 0
-        idx = np.flatnonzero(obs)
-        # work on the candidate tracks only, numbered 0 .. T - 1
-        tracks_used, local = _segments(self.obs_track[idx])
-        T = len(tracks_used)
-        keep = np.ones(len(idx), dtype=bool)
-        for _ in range(2):  # triangulate, drop outlying rays, triangulate again
-            s = np.flatnonzero(keep)
-            origins, dirs = self._rays(model, idx[s])
-            X, ok = triangulate_midpoint(local[s], origins, dirs, T)
-            err, depth = self._reproject(model, idx[s], np.nan_to_num(X[local[s]]))
-            good = (err <= self.cfg.max_reproj_error_px) & (depth > 0) & ok[local[s]]
-            if good.all():
-                break
-            keep[s[~good]] = False
-        s = np.flatnonzero(keep)
-        n_ok = np.bincount(local[s], minlength=T)
-        origins = self._centres(model, idx[s])
-        angle = max_pair_angle(local[s], origins, np.nan_to_num(X), T)
-        new_local = (n_ok >= 2) & (angle >= np.deg2rad(self.cfg.tri_min_angle_deg))
-        new_local &= np.isfinite(X).all(axis=1)
-        tracks_new = tracks_used[new_local]
-        model.X[tracks_new] = X[new_local]
-        model.triangulated[tracks_new] = True
-        if model.moved is not None:
-            model.moved[tracks_new] = True
-        good_obs = idx[s][new_local[local[s]]]
-        model.inlier[self.order[good_obs]] = True
-        self._timed("triangulate", t0)
-        return len(tracks_new)
-
-    def complete_tracks(self, model: Model, images: list[int] | None = None) -> int:
-        """Add observations of existing points in registered images (optionally only in
-        ``images``) that reproject within the threshold. Returns how many were added."""
-        t0 = time.perf_counter()
-        obs = self._obs_in(model) & model.triangulated[self.obs_track]
-        obs &= ~model.inlier[self.order]
-        if images is not None:
-            obs &= np.isin(self.obs_image, images)
-        idx = np.flatnonzero(obs)
-        if len(idx) == 0:
-            self._timed("complete", t0)
-            return 0
-        err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
-        good = idx[(err <= self.cfg.max_reproj_error_px) & (depth > 0)]
-        model.inlier[self.order[good]] = True
-        self._timed("complete", t0)
-        return len(good)
-
-    def filter(self, model: Model, tracks: np.ndarray | None = None) -> tuple[int, int]:
-        """Drop observations above the reprojection threshold or behind their camera, then
-        points with fewer than two observations or too small a triangulation angle; only
-        among ``tracks`` (a mask over tracks) when given.
-        Returns (observations dropped, points dropped)."""
-        t0 = time.perf_counter()
-        considered = model.triangulated if tracks is None else model.triangulated & tracks
-        obs = self._obs_in(model) & considered[self.obs_track]
-        obs &= model.inlier[self.order]
-        idx = np.flatnonzero(obs)
-        err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
-        bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
-        model.inlier[self.order[bad]] = False
-        keep = idx[(err <= self.cfg.max_reproj_error_px) & (depth > 0)]
-        tracks_used, local = _segments(self.obs_track[keep])
-        n_ok = np.zeros(self.g.num_tracks, dtype=np.int64)
-        n_ok[tracks_used] = np.bincount(local, minlength=len(tracks_used))
-        origins = self._centres(model, keep)
-        angle = np.zeros(self.g.num_tracks)
-        angle[tracks_used] = max_pair_angle(local, origins, model.X[tracks_used], len(tracks_used))
-        drop = considered & ((n_ok < 2) | (angle < np.deg2rad(self.cfg.tri_min_angle_deg)))
-        model.triangulated &= ~drop
-        model.inlier[self.order[drop[self.obs_track]]] = False
-        self._timed("filter", t0)
-        return len(bad), int(drop.sum())
-
-    # ------------------------------------------------------------------ bundle adjustment
-    def _sync(self, model: Model, min_track_length: int = 2) -> pycolmap.Reconstruction:
-        """Bring the model's pycolmap.Reconstruction up to date: cameras, registered images and
-        their poses, points (triangulated tracks with ``min_track_length`` or more inlier
-        observations, two at least) with their observations. Only what changed since the last
-        call is touched."""
-        g = self.g
-        if model.rec is None:
-            model.rec = pycolmap.Reconstruction()
-            model.rec_point = np.full(g.num_tracks, -1, dtype=np.int64)
-            model.rec_inlier = np.zeros(len(g.track_of), dtype=bool)
-            model.moved = np.zeros(g.num_tracks, dtype=bool)
-        rec, pid = model.rec, model.rec_point
-        for i in sorted(model.poses):
-            cid = g.camera_of[i]
-            if not rec.exists_camera(cid):
-                rec.add_camera_with_trivial_rig(_copy_camera(model.cameras[cid]))
-            else:
-                rec.camera(cid).params = model.cameras[cid].params
-            if not rec.exists_image(i):
-                im = pycolmap.Image(
-                    name=g.names[i], keypoints=g.keypoints[i], camera_id=cid, image_id=i
-                )
-                rec.add_image_with_trivial_frame(im, to_rigid(model.poses[i]))
-            else:
-                rec.frame(rec.image(i).frame_id).rig_from_world = to_rigid(model.poses[i])
-
-        obs_inl = model.inlier[self.order]
-        n_inl = np.bincount(self.obs_track[obs_inl], minlength=g.num_tracks)
-        want = model.triangulated & (n_inl >= max(2, min_track_length))
-        drop = (pid >= 0) & (~want | model.moved)
-        for t in np.flatnonzero(drop).tolist():
-            rec.delete_point3D(int(pid[t]))
-        if drop.any():
-            pid[drop] = -1
-            model.rec_inlier[self.order[drop[self.obs_track]]] = False
-        model.moved[:] = False
-        in_rec = model.rec_inlier[self.order]
-
-        # observations of kept points that came or went
-        kept = pid >= 0
-        sel = kept[self.obs_track]
-        img, kp = self.obs_image, g.kp_of[self.order]
-        for k in np.flatnonzero(sel & obs_inl & ~in_rec).tolist():
-            rec.add_observation(
-                int(pid[self.obs_track[k]]), pycolmap.TrackElement(int(img[k]), int(kp[k]))
-            )
-        for k in np.flatnonzero(sel & ~obs_inl & in_rec).tolist():
-            rec.delete_observation(int(img[k]), int(kp[k]))
-        model.rec_inlier[self.order[sel]] = obs_inl[sel]
-
-        # new points
-        idx = np.flatnonzero((want & ~kept)[self.obs_track] & obs_inl)
-        if len(idx):
-            tracks = self.obs_track[idx]
-            img_l, kp_l = img[idx].tolist(), kp[idx].tolist()
-            bounds = np.flatnonzero(np.diff(tracks)) + 1
-            starts = np.r_[0, bounds].tolist()
-            ends = np.r_[bounds, len(idx)].tolist()
-            X = model.X
-            for s, e in zip(starts, ends, strict=True):
-                track = pycolmap.Track()
-                for k in range(s, e):
-                    track.add_element(img_l[k], kp_l[k])
-                t = int(tracks[s])
-                pid[t] = rec.add_point3D(X[t], track)
-            model.rec_inlier[self.order[idx]] = True
-        return rec
-
-    def reconstruction(self, model: Model) -> pycolmap.Reconstruction:
-        """The model as a pycolmap.Reconstruction: the adjuster's own, brought up to date with
-        every point (no copy; points without colour)."""
-        return self._sync(model, 2)
-
-    def bundle_adjust(
-        self,
-        model: Model,
-        variable: set[int],
-        constant: set[int],
-        refine_intrinsics: bool,
-        robust: bool = True,
-        min_track_length: int = 2,
-        final: bool = False,
-        only: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """Refine the poses of ``variable`` images, the points they observe (seen at least
-        ``min_track_length`` times; when nothing is variable, the points of the ``constant``
-        images, or only those of them in the track mask ``only``) and, optionally, free
-        intrinsics. Observations in images that are not variable enter with their poses held
-        fixed. Returns the mask of tracks whose points were refined."""
-        t0 = time.perf_counter()
-        rec = self._sync(model, min_track_length)
-        pid = model.rec_point
-        images = sorted(variable | constant)
-        obs = model.rec_inlier[self.order]
-        n = np.bincount(self.obs_track[obs], minlength=self.g.num_tracks)
-        use = (pid >= 0) & (n >= max(2, min_track_length))
-        reg = np.zeros(int(self.g.image_ids.max()) + 1, dtype=bool)
-        reg[sorted(variable) if variable else images] = True
-        seen = np.zeros(self.g.num_tracks, dtype=bool)
-        seen[self.obs_track[obs & reg[self.obs_image]]] = True
-        use &= seen
-        if only is not None and not variable:
-            use &= only
-        points = np.flatnonzero(use)
-        if len(points) == 0:
-            self._timed("bundle_adjust", t0)
-            return use
-
-        config = pycolmap.BundleAdjustmentConfig()
-        if variable:
-            for i in sorted(variable):
-                config.add_image(i)
-            if constant:
-                # the points' observations in the other images, with those poses fixed
-                for p in pid[points].tolist():
-                    config.add_variable_point(p)
-            if len(constant) < 2:
-                config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-        else:
-            # points only: no image in the problem, so every pose and camera stays fixed
-            for p in pid[points].tolist():
-                config.add_variable_point(p)
-        cam_ids = sorted({self.g.camera_of[i] for i in images})
-        refine = {cid: refine_intrinsics and self._refine_intrinsics(cid) for cid in cam_ids}
-        for cid, r in refine.items():
-            if not r:
-                config.set_constant_cam_intrinsics(cid)
-        opts = pycolmap.BundleAdjustmentOptions()
-        opts.print_summary = False
-        opts.min_track_length = max(2, min_track_length)
-        opts.refine_focal_length = self.cfg.refine_focal_length
-        opts.refine_principal_point = self.cfg.refine_principal_point
-        opts.refine_extra_params = self.cfg.refine_extra_params
-        opts.ceres.loss_function_type = (
-            pycolmap.LossFunctionType.SOFT_L1 if robust else pycolmap.LossFunctionType.TRIVIAL
+        self.tri = Triangulator(self.obs, graph.num_tracks, cfg, self.timings)
+        self.ba = BundleAdjuster(
+            graph, self.obs, self.tri, cfg, self.fixed_intrinsics, self.timings
         )
-        opts.ceres.loss_function_scale = self.cfg.ba_loss_scale_px
-        opts.ceres.solver_options.max_num_iterations = (
-            self.cfg.ba_max_iterations if final else self.cfg.ba_interim_max_iterations
-        )
-        tolerance = self.cfg.ba_function_tolerance
-        if variable and not final:
-            # the next registrations need good poses, not the last 0.01 %: about 1.5x fewer
-            # solver iterations; the final adjustment runs to ba_function_tolerance
-            tolerance = max(tolerance, self.cfg.ba_interim_function_tolerance)
-        opts.ceres.solver_options.function_tolerance = tolerance
-        # small problems solve faster on one thread (no thread start-up per iteration)
-        small = 2 * int(n[points].sum()) < SMALL_BA_RESIDUALS
-        opts.ceres.solver_options.num_threads = 1 if small else self.cfg.num_threads
-        t_solve = time.perf_counter()
-        summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
-        self._timed("ba_solve", t_solve)
-        log.debug(
-            "BA %d+%d images, %d points: %s",
-            len(variable),
-            len(constant),
-            len(points),
-            getattr(summary, "brief_report", lambda: "")(),
-        )
-
-        for i in variable:
-            model.poses[i] = from_rigid(rec.image(i).cam_from_world())
-        for cid, r in refine.items():
-            if r:
-                model.cameras[cid].params = list(rec.camera(cid).params)
-        X = model.X
-        for t, p in zip(points.tolist(), pid[points].tolist(), strict=True):
-            X[t] = rec.point3D(p).xyz
-        self._timed("bundle_adjust", t0)
-        return use
-
-    def global_ba(self, model: Model, final: bool = False) -> None:
-        """Adjust every image, points and free intrinsics; then filter, retriangulate and
-        complete tracks (new points and observations pass the filter's tests as they come).
-
-        Intermediate adjustments use a plain least-squares loss (outliers were filtered at
-        ``max_reproj_error_px``; it converges in a few iterations) and the points seen three
-        times or more. The final one uses the robust soft-L1 loss on the same points for the
-        poses and intrinsics, then refines the other points (two-view ones) and those whose
-        observations changed since, with the cameras held fixed.
-        """
-        images = set(model.poses)
-        refined = self.bundle_adjust(
-            model,
-            images,
-            set(),
-            refine_intrinsics=model.num_images >= self.cfg.intrinsics_min_images,
-            robust=final,
-            final=final,
-            min_track_length=self._interim_track_length(model),
-        )
-        inlier = model.inlier.copy()
-        self.filter(model)
-        self.triangulate(model)
-        self.complete_tracks(model)
-        if final:
-            # the points the adjustment left out (two-view ones) or whose observations have
-            # changed since (new, completed, filtered)
-            changed = np.zeros(self.g.num_tracks, dtype=bool)
-            g = np.flatnonzero(model.inlier != inlier)
-            changed[self.g.track_of[g]] = True
-            self.bundle_adjust(
-                model, set(), images, refine_intrinsics=False, final=True, only=~refined | changed
-            )
-            self.filter(model)
-
-    def local_ba(self, model: Model, image_id: int) -> None:
-        """Adjust ``image_id`` and the images sharing most points with it; the other images
-        that observe those points are held constant."""
-        obs = self._obs_in(model) & model.triangulated[self.obs_track]
-        obs &= model.inlier[self.order]
-        mine = np.zeros(self.g.num_tracks, dtype=bool)
-        mine[self.obs_track[obs & (self.obs_image == image_id)]] = True
-        shared = obs & mine[self.obs_track] & (self.obs_image != image_id)
-        ids, counts = np.unique(self.obs_image[shared], return_counts=True)
-        order = np.argsort(-counts, kind="stable")
-        local = {image_id} | {int(i) for i in ids[order[: self.cfg.local_ba_num_images]]}
-        # images observing the local points but outside the local set stay fixed
-        pts = np.zeros(self.g.num_tracks, dtype=bool)
-        pts[self.obs_track[obs & np.isin(self.obs_image, sorted(local))]] = True
-        others = {int(i) for i in np.unique(self.obs_image[obs & pts[self.obs_track]])}
-        constant = others - local
-        if len(local) == len(model.poses):
-            constant = set()
-        self._filter_image(model, image_id)  # its PnP inliers above the threshold go first
-        self.bundle_adjust(
-            model,
-            local,
-            constant,
-            refine_intrinsics=False,
-            robust=False,
-            min_track_length=self._interim_track_length(model),
-        )
-        self.filter(model, pts)  # only the local points moved
-
-    def _filter_image(self, model: Model, image_id: int) -> int:
-        """Drop the observations in ``image_id`` above the reprojection threshold or behind the
-        camera (the points keep their other observations, two at least). Returns how many."""
-        obs = (self.obs_image == image_id) & model.triangulated[self.obs_track]
-        idx = np.flatnonzero(obs & model.inlier[self.order])
-        err, depth = self._reproject(model, idx, model.X[self.obs_track[idx]])
-        bad = idx[(err > self.cfg.max_reproj_error_px) | (depth <= 0)]
-        model.inlier[self.order[bad]] = False
-        return len(bad)
-
-    def _interim_track_length(self, model: Model) -> int:
-        """Points that adjustments before the final one use: those seen three times or more
-        once the model has four images (two-view points add little to the poses but half the
-        cost); the final adjustment refines every point."""
-        return 3 if model.num_images >= 4 else 2
+        self.reg = Registrar(graph, self.obs, cfg, self.fixed_intrinsics, self.timings)
 
     # ------------------------------------------------------------------ initialisation
-    def _new_model(self) -> Model:
-        return Model(
-            poses={},
-            cameras={cid: _copy_camera(c) for cid, c in self.g.cameras.items()},
-            X=np.zeros((self.g.num_tracks, 3)),
-            triangulated=np.zeros(self.g.num_tracks, dtype=bool),
-            inlier=np.zeros(len(self.g.track_of), dtype=bool),
-        )
-
     def _pair_candidates(self, used: set[int]) -> list[tuple[float, PairData]]:
         out = []
         for p in self.g.pairs:
@@ -602,15 +123,16 @@ class NativeMapper:
             return None
         if np.rad2deg(geom.tri_angle) < min_angle_deg:
             return None
-        model = self._new_model()
+        model = new_model(self.g)
         model.poses[i] = np.c_[np.eye(3), np.zeros(3)]
         model.poses[j] = from_rigid(geom.cam2_from_cam1)
-        n = self.triangulate(model)
-        if n < min(min_inliers, 50):
+        min_points = min(min_inliers, self.cfg.init_min_num_points)
+        n = self.tri.triangulate(model)
+        if n < min_points:
             return None
-        self.bundle_adjust(model, {i, j}, set(), refine_intrinsics=False)
-        self.filter(model)
-        if model.num_points < min(min_inliers, 50):
+        self.ba.adjust(model, {i, j}, set(), refine_intrinsics=False)
+        self.tri.filter(model)
+        if model.num_points < min_points:
             return None
         log.debug(
             "initial pair %s / %s: %d points, median angle %.1f deg",
@@ -630,13 +152,15 @@ class NativeMapper:
                 "from afar or a pure rotation): try photos taken while moving around the "
                 "scene, not only turning the camera"
             )
-        min_inl, min_ang = self.cfg.init_min_num_inliers, self.cfg.init_min_tri_angle_deg
-        for step in range(4):
-            for _, pair in cands[: self.cfg.init_max_pairs]:
+        cfg = self.cfg
+        min_inl, min_ang = cfg.init_min_num_inliers, cfg.init_min_tri_angle_deg
+        for step in range(cfg.init_relax_steps):
+            for _, pair in cands[: cfg.init_max_pairs]:
                 model = self._try_initial_pair(pair, min_inl, min_ang)
                 if model is not None:
                     return model
-            min_inl, min_ang = max(15, min_inl // 2), min_ang / 2
+            min_inl = max(cfg.init_relax_min_num_inliers, int(min_inl * cfg.init_relax_factor))
+            min_ang = min_ang * cfg.init_relax_factor
             log.debug(
                 "no initial pair at step %d; relaxing to %d inliers, %.1f deg",
                 step,
@@ -650,61 +174,12 @@ class NativeMapper:
             "intrinsics (--camera-params)"
         )
 
-    # ------------------------------------------------------------------ registration
-    def _next_images(self, model: Model, used: set[int]) -> list[tuple[float, int]]:
-        obs = model.triangulated[self.obs_track]
-        scores = []
-        for image_id in self.g.image_ids:
-            i = int(image_id)
-            if i in model.poses or i in used:
-                continue
-            sel = obs & (self.obs_image == i)
-            n = int(sel.sum())
-            if n < self.cfg.abs_pose_min_num_inliers:
-                continue
-            cam = self.g.cameras[self.g.camera_of[i]]
-            scores.append((pyramid_score(self.obs_xy[sel], cam.width, cam.height), i))
-        scores.sort(key=lambda x: -x[0])
-        return scores
-
-    def register(self, model: Model, image_id: int) -> bool:
-        """Estimate the pose of ``image_id`` from its 2D-3D correspondences."""
-        t0 = time.perf_counter()
-        sel = np.flatnonzero(model.triangulated[self.obs_track] & (self.obs_image == image_id))
-        points2D = self.obs_xy[sel]
-        points3D = model.X[self.obs_track[sel]]
-        cid = self.g.camera_of[image_id]
-        cam = model.cameras[cid]
-        shared = any(self.g.camera_of[i] == cid for i in model.poses)
-        refine = self._refine_intrinsics(cid) and not shared
-        # the estimator's own RANSAC defaults (100 to 10000 trials, confidence 0.99999);
-        # pycolmap.RANSACOptions() would start at 1000 trials, several times slower
-        est = pycolmap.AbsolutePoseEstimationOptions()
-        est.ransac.max_error = self.cfg.abs_pose_max_error_px
-        est.ransac.min_inlier_ratio = 0.1
-        est.ransac.random_seed = int(self.rng.integers(2**31 - 1))
-        ref = pycolmap.AbsolutePoseRefinementOptions()
-        ref.refine_focal_length = refine and self.cfg.refine_focal_length
-        ref.refine_extra_params = refine and self.cfg.refine_extra_params
-        res = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, cam, est, ref)
-        self._timed("register", t0)
-        if res is None:
-            return False
-        mask = np.asarray(res["inlier_mask"]).reshape(-1)
-        n = int(mask.sum())
-        if n < self.cfg.abs_pose_min_num_inliers or n < self.cfg.abs_pose_min_inlier_ratio * len(
-            sel
-        ):
-            return False
-        model.poses[image_id] = from_rigid(res["cam_from_world"])
-        model.inlier[self.order[sel[mask]]] = True
-        return True
-
+    # ------------------------------------------------------------------ growth
     def _global_due(self, model: Model, last_global: int) -> bool:
         """Whether the model (``last_global`` images at the last global adjustment) is due
         one now."""
         n = model.num_images
-        return n >= self.cfg.global_ba_ratio * last_global or n <= 5
+        return n >= self.cfg.global_ba_ratio * last_global or n <= self.cfg.global_ba_first_images
 
     def grow(self, model: Model, used: set[int]) -> None:
         """Register images into ``model`` until none can be added, even after a global
@@ -714,21 +189,21 @@ class NativeMapper:
         total = len(self.g.image_ids)
         while True:
             added = False
-            for _, image_id in self._next_images(model, used):
+            for _, image_id in self.reg.next_images(model, used):
                 if trials.get(image_id, 0) >= self.cfg.max_reg_trials:
                     continue
-                if not self.register(model, image_id):
+                if not self.reg.register(model, image_id):
                     trials[image_id] = trials.get(image_id, 0) + 1
                     continue
                 added = True
-                self.complete_tracks(model, [image_id])
-                mine = np.unique(self.obs_track[self.obs_image == image_id])
-                self.triangulate(model, mine)
+                self.tri.complete_tracks(model, [image_id])
+                mine = np.unique(self.obs.track[self.obs.image == image_id])
+                self.tri.triangulate(model, mine)
                 if self._global_due(model, last_global):
-                    self.global_ba(model)
+                    self.ba.global_ba(model)
                     last_global = model.num_images
                 else:
-                    self.local_ba(model, image_id)
+                    self.ba.local_ba(model, image_id)
                 if self.progress:
                     self.progress(model.num_images, total)
                 trials.clear()
@@ -739,27 +214,32 @@ class NativeMapper:
                     break
                 # stalled since the last global adjustment: adjust and retriangulate, which
                 # may give the remaining images enough points to register, and try again
-                self.global_ba(model)
+                self.ba.global_ba(model)
                 last_global = model.num_images
                 trials.clear()
-        self.global_ba(model, final=True)
+        self.ba.global_ba(model, final=True)
 
     # ------------------------------------------------------------------ known poses
+    def reconstruction(self, model: Model) -> pycolmap.Reconstruction:
+        """The model as a pycolmap.Reconstruction: the bundle adjuster's own, brought up to
+        date with every point (no copy; points without colour)."""
+        return self.ba.reconstruction(model)
+
     def triangulate_known(
         self, poses: dict[int, np.ndarray], cameras: dict[int, pycolmap.Camera]
     ) -> Model:
         """Keep the given poses and cameras fixed; triangulate, refine points only, filter."""
-        model = self._new_model()
+        model = new_model(self.g)
         model.poses = {i: p.copy() for i, p in poses.items()}
         for cid, cam in cameras.items():
-            model.cameras[cid] = _copy_camera(cam)
+            model.cameras[cid] = copy_camera(cam)
         fixed = set(model.poses)
         for _ in range(2):
-            self.triangulate(model)
-            self.complete_tracks(model)
-            self.filter(model)
-            self.bundle_adjust(model, set(), fixed, refine_intrinsics=False)
-            self.filter(model)
+            self.tri.triangulate(model)
+            self.tri.complete_tracks(model)
+            self.tri.filter(model)
+            self.ba.adjust(model, set(), fixed, refine_intrinsics=False)
+            self.tri.filter(model)
         return model
 
     # ------------------------------------------------------------------ driver
