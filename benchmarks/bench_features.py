@@ -2,7 +2,7 @@
 
 For each dataset under ``../shared/datasets`` (skipped, with the reason, when absent):
 
-1. OURS: ``mvs_cli.stages.features.run`` then ``match.run`` with the ``default`` preset;
+1. OURS: the pipeline's ``features`` and ``match`` stages with the ``default`` preset;
 2. COLMAP: ``pycolmap.extract_features`` (default options) then ``pycolmap.match_exhaustive``
    (default options), on the same images and at the same largest image side;
 3. both databases: verified pairs (>= 15 inliers) and mean inliers per verified pair;
@@ -40,7 +40,7 @@ import pycolmap
 
 from mvs_cli.config import load_config
 from mvs_cli.images import scan_images
-from mvs_cli.stages import features, match
+from mvs_cli.pipeline import run_pipeline
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger("bench_features")
@@ -192,12 +192,8 @@ def run_ours(spec: DatasetSpec, image_dir: Path, ws_dir: Path) -> tuple[Path, fl
     )
     cfg = load_config("default", None, overrides)
     ws = Workspace(ws_dir)
-    t0 = time.perf_counter()
-    features.run(image_dir, ws, cfg.features, force=True)
-    t1 = time.perf_counter()
-    match.run(ws, cfg.match, force=True)
-    t2 = time.perf_counter()
-    return ws.database_path, t1 - t0, t2 - t1
+    f, m = run_pipeline(ws, cfg, image_dir, until="match", force=True)
+    return ws.database_path, f.wall_time_s, m.wall_time_s
 
 
 def run_colmap(

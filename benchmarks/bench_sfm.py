@@ -52,8 +52,9 @@ from mvs_cli.config import load_config
 from mvs_cli.errors import UserInputError
 from mvs_cli.eval.sfm import compare_models
 from mvs_cli.images import scan_images
+from mvs_cli.pipeline import run_pipeline
 from mvs_cli.sample import DEFAULT_SCENE, write_scene
-from mvs_cli.stages import features, match, sfm
+from mvs_cli.stages import sfm
 from mvs_cli.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -215,12 +216,8 @@ def make_workspace(
     """Features + match with the default preset; (workspace, features s, match s)."""
     cfg = load_config("default", None, {"features": features_overrides})
     ws = Workspace(ws_dir)
-    t0 = time.perf_counter()
-    features.run(image_dir, ws, cfg.features, force=True)
-    t1 = time.perf_counter()
-    match.run(ws, cfg.match, force=True)
-    t2 = time.perf_counter()
-    return ws, t1 - t0, t2 - t1
+    f, m = run_pipeline(ws, cfg, image_dir, until="match", force=True)
+    return ws, f.wall_time_s, m.wall_time_s
 
 
 def sfm_once(

@@ -81,13 +81,23 @@ def still_life(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def still_life_ws(still_life: Path, tmp_path_factory):
-    """A workspace of the default sample scene with features and matches (default preset)."""
+    """A workspace of the default sample scene with features and matches (default preset).
+    Shared by the session: tests that run later stages in it use :func:`still_life_copy`."""
     from mvs_cli.config import load_config
-    from mvs_cli.stages import features, match
+    from mvs_cli.pipeline import run_pipeline
     from mvs_cli.workspace import Workspace
 
-    cfg = load_config()
     ws = Workspace(tmp_path_factory.mktemp("still_life_ws") / "ws")
-    features.run(still_life / "images", ws, cfg.features)
-    match.run(ws, cfg.match)
+    run_pipeline(ws, load_config(), still_life / "images", until="match")
     return ws
+
+
+@pytest.fixture
+def still_life_copy(still_life_ws, tmp_path: Path):
+    """A copy of :func:`still_life_ws` of a test's own, to run stages in."""
+    import shutil
+
+    from mvs_cli.workspace import Workspace
+
+    shutil.copytree(still_life_ws.root, tmp_path / "ws")
+    return Workspace(tmp_path / "ws")

@@ -40,6 +40,7 @@ SMALL = (
 )
 
 
+@pytest.mark.slow
 def test_run_the_pipeline(tmp_path: Path, still_life: Path):
     ws = tmp_path / "ws"
     small_dense = tmp_path / "small.yaml"  # small depth maps: this tests the chain, not quality
@@ -169,6 +170,7 @@ def test_verbose_shows_traceback(tmp_path: Path):
     assert res.exit_code == 2 and "Traceback" in res.stderr
 
 
+@pytest.mark.slow
 def test_nothing_computed_is_lost_on_bad_rerun(tmp_path: Path, still_life: Path):
     ws = tmp_path / "ws"
     assert invoke("run", still_life / "images", ws, *SMALL, "--until", "sfm").exit_code == 0

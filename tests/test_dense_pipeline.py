@@ -22,6 +22,8 @@ from mvs_cli.workspace import Workspace
 
 from conftest import dataset
 
+pytestmark = pytest.mark.slow  # the whole-pipeline tier
+
 VIEWS = ["view_003.png", "view_004.png", "view_005.png", "view_006.png", "view_007.png"]
 
 
@@ -39,6 +41,14 @@ def dense_ws(still_life: Path, still_life_ws: Workspace, tmp_path_factory) -> Wo
     return ws
 
 
+@pytest.fixture
+def dense_copy(dense_ws: Workspace, tmp_path: Path) -> Workspace:
+    """A copy of ``dense_ws`` for a test that changes it (the maps are kept: their
+    fingerprints hash content, not file times)."""
+    shutil.copytree(dense_ws.root, tmp_path / "ws")
+    return Workspace(tmp_path / "ws")
+
+
 def test_undistort_writes_pinhole_images_and_model(dense_ws: Workspace):
     rec = pycolmap.Reconstruction(str(dense_ws.dense_sparse_dir))
     assert rec.num_reg_images() == 20
@@ -47,7 +57,7 @@ def test_undistort_writes_pinhole_images_and_model(dense_ws: Workspace):
 
 
 def test_depth_maps_of_the_sample_scene_meet_the_accuracy_target(dense_ws, still_life):
-    scores = evaluate_workspace(dense_ws.depth_dir, still_life / "gt" / "depth")
+    scores = evaluate_workspace(dense_ws, still_life / "gt" / "depth")
     assert sorted(s.name for s in scores) == VIEWS
     mean = summarise(scores)
     # The issue's target (>= 90 % within 1 % at >= 80 % completeness) is for all 20 views with
@@ -90,28 +100,26 @@ def test_colmap_fusion_reads_our_depth_maps(dense_ws: Workspace, tmp_path: Path)
     assert len(cloud.vertices) > 10_000
 
 
-def test_rerun_skips_and_a_filter_change_keeps_the_patchmatch_results(dense_ws: Workspace):
+def test_rerun_skips_and_a_filter_change_keeps_the_patchmatch_results(dense_copy: Workspace):
     cfg = dataclasses.replace(load_config().depth, num_sources=3)
-    res = depth.run(dense_ws, cfg, names=VIEWS)
+    res = depth.run(dense_copy, cfg, names=VIEWS)
     assert res.skipped
-    raw = dense_ws.depth_raw_path(VIEWS[0])
+    raw = dense_copy.depth_raw_path(VIEWS[0])
     before = raw.stat().st_mtime_ns
-    res = depth.run(dense_ws, dataclasses.replace(cfg, max_cost=0.6), names=VIEWS)
+    res = depth.run(dense_copy, dataclasses.replace(cfg, max_cost=0.6), names=VIEWS)
     assert not res.skipped and res.counts["computed"] == 0
     assert raw.stat().st_mtime_ns == before
-    depth.run(dense_ws, cfg, names=VIEWS)  # back to the fixture's maps for other tests
 
 
-def test_no_overlap_is_a_clear_error(dense_ws: Workspace):
+def test_no_overlap_is_a_clear_error(dense_copy: Workspace):
     cfg = dataclasses.replace(load_config().depth, min_source_points=10**6)
     with pytest.raises(NoDepthViewsError, match="no source view shares"):
-        depth.run(dense_ws, cfg, names=VIEWS[:1])
+        depth.run(dense_copy, cfg, names=VIEWS[:1])
 
 
-def test_cli_bad_input(tmp_path: Path, still_life_ws: Workspace):
+def test_cli_bad_input(tmp_path: Path, still_life_copy: Workspace):
     runner = CliRunner()
-    ws = tmp_path / "copy"
-    shutil.copytree(still_life_ws.root, ws)
+    ws = still_life_copy.root
     shutil.rmtree(ws / "sparse", ignore_errors=True)
     Workspace(ws).invalidate("sfm")
     r = runner.invoke(cli, ["undistort", str(ws)])
@@ -143,33 +151,33 @@ def test_middlebury_pair_beats_a_bound(tmp_path: Path):
     assert result.bad2_nonocc < 0.12, result
 
 
-def test_fuse_engine_colmap_agrees_with_our_fusion(dense_ws: Workspace):
+def test_fuse_engine_colmap_agrees_with_our_fusion(dense_copy: Workspace):
     from mvs_cli.stages import fuse
 
-    res = fuse.run_colmap(dense_ws, load_config().fuse)
+    res = fuse.run_colmap(dense_copy, load_config().fuse)
     c = res.counts
-    assert dense_ws.colmap_fused_path.is_file()
+    assert dense_copy.colmap_fused_path.is_file()
     assert c["colmap_points_in_region"] > 10_000, c
     # COLMAP's fused points lie on our TSDF surface (within a voxel), and ours near theirs.
     assert c["colmap_to_ours_median_voxels"] < 1.0, c
     assert c["ours_to_colmap_median_voxels"] < 2.0, c
 
 
-def test_one_view_alone_is_checked_against_its_computed_sources(dense_ws: Workspace):
+def test_one_view_alone_is_checked_against_its_computed_sources(dense_copy: Workspace):
     cfg = dataclasses.replace(load_config().depth, num_sources=3)
     name = VIEWS[2]
-    with np.load(dense_ws.depth_path(name)) as f:
+    with np.load(dense_copy.depth_path(name)) as f:
         before = f["depth"].copy()
-    res = depth.run(dense_ws, cfg, force=True, names=[name])
+    res = depth.run(dense_copy, cfg, force=True, names=[name])
     assert res.counts["computed"] == 1
-    with np.load(dense_ws.depth_path(name)) as f:
+    with np.load(dense_copy.depth_path(name)) as f:
         np.testing.assert_array_equal(f["depth"], before)  # same sources, same filter
-    assert (dense_ws.stereo_dir / "fusion.cfg").read_text().split() == VIEWS
+    assert (dense_copy.stereo_dir / "fusion.cfg").read_text().split() == VIEWS
 
 
-def test_a_damaged_result_is_computed_again(dense_ws: Workspace):
+def test_a_damaged_result_is_computed_again(dense_copy: Workspace):
     cfg = dataclasses.replace(load_config().depth, num_sources=3)
-    dense_ws.depth_raw_path(VIEWS[4]).write_bytes(b"not a zip")
-    res = depth.run(dense_ws, dataclasses.replace(cfg, max_cost=0.79), names=VIEWS)
+    dense_copy.depth_raw_path(VIEWS[4]).write_bytes(b"not a zip")
+    res = depth.run(dense_copy, dataclasses.replace(cfg, max_cost=0.79), names=VIEWS)
     assert res.counts["computed"] == 1
-    depth.run(dense_ws, cfg, names=VIEWS)
+    assert dense_copy.load_depth_map(VIEWS[4], raw=True).fingerprint

@@ -179,6 +179,7 @@ def gt_ws(still_life: Path, tmp_path_factory) -> Workspace:
     return ws
 
 
+@pytest.mark.slow
 def test_ground_truth_depth_fusion_meets_the_target(gt_ws: Workspace, still_life: Path):
     s = evaluate_mesh(
         gt_ws.mesh_path,

@@ -4,11 +4,14 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+import pytest
 
 from mvs_cli.config import load_config
 from mvs_cli.database import open_database
 from mvs_cli.stages import features, match
 from mvs_cli.workspace import Workspace
+
+pytestmark = pytest.mark.slow  # the whole-pipeline tier
 
 
 def _fundamental(K: np.ndarray, a: pycolmap.Image, b: pycolmap.Image) -> np.ndarray:

@@ -18,7 +18,7 @@ from mvs_cli.database import open_database
 from mvs_cli.errors import ConfigError, MissingInputError, NoInitialPairError, UserInputError
 from mvs_cli.eval.sfm import compare_models
 from mvs_cli.sfm.data import load_match_graph
-from mvs_cli.sfm.export import to_reconstruction
+from mvs_cli.sfm.export import mapper_reconstruction
 from mvs_cli.sfm.mapper import NativeMapper
 from mvs_cli.stages import features, match, sfm
 from mvs_cli.workspace import Workspace
@@ -73,8 +73,9 @@ def synth(tmp_path_factory) -> tuple[Path, pycolmap.Reconstruction]:
 def test_native_registers_all_with_small_errors(synth):
     path, gt = synth
     graph = load_match_graph(path)
-    (model,) = NativeMapper(graph, CFG).run()
-    rec = to_reconstruction(graph, model)
+    mapper = NativeMapper(graph, CFG)
+    (model,) = mapper.run()
+    rec = mapper_reconstruction(mapper, model)
     assert rec.num_reg_images() == 12
     c = compare_models(gt, rec)
     assert c.pairs.rotation_median_deg < 0.1 and c.pairs.rotation_max_deg < 0.3
@@ -181,8 +182,9 @@ def test_stage_needs_matches(tmp_path: Path):
         sfm.run(ws, CFG)
 
 
-def test_sample_scene_both_engines(still_life: Path, still_life_ws: Workspace):
-    ws = still_life_ws
+@pytest.mark.slow
+def test_sample_scene_both_engines(still_life: Path, still_life_copy: Workspace):
+    ws = still_life_copy
     gt = load_model(still_life / "gt" / "sparse")
     errors = {}
     for engine in (SfmEngine.PYCOLMAP, SfmEngine.NATIVE):
@@ -225,8 +227,9 @@ def test_sample_scene_both_engines(still_life: Path, still_life_ws: Workspace):
     assert res.exit_code == 1 and "exceeded" in res.stdout
 
 
-def test_known_poses_on_sample_scene(still_life: Path, still_life_ws: Workspace):
-    ws = still_life_ws
+@pytest.mark.slow
+def test_known_poses_on_sample_scene(still_life: Path, still_life_copy: Workspace):
+    ws = still_life_copy
     gt_dir = still_life / "gt" / "sparse"
     res = sfm.run(ws, CFG, known_poses=gt_dir)
     assert res.counts["registered_images"] == 20
@@ -253,12 +256,12 @@ def test_known_poses_on_sample_scene(still_life: Path, still_life_ws: Workspace)
     assert np.median(dist) < 0.002 and np.quantile(dist, 0.95) < 0.02
 
 
-def test_known_poses_bad_input(still_life_ws: Workspace, tmp_path: Path):
+def test_known_poses_bad_input(still_life_copy: Workspace, tmp_path: Path):
     with pytest.raises(UserInputError, match="--known-poses"):
-        sfm.run(still_life_ws, CFG, known_poses=tmp_path / "nope")
+        sfm.run(still_life_copy, CFG, known_poses=tmp_path / "nope")
     (tmp_path / "empty").mkdir()
     res = CliRunner().invoke(
-        cli, ["sfm", str(still_life_ws.root), "--known-poses", str(tmp_path / "empty")]
+        cli, ["sfm", str(still_life_copy.root), "--known-poses", str(tmp_path / "empty")]
     )
     assert res.exit_code == 2 and "--known-poses" in res.stderr
 

@@ -13,8 +13,8 @@ from scipy.spatial.transform import Rotation
 
 from mvs_cli.colmap_model import load_model
 from mvs_cli.errors import ModelMismatchError, UserInputError
+from mvs_cli.eval.sfm import alignment as se
 from mvs_cli.eval.sfm import (
-    ModelComparison,
     compare_models,
     exceeds,
     format_comparison,
@@ -22,7 +22,6 @@ from mvs_cli.eval.sfm import (
     relative_pose_errors,
     rotation_angle_deg,
 )
-from mvs_cli.eval.sfm import alignment as se
 
 from conftest import dataset
 
@@ -348,7 +347,10 @@ def test_format_and_to_dict():
     text = format_comparison(c, "A", "B")
     assert "img_001.jpg" in text and "AUC" in text and "rotation [deg]" in text
     assert "img_001.jpg" not in format_comparison(c, per_image=False)
-    assert isinstance(c, ModelComparison)
+    # the JSON holds the comparison's own numbers: the turned camera's error is 1.5 deg
+    worst = max(d["per_image"], key=lambda e: e["rotation_error_deg"])
+    assert worst["name"] == "img_001.jpg"
+    assert worst["rotation_error_deg"] == pytest.approx(1.5, abs=0.05)
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,55 +9,18 @@ import pycolmap
 
 from mvs_cli.images import ImageInfo, UnreadableImageError, load_image
 from mvs_cli.sfm.data import MatchGraph
-from mvs_cli.sfm.geometry import to_rigid
 from mvs_cli.sfm.mapper import Model, NativeMapper
 
 COLOR_SUBSAMPLE = 4  # point colours are read from images downscaled by this factor
 
 
-def to_reconstruction(
-    graph: MatchGraph, model: Model, colors: dict[int, np.ndarray] | None = None
-) -> pycolmap.Reconstruction:
-    """A pycolmap.Reconstruction with the model's cameras, registered images (with all their
-    keypoints as points2D) and triangulated points with their inlier observations.
-
-    ``colors`` maps track ids to RGB (see :func:`track_colors`); missing ones are grey.
-    """
-    rec = pycolmap.Reconstruction()
-    images = sorted(model.poses)
-    for cid in sorted({graph.camera_of[i] for i in images}):
-        rec.add_camera_with_trivial_rig(model.cameras[cid])
-    for i in images:
-        im = pycolmap.Image(
-            name=graph.names[i],
-            keypoints=graph.keypoints[i],
-            camera_id=graph.camera_of[i],
-            image_id=i,
-        )
-        rec.add_image_with_trivial_frame(im, to_rigid(model.poses[i]))
-    g_all = np.flatnonzero(model.inlier & (graph.track_of >= 0))
-    g_all = g_all[model.triangulated[graph.track_of[g_all]]]
-    g_all = g_all[np.isin(graph.image_of[g_all], images)]
-    g_all = g_all[np.argsort(graph.track_of[g_all], kind="stable")]
-    tracks = graph.track_of[g_all]
-    colors = colors or {}
-    bounds = np.flatnonzero(np.diff(tracks)) + 1
-    for s, e in zip(np.r_[0, bounds], np.r_[bounds, len(g_all)], strict=True):
-        if e - s < 2:
-            continue
-        track = pycolmap.Track()
-        for g in g_all[s:e]:
-            track.add_element(int(graph.image_of[g]), int(graph.kp_of[g]))
-        t = int(tracks[s])
-        rec.add_point3D(model.X[t], track, colors.get(t, np.full(3, 128, np.uint8)))
-    return rec
-
-
 def mapper_reconstruction(
     mapper: NativeMapper, model: Model, colors: dict[int, np.ndarray] | None = None
 ) -> pycolmap.Reconstruction:
-    """What :func:`to_reconstruction` gives, taken from the mapper's own reconstruction of
-    ``model`` (brought up to date, not rebuilt; point ids differ)."""
+    """The COLMAP model of ``model``: the mapper's own reconstruction of it, brought up to date
+    (cameras, registered images with all their keypoints as points2D, triangulated points with
+    their inlier observations), with point colours from ``colors`` (track id -> RGB, see
+    :func:`track_colors`; grey where missing)."""
     rec = mapper.reconstruction(model)
     colors = colors or {}
     grey = np.full(3, 128, np.uint8)
