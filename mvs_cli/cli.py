@@ -116,12 +116,6 @@ def _ws(workspace: Path):
     return Workspace(workspace)
 
 
-def _summary(stage: str) -> str:
-    from mvs_cli.pipeline import SUMMARIES
-
-    return SUMMARIES[stage]
-
-
 @cli.command(short_help="Tie points: SIFT keypoints and camera priors into WS/database.db.")
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("workspace", type=click.Path(path_type=Path))

@@ -32,23 +32,6 @@ ALL_STAGES: tuple[Stage, ...] = PIPELINE + (fuse.COLMAP_STAGE,)
 
 STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in PIPELINE)
 
-SUMMARIES: dict[str, str] = {
-    "features": "Tie points: SIFT keypoints and camera priors into WS/database.db.",
-    "match": "Match tie points and verify pairs geometrically.",
-    "sfm": "Orientation: camera poses, intrinsics and sparse points.",
-    "undistort": "Undistort the registered images into WS/dense/.",
-    "depth": "Depth, normal and confidence maps by multi-view PatchMatch.",
-    "fuse": "Fuse the depth maps into a TSDF volume and a coloured point cloud.",
-    "mesh": "Marching-cubes mesh of the fused volume, cleaned and exported.",
-}
-
-
-def stage(name: str) -> Stage:
-    for s in ALL_STAGES:
-        if s.name == name:
-            return s
-    raise KeyError(f"no stage {name!r} (stages: {', '.join(s.name for s in ALL_STAGES)})")
-
 
 def run_pipeline(
     ws: Workspace,

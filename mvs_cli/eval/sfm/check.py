@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 
-from mvs_cli.colmap_model import load_model
 from mvs_cli.config import SfmConfig, SfmEngine
 from mvs_cli.eval.sfm.metrics import ModelComparison, compare_models
 from mvs_cli.stages import sfm
@@ -23,7 +22,7 @@ def run_check(
     res_other = sfm.run(ws, dataclasses.replace(cfg, engine=other), force=force)
     res_main = sfm.run(ws, cfg, force=force)
     comparison = compare_models(
-        load_model(ws.sparse_dir(cfg.engine.value, 0)), load_model(ws.sparse_dir(other.value, 0))
+        ws.load_sparse_model(cfg.engine.value), ws.load_sparse_model(other.value)
     )
     ws.update_details(
         "sfm",
