@@ -73,9 +73,9 @@ def _config_options(f):
     f = click.option(
         "--preset",
         type=click.Choice(PRESET_NAMES),
-        default="default",
-        show_default=True,
-        help="Preset shipped with mvs: fast, default or high.",
+        default=None,
+        help="Preset shipped with mvs: fast, default or high. Without it, the settings the "
+        "workspace last ran with (WS/config.yaml), else default.",
     )(f)
     return f
 
@@ -94,10 +94,23 @@ def _stage_options(*sections: str):
 
 
 def _resolve(
-    preset: str, config_file: Path | None, sections: tuple[str, ...], flags: dict[str, Any]
+    preset: str | None,
+    config_file: Path | None,
+    sections: tuple[str, ...],
+    flags: dict[str, Any],
+    workspace: Path | None = None,
 ) -> PipelineConfig:
+    """The settings: the workspace's own (or the preset), the --config file, the options."""
     overrides, labels = overrides_from(flags, sections)
-    return load_config(preset, config_file, overrides, labels)
+    ws_config = None if workspace is None else _ws(workspace).config_path
+    return load_config(preset, config_file, overrides, labels, workspace_config=ws_config)
+
+
+def _keep_settings(workspace: Path, cfg: PipelineConfig) -> None:
+    """After a command's stages succeeded: its resolved settings become the workspace's."""
+    from mvs_cli.config import to_plain
+
+    _ws(workspace).save_settings(to_plain(cfg))
 
 
 def _report(result) -> None:
@@ -128,8 +141,9 @@ def features(
     WS/database.db."""
     from mvs_cli.stages import features as stage
 
-    cfg = _resolve(preset, config_file, ("features",), flags)
+    cfg = _resolve(preset, config_file, ("features",), flags, workspace)
     _report(stage.run(images, _ws(workspace), cfg.features, force=force))
+    _keep_settings(workspace, cfg)
 
 
 @cli.command(short_help="Match tie points and verify pairs geometrically.")
@@ -142,8 +156,9 @@ def match(
     """Matching and geometric verification of the tie points in WS."""
     from mvs_cli.stages import match as stage
 
-    cfg = _resolve(preset, config_file, ("match",), flags)
+    cfg = _resolve(preset, config_file, ("match",), flags, workspace)
     _report(stage.run(_ws(workspace), cfg.match, force=force))
+    _keep_settings(workspace, cfg)
 
 
 @cli.command(short_help="Orientation: camera poses, intrinsics and sparse points.")
@@ -169,10 +184,11 @@ def sfm(
     """Orientation by incremental structure from motion into WS/sparse/<engine>/<k>/."""
     from mvs_cli.stages import sfm as stage
 
-    cfg = _resolve(preset, config_file, ("sfm",), flags)
+    cfg = _resolve(preset, config_file, ("sfm",), flags, workspace)
     ws = _ws(workspace)
     if not check:
         _report(stage.run(ws, cfg.sfm, force=force, known_poses=known_poses))
+        _keep_settings(workspace, cfg)
         return
     if known_poses is not None:
         raise click.UsageError("--check and --known-poses cannot be combined")
@@ -186,6 +202,7 @@ def sfm(
         click.echo(f"[{label}] ", nl=False)
         _report(res)
     click.echo(format_comparison(comparison, main, other, per_image=False))
+    _keep_settings(workspace, cfg)
 
 
 def _comparison_command(
@@ -277,8 +294,9 @@ def undistort(
     """Pinhole images of the largest model's views into WS/dense/ (images and model)."""
     from mvs_cli.stages import undistort as stage
 
-    cfg = _resolve(preset, config_file, ("undistort",), flags)
+    cfg = _resolve(preset, config_file, ("undistort",), flags, workspace)
     _report(stage.run(_ws(workspace), cfg.undistort, force=force))
+    _keep_settings(workspace, cfg)
 
 
 @cli.command(short_help="Depth, normal and confidence maps by multi-view PatchMatch.")
@@ -302,8 +320,9 @@ def depth(
     """Per-view depth maps into WS/depth/<image>.npz (+ preview PNG, COLMAP layout)."""
     from mvs_cli.stages import depth as stage
 
-    cfg = _resolve(preset, config_file, ("depth",), flags)
+    cfg = _resolve(preset, config_file, ("depth",), flags, workspace)
     _report(stage.run(_ws(workspace), cfg.depth, force=force, names=list(images) or None))
+    _keep_settings(workspace, cfg)
 
 
 @cli.command("depth-eval", short_help="Score depth maps against ground-truth depth.")
@@ -385,8 +404,9 @@ def fuse(workspace: Path, preset: str, config_file: Path | None, force: bool, **
     also pycolmap's fusion (colmap_fused.ply) and the distances between the two."""
     from mvs_cli.stages import fuse as stage
 
-    cfg = _resolve(preset, config_file, ("fuse",), flags)
+    cfg = _resolve(preset, config_file, ("fuse",), flags, workspace)
     _report_fuse(stage.run(_ws(workspace), cfg.fuse, force=force))
+    _keep_settings(workspace, cfg)
 
 
 @cli.command(short_help="Marching-cubes mesh of the fused volume, cleaned and exported.")
@@ -397,8 +417,9 @@ def mesh(workspace: Path, preset: str, config_file: Path | None, force: bool, **
     """Mesh WS/fused/ into WS/mesh/mesh.ply (vertex colours; --formats ply,obj,glb)."""
     from mvs_cli.stages import mesh as stage
 
-    cfg = _resolve(preset, config_file, ("mesh",), flags)
+    cfg = _resolve(preset, config_file, ("mesh",), flags, workspace)
     _report(stage.run(_ws(workspace), cfg.mesh, force=force))
+    _keep_settings(workspace, cfg)
 
 
 @cli.command("mesh-eval", short_help="Score a mesh against a ground-truth mesh.")
@@ -494,9 +515,10 @@ def run(
     stage (--sfm-seed, --depth-seed)."""
     from mvs_cli.pipeline import run_pipeline
 
-    cfg = _resolve(preset, config_file, RUN_STAGES, flags)
+    cfg = _resolve(preset, config_file, RUN_STAGES, flags, workspace)
     ws = _ws(workspace)
     run_pipeline(ws, cfg, images, until=until, force=force, on_result=_report_fuse)
+    _keep_settings(workspace, cfg)
     if until == RUN_STAGES[-1]:
         click.echo(f"run: mesh in {ws.mesh_path}")
 
@@ -525,10 +547,12 @@ def sample(name: str | None, directory: Path | None, list_: bool, force: bool) -
 
 
 @cli.command("config", short_help="Show the resolved configuration and its docs.")
+@click.argument("workspace", required=False, type=click.Path(path_type=Path))
 @_config_options
 @click.option("--docs", is_flag=True, help="List every key with its unit, values and default.")
-def config_cmd(preset: str, config_file: Path | None, docs: bool) -> None:
-    """Print the resolved configuration (or, with --docs, every key documented)."""
+def config_cmd(workspace: Path | None, preset: str, config_file: Path | None, docs: bool) -> None:
+    """Print the resolved configuration: of WORKSPACE (the settings its next run uses, from
+    WS/config.yaml), else of the preset; with --docs, every key documented."""
     import yaml
 
     from mvs_cli.config import settings_of, to_plain
@@ -540,7 +564,10 @@ def config_cmd(preset: str, config_file: Path | None, docs: bool) -> None:
                 unit = f" [{s.unit}]" if s.unit else ""
                 click.echo(f"  {s.key} = {to_plain(s.default)!r}{unit}: {s.doc}; {s.rule}")
         return
-    cfg = load_config(preset, config_file)
+    ws_config = None if workspace is None else _ws(workspace).config_path
+    if ws_config is not None and not ws_config.is_file():
+        raise UserInputError(f"{workspace} has no settings yet ({ws_config}): run a stage first")
+    cfg = load_config(preset, config_file, workspace_config=ws_config)
     click.echo(yaml.safe_dump(to_plain(cfg), sort_keys=False), nl=False)
 
 

@@ -785,15 +785,28 @@ def load_config(
     config_file: Path | None = None,
     overrides: dict[str, dict[str, Any]] | None = None,
     labels: Labels | None = None,
+    workspace_config: Path | None = None,
 ) -> PipelineConfig:
     """Resolve the configuration: defaults < preset < ``config_file`` < ``overrides`` (flags).
 
     ``overrides`` maps section -> key -> value; None values are ignored (flag not given).
     ``labels`` name the option each (section, key) of ``overrides`` came from, for messages.
+    ``workspace_config``: a workspace's ``config.yaml`` (the settings its stages last ran
+    with). When it exists and no ``preset`` is given, it takes the preset's place, so that a
+    rerun without options keeps the workspace's settings; otherwise no preset means
+    ``default``.
     """
     cfg = PipelineConfig()
-    if preset is not None:
-        cfg = _apply(cfg, _read_yaml_text(preset_text(preset), "--preset", preset), preset)
+    if preset is None and workspace_config is not None and Path(workspace_config).is_file():
+        path = Path(workspace_config)
+        cfg = _apply(
+            cfg,
+            _read_yaml(path, "workspace settings"),
+            f"{path} (the workspace's settings; a --preset replaces them)",
+        )
+    else:
+        name = preset or "default"
+        cfg = _apply(cfg, _read_yaml_text(preset_text(name), "--preset", name), name)
     if config_file is not None:
         cfg = _apply(cfg, _read_yaml(Path(config_file), "--config"), str(config_file))
     if overrides:

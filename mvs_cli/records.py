@@ -101,6 +101,7 @@ COMMON = (
     "wall_time_s",
     "counts",
     "finished_at",
+    "output_signature",
 )
 
 
@@ -118,6 +119,7 @@ class StageRecord:
     details: Any = field(default_factory=NoDetails)
     status: str = "done"
     finished_at: str = ""
+    output_signature: str = ""  # sizes and times of the outputs (Workspace.output_signature)
 
     @property
     def run_id(self) -> str:
@@ -143,6 +145,7 @@ def record_to_json(rec: StageRecord) -> dict[str, Any]:
         "wall_time_s": round(rec.wall_time_s, 3),
         "counts": rec.counts,
         "finished_at": rec.finished_at,
+        "output_signature": rec.output_signature,
         "details": dataclasses.asdict(rec.details),
     }
 
@@ -166,6 +169,7 @@ def record_from_json(stage: str, entry: dict[str, Any]) -> StageRecord | None:
             details=_details_from(cls, details),
             status=str(entry.get("status", "done")),
             finished_at=str(entry.get("finished_at", "")),
+            output_signature=str(entry.get("output_signature", "")),
         )
     except (KeyError, TypeError, ValueError):
         return None

@@ -74,6 +74,14 @@ def file_signature(paths: Iterable[Path], root: Path) -> list[tuple[str, int, in
     return out
 
 
+def _is_sqlite(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(16) == b"SQLite format 3\x00"
+    except OSError:
+        return False
+
+
 class DenseFolder:
     """The folder ``WS/dense`` being built by ``mvs undistort`` (a temporary sibling that replaces
     it on success): where the undistorted images and their model go."""
@@ -300,6 +308,49 @@ class Workspace:
     def outputs_present(self, rec: StageRecord) -> bool:
         return all((self.root / p).exists() for p in rec.outputs)
 
+    def output_signature(self, outputs: Iterable[str]) -> str:
+        """Size and modification time of every file of ``outputs`` (paths relative to the
+        workspace; folders with all the files below them), hashed: a deleted, truncated or
+        replaced output changes it."""
+        files: list[Path] = []
+        for rel in outputs:
+            path = self.root / rel
+            if path.is_dir():
+                files.extend(sorted(p for p in path.rglob("*") if p.is_file()))
+            else:
+                files.append(path)
+        # SQLite databases change (bytes and time) whenever pycolmap opens them, even to read:
+        # for them only that they are there and are databases
+        dbs = [p for p in files if p.suffix == ".db"]
+        sig = [
+            file_signature([p for p in files if p.suffix != ".db"], self.root),
+            [(self.relative(p), _is_sqlite(p)) for p in dbs],
+        ]
+        return hashlib.sha256(repr(sig).encode()).hexdigest()[:16]
+
+    def outputs_intact(self, rec: StageRecord) -> bool:
+        """The record's outputs are all there, as the stage left them."""
+        return self.outputs_present(rec) and (
+            rec.output_signature == self.output_signature(rec.outputs)
+        )
+
+    def refresh_shared_outputs(self, stage: str) -> None:
+        """Other stages' records that list an output ``stage`` just rewrote (the database
+        `mvs features` makes and `mvs match` adds to) take its new signature."""
+        rec = self.record(stage)
+        if rec is None:
+            return
+        data = self.load_manifest()
+        changed = False
+        for name, entry in data["stages"].items():
+            other = record_from_json(name, entry) if name != stage else None
+            if other is None or not set(other.outputs) & set(rec.outputs):
+                continue
+            entry["output_signature"] = self.output_signature(other.outputs)
+            changed = True
+        if changed:
+            self.write_manifest(data)
+
     def write_manifest(self, data: dict[str, Any]) -> None:
         data["version"] = MANIFEST_VERSION
         atomic_write_text(self.manifest_path, json.dumps(data, indent=2, sort_keys=False) + "\n")
@@ -330,6 +381,11 @@ class Workspace:
                 changed = True
         if changed:
             self.write_manifest(data)
+
+    def save_settings(self, plain: dict[str, Any]) -> None:
+        """The whole resolved configuration (``config.to_plain``) as ``WS/config.yaml``: what a
+        rerun without options uses."""
+        atomic_write_text(self.config_path, yaml.safe_dump(plain, sort_keys=False))
 
     def save_config_section(self, section: str, values: dict[str, Any]) -> None:
         if section not in ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh"):

@@ -86,26 +86,30 @@ def write_views(
     poses: list[np.ndarray],
     colour: tuple[int, int, int] = (200, 120, 40),
 ) -> list[str]:
-    """Depth maps as ``WS/depth/<name>.npz`` (confidence 1 where there is depth) and flat
-    colour images in ``WS/dense/images``; returns the names."""
-    ws.depth_dir.mkdir(parents=True, exist_ok=True)
+    """Depth maps (confidence 1 where there is depth) and flat colour images written through
+    the workspace, recorded as given depth maps; returns the names."""
+    from mvs_cli.depthmap import DepthMap
+    from mvs_cli.stages.depth import record_given_maps
+
     ws.dense_images_dir.mkdir(parents=True, exist_ok=True)
     names = []
     for i, (d, pose) in enumerate(zip(depths, poses, strict=True)):
         name = f"v{i:03d}.png"
-        np.savez(
-            ws.depth_path(name),
-            depth=d,
-            normal=np.zeros(d.shape + (3,), np.float32),
-            confidence=(d > 0).astype(np.float32),
-            K=K,
-            cam_from_world=pose,
-            size=np.array([d.shape[1], d.shape[0]]),
+        ws.save_depth_map(
+            DepthMap(
+                name,
+                d,
+                K,
+                pose,
+                normal=np.zeros(d.shape + (3,), np.float32),
+                confidence=(d > 0).astype(np.float32),
+            )
         )
         img = np.zeros(d.shape + (3,), np.uint8)
         img[...] = colour
         Image.fromarray(img).save(ws.dense_images_dir / name)
         names.append(name)
+    record_given_maps(ws, "synthetic views")
     return names
 
 

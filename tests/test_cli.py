@@ -244,3 +244,21 @@ def test_run_has_every_setting_of_every_stage():
             want.add("--no-" + name)
     got = _option_names(cli.commands["run"]) - COMMON_OPTIONS - {"-h", "--until"}
     assert got == want
+
+
+def test_a_rerun_without_options_keeps_the_workspace_settings(tmp_path: Path, images: Path):
+    ws = tmp_path / "ws"
+    first = invoke("features", images, ws, "--preset", "fast", "--max-image-size-px", "200")
+    assert first.exit_code == 0, first.output
+    assert invoke("features", images, ws).output.startswith("features: up to date")
+    shown = invoke("config", ws).output
+    assert "max_image_size_px: 200" in shown and "max_num_features: 4096" in shown  # fast's
+    assert "max_image_size_px: 640" in shown  # fast's undistort, for the stages still to run
+    changed = invoke("features", images, ws, "--max-num-features", "1000")
+    assert changed.exit_code == 0 and "up to date" not in changed.output
+    shown = invoke("config", ws).output
+    assert "max_num_features: 1000" in shown and "max_image_size_px: 200" in shown
+    # a preset replaces the workspace's settings
+    assert "max_image_size_px: 2000" in invoke("config", ws, "--preset", "default").output
+    res = invoke("config", tmp_path / "new")
+    assert res.exit_code == 2 and "has no settings yet" in error_line(res)

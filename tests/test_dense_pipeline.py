@@ -181,3 +181,23 @@ def test_a_damaged_result_is_computed_again(dense_copy: Workspace):
     res = depth.run(dense_copy, dataclasses.replace(cfg, max_cost=0.79), names=VIEWS)
     assert res.counts["computed"] == 1
     assert dense_copy.load_depth_map(VIEWS[4], raw=True).fingerprint
+
+
+def test_a_deleted_depth_map_is_made_again_alone(dense_copy: Workspace):
+    """Up to date means the outputs are as the stage left them: a deleted map makes the depth
+    stage run again, which refilters that view only (its raw map is current), and fusion
+    refuses the stale set meanwhile."""
+    from mvs_cli.stages import fuse
+
+    cfg = dataclasses.replace(load_config().depth, num_sources=3)
+    name = VIEWS[1]
+    before = dense_copy.load_depth_map(name).depth
+    untouched = dense_copy.depth_path(VIEWS[0]).stat().st_mtime_ns
+    dense_copy.depth_path(name).unlink()
+    with pytest.raises(MissingInputError, match="changed since `mvs depth` made them"):
+        fuse.run(dense_copy, load_config().fuse)
+    res = depth.run(dense_copy, cfg, names=VIEWS)
+    assert not res.skipped and res.counts["computed"] == 0  # no PatchMatch again
+    np.testing.assert_array_equal(dense_copy.load_depth_map(name).depth, before)
+    assert dense_copy.depth_path(VIEWS[0]).stat().st_mtime_ns == untouched
+    assert depth.run(dense_copy, cfg, names=VIEWS).skipped

@@ -19,6 +19,7 @@ from mvs_cli.eval.mesh import evaluate_mesh, parse_tau
 from mvs_cli.fusion.plan import BlockGrid, Region, VolumeTooLargeError
 from mvs_cli.fusion.volume import TsdfVolume, _local_voxels
 from mvs_cli.stages import fuse, mesh
+from mvs_cli.stages.depth import record_given_maps
 from mvs_cli.workspace import Workspace
 
 from synth_depth import box_workspace, sphere_workspace  # isort: skip
@@ -126,19 +127,34 @@ def test_box_surface_and_closed_mesh(tmp_path: Path):
 def test_depth_outside_the_region_is_ignored(tmp_path: Path):
     ws = sphere_workspace(tmp_path / "ws", n=6)
     # A stray patch far away in one view: put it 30 radii behind the sphere.
-    path = sorted(ws.depth_dir.glob("*.npz"))[0]
-    with np.load(path) as f:
-        data = dict(f)
-    d = data["depth"]
-    d[:10, :10] = 120.0
-    data["confidence"][:10, :10] = 1.0
-    np.savez(path, **data)
+    name = next(iter(ws.depth_maps()))
+    view = ws.load_depth_map(name)
+    view.depth[:10, :10] = 120.0
+    view.confidence[:10, :10] = 1.0
+    ws.save_depth_map(view)
+    with pytest.raises(MissingInputError, match="changed since `mvs depth` made them"):
+        fuse.run(ws, CFG.fuse)  # a depth map edited after its stage recorded it
+    record_given_maps(ws, "edited synthetic views")
     cfg = dataclasses.replace(CFG.fuse, bbox=(-1.5, -1.5, -1.5, 1.5, 1.5, 1.5), voxel_size=0.05)
     res = fuse.run(ws, cfg)
     cloud = trimesh.load(ws.fused_cloud_path)
     assert np.abs(cloud.vertices).max() < 1.5 + 0.05 * 8
     free = fuse.run(ws, dataclasses.replace(cfg, bbox=None), force=True)
     assert free.counts["blocks"] <= 1.3 * res.counts["blocks"]  # robust region: strays left out
+
+
+def test_a_replaced_volume_is_not_trusted(tmp_path: Path):
+    ws = sphere_workspace(tmp_path / "ws", n=4)
+    cfg = dataclasses.replace(CFG.fuse, voxel_size=0.05)
+    fuse.run(ws, cfg)
+    mesh.run(ws, CFG.mesh)
+    assert fuse.run(ws, cfg).skipped and mesh.run(ws, CFG.mesh).skipped
+    spec = ws.fused_dir / "volume.json"
+    spec.write_text(spec.read_text() + "\n")  # another run's file, or a half-written one
+    with pytest.raises(MissingInputError, match=r"changed since `mvs fuse` made them"):
+        mesh.run(ws, CFG.mesh)
+    assert not fuse.run(ws, cfg).skipped  # made again, and the mesh with it
+    assert ws.record("mesh") is None and not mesh.run(ws, CFG.mesh).skipped
 
 
 def test_too_big_a_volume_is_refused_with_a_voxel_size_that_fits(tmp_path: Path):

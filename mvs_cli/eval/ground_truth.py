@@ -2,7 +2,8 @@
 
 Writes ``WS/depth/<name>.npz`` from ground-truth depth maps (``<name>.npz``, key ``depth``)
 and the ground truth's PINHOLE cameras, with confidence 1 wherever there is depth, and copies
-the images into ``WS/dense/images``: everything ``mvs fuse`` reads.
+the images into ``WS/dense/images``: everything ``mvs fuse``
+reads, and a depth record that says so.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import UserInputError
 from mvs_cli.eval.depth import load_gt_depth
+from mvs_cli.stages.depth import record_given_maps
 from mvs_cli.workspace import Workspace
 
 
@@ -51,4 +53,5 @@ def write_ground_truth_views(
         )
         ws.save_undistorted_copy(Path(images_dir) / image.name, image.name)
         written.append(image.name)
+    record_given_maps(ws, f"ground truth {Path(gt_depth_dir).resolve()}")
     return written

@@ -33,7 +33,7 @@ from mvs_cli.dense.patchmatch import PatchMatchParams, patchmatch, relative_pose
 from mvs_cli.dense.views import ViewCamera, ViewPlan, ViewSettings, plan_views
 from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import NoDepthViewsError, UserInputError
-from mvs_cli.records import DepthRecord
+from mvs_cli.records import DepthRecord, StageRecord
 from mvs_cli.stages.common import progress_enabled
 from mvs_cli.stages.lifecycle import (
     Context,
@@ -41,6 +41,7 @@ from mvs_cli.stages.lifecycle import (
     Outcome,
     Stage,
     StageResult,
+    downstream,
     hash_items,
     run_stage,
 )
@@ -371,6 +372,29 @@ STAGE = Stage(
     requires=(Needs("undistort", "undistorted images", "mvs undistort {ws}"),),
     prepare=prepare,
 )
+
+
+def record_given_maps(ws: Workspace, source: str) -> None:
+    """Record depth maps that were written into ``WS/depth`` by other means (ground truth,
+    synthetic views) as the depth stage's result, so that fusion takes them as current;
+    ``source`` says where they came from (it is their input hash)."""
+    outputs = [ws.relative(ws.depth_dir)]
+    ws.save_record(
+        StageRecord(
+            stage=STAGE.name,
+            config={"given": source},
+            config_hash="given",
+            input_hash=hash_items([source]),
+            outputs=outputs,
+            wall_time_s=0.0,
+            counts={"views": len(ws.depth_maps())},
+            details=DepthRecord(skipped_views={}, sources={}, depth_ranges={}, max_pixels=0),
+            output_signature=ws.output_signature(outputs),
+        )
+    )
+    from mvs_cli.pipeline import ALL_STAGES
+
+    ws.invalidate(*downstream(STAGE.name, ALL_STAGES))
 
 
 def run(

@@ -118,7 +118,14 @@ class _FuseStage(Stage):
         return config_hash(dataclasses.replace(cfg, engine=FuseEngine.TSDF))
 
 
-STAGE = _FuseStage("fuse", "fuse", action, after=("depth",), prepare=prepare)
+STAGE = _FuseStage(
+    "fuse",
+    "fuse",
+    action,
+    after=("depth",),
+    requires=(Needs("depth", "depth maps", "mvs depth {ws}"),),
+    prepare=prepare,
+)
 
 
 # ---- COLMAP's fusion, as a cross-check ---------------------------------------------------------

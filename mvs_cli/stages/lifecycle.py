@@ -5,11 +5,13 @@ A stage is declared once as a :class:`Stage`: its name, its config section, the 
 say what besides the upstream records the result depends on) and ``action`` (the work; it
 returns an :class:`Outcome`). :func:`run_stage` does the rest for every stage alike:
 
-1. each upstream stage must have a record, else a MissingInputError naming the command;
+1. each upstream stage must have a record whose outputs are as it left them, else a
+   MissingInputError naming the command that makes them;
 2. ``prepare``; the workspace must be writable;
 3. the fingerprint: the upstream records' run ids and what ``prepare`` returned (the input
    hash), and the hash of the section's settings that change outputs (the config hash);
-4. skip when the stage's record has both hashes and its outputs are there (unless ``force``);
+4. skip when the stage's record has both hashes and its outputs are as it left them (every
+   file there, with the size and time recorded), unless ``force``;
 5. otherwise ``action``, then the record (settings, hashes, outputs, wall time, counts,
    details), and every stage downstream of it forgotten (their inputs just changed).
 """
@@ -25,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from mvs_cli.config import config_hash, to_plain
+from mvs_cli.errors import MissingInputError
 from mvs_cli.records import NoDetails, StageRecord
 from mvs_cli.workspace import Workspace
 
@@ -124,7 +127,13 @@ def run_stage(
     t0 = time.perf_counter()
     upstream = []
     for need in stage.requires:
-        rec = ws.require(need.stage, stage.name, need.what, need.how.format(ws=ws.root))
+        how = need.how.format(ws=ws.root)
+        rec = ws.require(need.stage, stage.name, need.what, how)
+        if not ws.outputs_intact(rec):
+            raise MissingInputError(
+                f"the {need.what} in {ws.root} changed since `mvs {need.stage}` made them "
+                f"(a file deleted, truncated or replaced): run `{how}` before `mvs {stage.name}`"
+            )
         upstream.append(rec.run_id)
     ctx = Context(ws, cfg, params, stage.name, force)
     extra = stage.prepare(ctx) if stage.prepare is not None else []
@@ -135,24 +144,29 @@ def run_stage(
         not force
         and old is not None
         and (old.input_hash, old.config_hash) == (h_in, h_cfg)
-        and ws.outputs_present(old)
+        and ws.outputs_intact(old)
     ):
         log.debug("%s: up to date in %s (use --force to redo)", stage.name, ws.root)
         return StageResult(stage.name, True, 0.0, old.counts)
 
+    if old is not None and not force and ws.outputs_present(old) and not ws.outputs_intact(old):
+        log.info("%s: its outputs changed since it ran: running it again", stage.name)
     outcome = stage.action(ctx)
     wall = time.perf_counter() - t0
+    outputs = [ws.relative(p) for p in outcome.outputs]
     ws.save_record(
         StageRecord(
             stage=stage.name,
             config=to_plain(cfg),
             config_hash=h_cfg,
             input_hash=h_in,
-            outputs=[ws.relative(p) for p in outcome.outputs],
+            outputs=outputs,
             wall_time_s=wall,
             counts=outcome.counts,
             details=outcome.details,
+            output_signature=ws.output_signature(outputs),
         )
     )
+    ws.refresh_shared_outputs(stage.name)
     ws.invalidate(*downstream(stage.name, ALL_STAGES))
     return StageResult(stage.name, False, wall, outcome.counts, tuple(outcome.warnings))
