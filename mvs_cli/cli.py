@@ -18,6 +18,7 @@ from mvs_cli import __version__
 from mvs_cli.config import PRESET_NAMES, SECTIONS, PipelineConfig, load_config
 from mvs_cli.errors import UserInputError
 from mvs_cli.options import add_options, overrides_from
+from mvs_cli.procs import Terminated, sigterm_as_interrupt
 
 log = logging.getLogger("mvs_cli")
 
@@ -33,6 +34,9 @@ class _Group(click.Group):
                 traceback.print_exc()
             click.echo(f"mvs: error: {e}", err=True)
             ctx.exit(2)
+        except Terminated:
+            click.echo("mvs: terminated; finished artifacts are kept", err=True)
+            ctx.exit(143)
         except KeyboardInterrupt:
             click.echo("mvs: interrupted; finished artifacts are kept", err=True)
             ctx.exit(130)
@@ -142,8 +146,9 @@ def features(
     from mvs_cli.stages import features as stage
 
     cfg = _resolve(preset, config_file, ("features",), flags, workspace)
-    _report(stage.run(images, _ws(workspace), cfg.features, force=force))
-    _keep_settings(workspace, cfg)
+    with _ws(workspace).locked("features", create=True):
+        _report(stage.run(images, _ws(workspace), cfg.features, force=force))
+        _keep_settings(workspace, cfg)
 
 
 @cli.command(short_help="Match tie points and verify pairs geometrically.")
@@ -157,8 +162,9 @@ def match(
     from mvs_cli.stages import match as stage
 
     cfg = _resolve(preset, config_file, ("match",), flags, workspace)
-    _report(stage.run(_ws(workspace), cfg.match, force=force))
-    _keep_settings(workspace, cfg)
+    with _ws(workspace).locked("match"):
+        _report(stage.run(_ws(workspace), cfg.match, force=force))
+        _keep_settings(workspace, cfg)
 
 
 @cli.command(short_help="Orientation: camera poses, intrinsics and sparse points.")
@@ -182,10 +188,16 @@ def sfm(
     **flags: Any,
 ) -> None:
     """Orientation by incremental structure from motion into WS/sparse/<engine>/<k>/."""
-    from mvs_cli.stages import sfm as stage
 
     cfg = _resolve(preset, config_file, ("sfm",), flags, workspace)
     ws = _ws(workspace)
+    with ws.locked("sfm"):
+        _sfm(ws, cfg, known_poses, check, force, workspace)
+
+
+def _sfm(ws, cfg: PipelineConfig, known_poses, check: bool, force: bool, workspace: Path) -> None:
+    from mvs_cli.stages import sfm as stage
+
     if not check:
         _report(stage.run(ws, cfg.sfm, force=force, known_poses=known_poses))
         _keep_settings(workspace, cfg)
@@ -295,8 +307,9 @@ def undistort(
     from mvs_cli.stages import undistort as stage
 
     cfg = _resolve(preset, config_file, ("undistort",), flags, workspace)
-    _report(stage.run(_ws(workspace), cfg.undistort, force=force))
-    _keep_settings(workspace, cfg)
+    with _ws(workspace).locked("undistort"):
+        _report(stage.run(_ws(workspace), cfg.undistort, force=force))
+        _keep_settings(workspace, cfg)
 
 
 @cli.command(short_help="Depth, normal and confidence maps by multi-view PatchMatch.")
@@ -321,8 +334,9 @@ def depth(
     from mvs_cli.stages import depth as stage
 
     cfg = _resolve(preset, config_file, ("depth",), flags, workspace)
-    _report(stage.run(_ws(workspace), cfg.depth, force=force, names=list(images) or None))
-    _keep_settings(workspace, cfg)
+    with _ws(workspace).locked("depth"):
+        _report(stage.run(_ws(workspace), cfg.depth, force=force, names=list(images) or None))
+        _keep_settings(workspace, cfg)
 
 
 @cli.command("depth-eval", short_help="Score depth maps against ground-truth depth.")
@@ -405,8 +419,9 @@ def fuse(workspace: Path, preset: str, config_file: Path | None, force: bool, **
     from mvs_cli.stages import fuse as stage
 
     cfg = _resolve(preset, config_file, ("fuse",), flags, workspace)
-    _report_fuse(stage.run(_ws(workspace), cfg.fuse, force=force))
-    _keep_settings(workspace, cfg)
+    with _ws(workspace).locked("fuse"):
+        _report_fuse(stage.run(_ws(workspace), cfg.fuse, force=force))
+        _keep_settings(workspace, cfg)
 
 
 @cli.command(short_help="Marching-cubes mesh of the fused volume, cleaned and exported.")
@@ -418,8 +433,9 @@ def mesh(workspace: Path, preset: str, config_file: Path | None, force: bool, **
     from mvs_cli.stages import mesh as stage
 
     cfg = _resolve(preset, config_file, ("mesh",), flags, workspace)
-    _report(stage.run(_ws(workspace), cfg.mesh, force=force))
-    _keep_settings(workspace, cfg)
+    with _ws(workspace).locked("mesh"):
+        _report(stage.run(_ws(workspace), cfg.mesh, force=force))
+        _keep_settings(workspace, cfg)
 
 
 @cli.command("mesh-eval", short_help="Score a mesh against a ground-truth mesh.")
@@ -517,8 +533,9 @@ def run(
 
     cfg = _resolve(preset, config_file, RUN_STAGES, flags, workspace)
     ws = _ws(workspace)
-    run_pipeline(ws, cfg, images, until=until, force=force, on_result=_report_fuse)
-    _keep_settings(workspace, cfg)
+    with ws.locked("run", create=True):
+        run_pipeline(ws, cfg, images, until=until, force=force, on_result=_report_fuse)
+        _keep_settings(workspace, cfg)
     if until == RUN_STAGES[-1]:
         click.echo(f"run: mesh in {ws.mesh_path}")
 
@@ -572,7 +589,8 @@ def config_cmd(workspace: Path | None, preset: str, config_file: Path | None, do
 
 
 def main() -> None:
-    cli(prog_name="mvs")
+    with sigterm_as_interrupt():
+        cli(prog_name="mvs")
 
 
 if __name__ == "__main__":

@@ -42,6 +42,10 @@ class WorkspaceError(UserInputError):
     """The workspace folder cannot be created or written."""
 
 
+class WorkspaceBusyError(WorkspaceError):
+    """Another mvs process holds the workspace's lock."""
+
+
 class MissingInputError(UserInputError):
     """A stage's input artifact does not exist yet; the message names the command that makes it."""
 

@@ -93,7 +93,11 @@ ExtractResult = tuple[ImageInfo, np.ndarray, np.ndarray] | UnreadableImageError
 _worker: dict[str, _Extractor] = {}  # this process's extractor
 
 
-def _init_worker(cfg: FeaturesConfig) -> None:
+def _init_worker(cfg: FeaturesConfig, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:  # a pool worker: it must not outlive the command
+        from mvs_cli.procs import die_with_parent
+
+        die_with_parent(parent_pid)
     _worker["extractor"] = _Extractor(cfg)
 
 
@@ -127,6 +131,6 @@ def extraction(
         return
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     with ProcessPoolExecutor(
-        workers, multiprocessing.get_context(method), _init_worker, (cfg,)
+        workers, multiprocessing.get_context(method), _init_worker, (cfg, os.getpid())
     ) as pool:
         yield lambda images: pool.map(_extract_one, images)

@@ -41,7 +41,13 @@ import yaml
 from mvs_cli import depthmap
 from mvs_cli.atomic import atomic_dir, atomic_path, atomic_write_text
 from mvs_cli.depthmap import DepthMap
-from mvs_cli.errors import DamagedFileError, MissingInputError, VolumeFileError, WorkspaceError
+from mvs_cli.errors import (
+    DamagedFileError,
+    MissingInputError,
+    VolumeFileError,
+    WorkspaceBusyError,
+    WorkspaceError,
+)
 from mvs_cli.records import StageRecord, record_from_json, record_to_json
 
 MANIFEST_VERSION = 2
@@ -278,6 +284,58 @@ class Workspace:
             )
         return rec
 
+    # ---- one writer at a time ------------------------------------------------------------------
+    @property
+    def lock_path(self) -> Path:
+        return self.root / ".lock"
+
+    @contextlib.contextmanager
+    def locked(self, command: str, create: bool = False) -> Iterator[None]:
+        """Hold the workspace's lock while ``command`` runs: an exclusive ``flock`` of
+        ``WS/.lock``, which names the holder (process id, host, command). The system releases
+        it when the holder dies; a name left in the file by a dead holder is taken over with a
+        warning. A second process gets a WorkspaceBusyError naming the holder. ``create``:
+        make the folder first (commands that start a workspace); otherwise a folder that does
+        not exist is not locked (the command fails on its missing inputs)."""
+        import fcntl
+        import logging
+        import socket
+
+        if create:
+            self.ensure_writable()
+        elif not self.root.is_dir():
+            yield
+            return
+        try:
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as e:
+            raise WorkspaceError(f"cannot lock {self.root}: {e.strerror or e}") from None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+                raise WorkspaceBusyError(
+                    f"workspace {self.root} is in use by {holder}; wait for it to finish "
+                    "(or use another workspace)"
+                ) from None
+            previous = os.pread(fd, 4096, 0).decode(errors="replace").strip()
+            if previous:
+                logging.getLogger(__name__).warning(
+                    "taking over the lock of %s in %s: that process is no longer running",
+                    previous,
+                    self.root,
+                )
+            me = f"process {os.getpid()} on {socket.gethostname()} (mvs {command})"
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, me.encode(), 0)
+            try:
+                yield
+            finally:
+                os.ftruncate(fd, 0)
+        finally:
+            os.close(fd)  # releases the flock
+
     # ---- manifest --------------------------------------------------------------------------
     def load_manifest(self) -> dict[str, Any]:
         if not self.manifest_path.is_file():
@@ -363,7 +421,8 @@ class Workspace:
         data = self.load_manifest()
         data["stages"][record.stage] = record_to_json(record)
         self.write_manifest(data)
-        self.save_config_section(record.stage, record.config)
+        if record.config:
+            self.save_config_section(record.stage, record.config)
 
     def update_details(self, stage: str, **changes: Any) -> None:
         """Change fields of a finished stage's details (``mvs sfm --check`` adds its result)."""

@@ -174,3 +174,26 @@ def test_updating_database_replaces_only_on_success(tmp_path: Path):
     with ws.updating_database() as tmp:
         tmp.write_bytes(b"v2")
     assert ws.database_path.read_bytes() == b"v2"
+
+
+@pytest.mark.parametrize(
+    "umask, file_mode, dir_mode", [(0o022, 0o644, 0o755), (0o077, 0o600, 0o700)]
+)
+def test_written_files_follow_the_umask(tmp_path: Path, umask: int, file_mode: int, dir_mode: int):
+    import os
+    import stat
+
+    from mvs_cli.atomic import atomic_dir
+
+    old = os.umask(umask)
+    try:
+        ws = Workspace(tmp_path / "ws")
+        ws.save_depth_map(_depth_map("a.png"))
+        atomic_write_text(ws.root / "x.txt", "x")
+        with atomic_dir(ws.root / "folder") as tmp:
+            (tmp / "inside.txt").write_text("y")
+    finally:
+        os.umask(old)
+    for path in (ws.depth_path("a.png"), ws.root / "x.txt", ws.root / "folder" / "inside.txt"):
+        assert stat.S_IMODE(path.stat().st_mode) == file_mode, path
+    assert stat.S_IMODE((ws.root / "folder").stat().st_mode) == dir_mode

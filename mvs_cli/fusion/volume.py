@@ -13,14 +13,13 @@ they are. Colours are averaged with the same weights (0-255, as open3d's extract
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mvs_cli.atomic import atomic_path, atomic_write_text
 from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import VolumeFileError
 from mvs_cli.fusion.plan import BlockGrid, Region
@@ -218,19 +217,9 @@ class TsdfVolume:
         """``folder/volume.npz`` (open3d's format) and ``folder/volume.json`` (the spec), each
         written under a temporary name and renamed."""
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".volume.", suffix=".npz", dir=folder)
-        os.close(fd)
-        try:
-            self._grid.save(tmp)
-            os.replace(tmp, folder / VOLUME_FILE)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        fd, tmp = tempfile.mkstemp(prefix=".volume.", suffix=".json", dir=folder)
-        with os.fdopen(fd, "w") as f:
-            json.dump(asdict(self.spec), f, indent=2)
-        os.replace(tmp, folder / SPEC_FILE)
+        with atomic_path(folder / VOLUME_FILE, keep_suffix=True) as tmp:
+            self._grid.save(str(tmp))
+        atomic_write_text(folder / SPEC_FILE, json.dumps(asdict(self.spec), indent=2))
 
     @classmethod
     def load(cls, folder: Path) -> TsdfVolume:

@@ -164,11 +164,14 @@ def compute_filtered(task: FilterTask) -> tuple[str, float]:
     return task.ref.name, float((filtered > 0).mean())
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, parent_pid: int | None = None) -> None:
     import numba
 
     from mvs_cli.dense.patchmatch import use_threading_layer
+    from mvs_cli.procs import die_with_parent
 
+    if parent_pid is not None:  # a pool worker: it must not outlive the command
+        die_with_parent(parent_pid)
     use_threading_layer()
     numba.set_num_threads(max(1, threads))
 
@@ -203,7 +206,7 @@ def _run_pool(fn, tasks: list, workers: int, threads: int, desc: str) -> list:
             return results
         ctx = multiprocessing.get_context("spawn")
         with cf.ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)
+            workers, mp_context=ctx, initializer=_init_worker, initargs=(threads, os.getpid())
         ) as pool:
             futures = [pool.submit(fn, t) for t in tasks]
             try:
@@ -382,7 +385,7 @@ def record_given_maps(ws: Workspace, source: str) -> None:
     ws.save_record(
         StageRecord(
             stage=STAGE.name,
-            config={"given": source},
+            config={},  # no settings made them
             config_hash="given",
             input_hash=hash_items([source]),
             outputs=outputs,
