@@ -4,7 +4,8 @@ manifest of stage records, and the resolved configuration.
 Layout (see README.md)::
 
     WS/workspace.json        manifest: per stage its settings, fingerprints, outputs, counts
-    WS/config.yaml           the resolved configuration, one section per stage
+    WS/.lock                 the process running a command on it (Workspace.locked)
+    WS/config.yaml           the resolved configuration of the last run (what a rerun uses)
     WS/logs/                 third-party logs (COLMAP's)
     WS/database.db           COLMAP database (tie points, matches, two-view geometries)
     WS/vocab_tree.bin        vocabulary tree of retrieval matching
