@@ -34,9 +34,12 @@ def _alive(pid: int) -> bool:
 def test_a_second_process_is_refused_naming_the_holder(tmp_path: Path):
     ws = Workspace(tmp_path / "ws")
     with ws.locked("run", create=True):
-        with pytest.raises(
-            WorkspaceBusyError, match=rf"in use by process {os.getpid()} on .*\(mvs run\)"
-        ), ws.locked("match"):
+        with (
+            pytest.raises(
+                WorkspaceBusyError, match=rf"in use by process {os.getpid()} on .*\(mvs run\)"
+            ),
+            ws.locked("match"),
+        ):
             pass
         res = CliRunner().invoke(cli, ["match", str(ws.root)])
         assert res.exit_code == 2 and "is in use by process" in res.stderr
