@@ -83,7 +83,8 @@ def _f(
 ) -> Any:
     """A setting: default, one-line doc, unit, and its bounds (``ge``/``gt``/``le``/``lt``) or
     ``choices`` (strings); enums and booleans need none. ``hashed=False``: the setting does not
-    change any output (worker counts), so changing it does not make a stage out of date."""
+    change the stage's own outputs (worker counts), so changing it does not make it out of
+    date."""
     if isinstance(default, (list, dict)):
         raise TypeError("mutable defaults are not allowed")
     bounds = None
@@ -504,7 +505,11 @@ class FuseConfig(_Section):
     point_min_weight: float = _f(
         1.0, "fused.ply: voxels of less total confidence weight left out", "weight", ge=0
     )
-    engine: FuseEngine = _f(FuseEngine.TSDF, "tsdf (ours) or colmap (pycolmap's fusion, compared)")
+    engine: FuseEngine = _f(
+        FuseEngine.TSDF,
+        "tsdf (ours) or colmap (also pycolmap's fusion, compared)",
+        hashed=False,  # our volume is the same either way; colmap adds a stage of its own
+    )
 
     def relations(self) -> list[tuple[bool, str, str]]:
         return [

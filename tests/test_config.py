@@ -81,6 +81,12 @@ def test_worker_counts_do_not_change_the_hash():
     b = load_config(overrides={"depth": {"num_workers": 1}}).depth
     c = load_config(overrides={"depth": {"seed": 1}}).depth
     assert config_hash(a) == config_hash(b) != config_hash(c)
+    # the fusion engine: colmap adds COLMAP's fusion as a stage of its own, our volume is the same
+    tsdf, colmap = load_config().fuse, load_config(overrides={"fuse": {"engine": "colmap"}}).fuse
+    assert config_hash(tsdf) == config_hash(colmap)
+    assert config_hash(load_config().sfm) != config_hash(
+        load_config(overrides={"sfm": {"engine": "pycolmap"}}).sfm
+    )
 
 
 def test_option_labels_name_the_flag():

@@ -16,7 +16,6 @@ lie from each other (the ``fuse-colmap`` stage).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from collections.abc import Iterator
@@ -25,7 +24,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mvs_cli.config import FuseConfig, FuseEngine, config_hash
+from mvs_cli.config import FuseConfig, FuseEngine
 from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import MissingInputError
 from mvs_cli.fusion.compare import cloud_distances, distance_stats
@@ -113,12 +112,7 @@ def action(ctx: Context) -> Outcome:
     return Outcome(counts, outputs, details)
 
 
-class _FuseStage(Stage):
-    def config_hash(self, cfg: Any) -> str:  # the engine does not change our volume
-        return config_hash(dataclasses.replace(cfg, engine=FuseEngine.TSDF))
-
-
-STAGE = _FuseStage(
+STAGE = Stage(
     "fuse",
     "fuse",
     action,

@@ -99,9 +99,6 @@ class Stage:
     requires: tuple[Needs, ...] = ()  # of those, the ones whose record must exist
     prepare: Callable[[Context], list[Any]] | None = None
 
-    def config_hash(self, cfg: Any) -> str:
-        return config_hash(cfg)
-
 
 def downstream(stage: str, stages: Iterable[Stage]) -> list[str]:
     """Every stage that reads ``stage``'s outputs, directly or not."""
@@ -138,7 +135,7 @@ def run_stage(
     ctx = Context(ws, cfg, params, stage.name, force)
     extra = stage.prepare(ctx) if stage.prepare is not None else []
     ws.ensure_writable()
-    h_in, h_cfg = hash_items([*upstream, *extra]), stage.config_hash(cfg)
+    h_in, h_cfg = hash_items([*upstream, *extra]), config_hash(cfg)
     old = ws.record(stage.name)
     if (
         not force
