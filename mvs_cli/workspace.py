@@ -489,17 +489,21 @@ class Workspace:
         with atomic_dir(self.sparse_dir(engine, 0).parent) as tmp:
             yield SparseFolder(tmp)
 
-    def load_sparse_model(self, engine: str, k: int = 0) -> Any:
-        """Model ``k`` of ``engine`` (a pycolmap.Reconstruction)."""
+    @staticmethod
+    def _read_model(folder: Path, remade_by: str) -> Any:
+        """A COLMAP model of the workspace (pycolmap.Reconstruction); DamagedFileError naming
+        the folder and the command that writes it again when it cannot be used."""
         from mvs_cli.colmap_model import load_model
         from mvs_cli.errors import ModelFileError
 
         try:
-            return load_model(self.sparse_dir(engine, k))
+            return load_model(folder)
         except ModelFileError as e:
-            raise DamagedFileError(
-                self.sparse_dir(engine, k), f"is unusable ({e})", "mvs sfm"
-            ) from None
+            raise DamagedFileError(folder, f"is unusable ({e})", remade_by) from None
+
+    def load_sparse_model(self, engine: str, k: int = 0) -> Any:
+        """Model ``k`` of ``engine`` (a pycolmap.Reconstruction)."""
+        return self._read_model(self.sparse_dir(engine, k), f"mvs sfm {self.root} --force")
 
     def sfm_model_dir(self, for_command: str) -> Path:
         """The largest model of the last ``mvs sfm`` run, or a MissingInputError naming the fix."""
@@ -514,14 +518,8 @@ class Workspace:
 
     def load_sfm_model(self, for_command: str) -> tuple[Path, Any]:
         """(folder, pycolmap.Reconstruction) of the largest model of the last ``mvs sfm``."""
-        import pycolmap
-
         folder = self.sfm_model_dir(for_command)
-        try:
-            return folder, pycolmap.Reconstruction(str(folder))
-        except Exception as e:  # pycolmap raises ValueError / RuntimeError on bad files
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-            raise DamagedFileError(folder, f"cannot be read ({first})", "mvs sfm --force") from None
+        return folder, self._read_model(folder, f"mvs sfm {self.root} --force")
 
     def model_signature(self, folder: Path) -> list[Any]:
         return file_signature(sorted(Path(folder).glob("*.bin")), self.root)
@@ -536,20 +534,12 @@ class Workspace:
 
     def load_dense_model(self, for_command: str) -> Any:
         """The PINHOLE model of the undistorted images (pycolmap.Reconstruction)."""
-        import pycolmap
-
         if not self.dense_sparse_dir.is_dir():
             raise MissingInputError(
                 f"no undistorted images in {self.root}: run `mvs undistort {self.root}` before "
                 f"`mvs {for_command}`"
             )
-        try:
-            return pycolmap.Reconstruction(str(self.dense_sparse_dir))
-        except Exception as e:
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-            raise DamagedFileError(
-                self.dense_sparse_dir, f"cannot be read ({first})", f"mvs undistort {self.root}"
-            ) from None
+        return self._read_model(self.dense_sparse_dir, f"mvs undistort {self.root} --force")
 
     def dense_sparse_points(self) -> np.ndarray | None:
         """(N, 3) points of the undistorted model, None when there is no model."""
