@@ -137,17 +137,12 @@ def run_stage(
     ws.ensure_writable()
     h_in, h_cfg = hash_items([*upstream, *extra]), config_hash(cfg)
     old = ws.record(stage.name)
-    if (
-        not force
-        and old is not None
-        and (old.input_hash, old.config_hash) == (h_in, h_cfg)
-        and ws.outputs_intact(old)
-    ):
-        log.debug("%s: up to date in %s (use --force to redo)", stage.name, ws.root)
-        return StageResult(stage.name, True, 0.0, old.counts)
-
-    if old is not None and not force and ws.outputs_present(old) and not ws.outputs_intact(old):
-        log.info("%s: its outputs changed since it ran: running it again", stage.name)
+    if old is not None and not force:
+        if not ws.outputs_intact(old):  # one walk over the outputs
+            log.info("%s: its outputs changed since it ran: running it again", stage.name)
+        elif (old.input_hash, old.config_hash) == (h_in, h_cfg):
+            log.debug("%s: up to date in %s (use --force to redo)", stage.name, ws.root)
+            return StageResult(stage.name, True, 0.0, old.counts)
     outcome = stage.action(ctx)
     wall = time.perf_counter() - t0
     outputs = [ws.relative(p) for p in outcome.outputs]
