@@ -840,11 +840,6 @@ def config_hash(section: Any) -> str:
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def describe(section_cls: type) -> list[Setting]:
-    """The settings of a section class, for help output."""
-    return settings_of(section_cls)
-
-
 def pick(target_cls: type, section: Any, **renamed: str) -> Any:
     """An instance of the dataclass ``target_cls`` whose fields are taken from ``section``'s
     fields of the same name (``renamed``: target field = section field of another name). The

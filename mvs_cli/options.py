@@ -29,10 +29,6 @@ class Option:
     flag: str  # "--max-image-size-px"
     param: str  # the click parameter name, "<section>__<key>"
 
-    @property
-    def label(self) -> str:
-        return self.flag
-
 
 def _help(s: Setting) -> str:
     unit = f" [{s.unit}]" if s.unit else ""

@@ -10,9 +10,9 @@ from mvs_cli.config import (
     CameraMode,
     MatchStrategy,
     config_hash,
-    describe,
     load_config,
     preset_text,
+    settings_of,
     to_plain,
 )
 from mvs_cli.errors import ConfigError
@@ -25,7 +25,7 @@ def test_every_setting_declares_doc_unit_and_allowed_values():
     import typing
 
     for section, cls in SECTIONS.items():
-        settings = describe(cls)
+        settings = settings_of(cls)
         assert settings, section
         for s in settings:
             where = f"{section}.{s.key}"
