@@ -127,9 +127,14 @@ def run_stage(
         how = need.how.format(ws=ws.root)
         rec = ws.require(need.stage, stage.name, need.what, how)
         if not ws.outputs_intact(rec):
+            why = (
+                "were recorded by an older mvs, without their files' sizes and times"
+                if not rec.output_signature
+                else f"changed since `mvs {need.stage}` made them (a file deleted, truncated "
+                "or replaced)"
+            )
             raise MissingInputError(
-                f"the {need.what} in {ws.root} changed since `mvs {need.stage}` made them "
-                f"(a file deleted, truncated or replaced): run `{how}` before `mvs {stage.name}`"
+                f"the {need.what} in {ws.root} {why}: run `{how}` before `mvs {stage.name}`"
             )
         upstream.append(rec.run_id)
     ctx = Context(ws, cfg, params, stage.name, force)
