@@ -124,10 +124,16 @@ def save_npz(path: Path, dm: DepthMap, compress: bool = True) -> None:
 _READ_ERRORS = (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile)
 
 
-def load_npz(path: Path, remade_by: str, name: str | None = None) -> DepthMap:
-    """Read and check a depth map file; a missing key, a damaged file or arrays of the wrong
-    shape raise :class:`DamagedFileError` naming the file and ``remade_by`` (the command that
-    writes it again)."""
+MAPS = ("normal", "confidence", "cost")
+
+
+def load_npz(
+    path: Path, remade_by: str, name: str | None = None, maps: tuple[str, ...] = MAPS
+) -> DepthMap:
+    """Read and check a depth map file, with those of the optional ``maps`` it holds (the
+    others are not decompressed); a missing key, a damaged file or arrays of the wrong shape
+    raise :class:`DamagedFileError` naming the file and ``remade_by`` (the command that writes
+    it again)."""
     path = Path(path)
     try:
         with np.load(path) as f:
@@ -138,7 +144,6 @@ def load_npz(path: Path, remade_by: str, name: str | None = None) -> DepthMap:
             depth = np.asarray(f["depth"], dtype=np.float32)
             K = np.asarray(f["K"], dtype=np.float64)
             pose = np.asarray(f["cam_from_world"], dtype=np.float64)
-            maps = ("normal", "confidence", "cost")
             opt = {k: np.asarray(f[k], dtype=np.float32) for k in maps if k in files}
             depth_range = (
                 tuple(float(x) for x in f["depth_range"]) if "depth_range" in files else None

@@ -609,9 +609,12 @@ class Workspace:
             files = {n: p for n, p in files.items() if n in wanted}
         return files
 
-    def load_depth_map(self, name: str, raw: bool = False) -> DepthMap:
-        """A view's depth map; DamagedFileError naming the file when it is missing or bad."""
-        return depthmap.load_npz(self._depth_file(name, raw), f"mvs depth {self.root}", name)
+    def load_depth_map(
+        self, name: str, raw: bool = False, maps: tuple[str, ...] = depthmap.MAPS
+    ) -> DepthMap:
+        """A view's depth map with the optional ``maps`` asked for (normal, confidence, cost);
+        DamagedFileError naming the file when it is missing or bad."""
+        return depthmap.load_npz(self._depth_file(name, raw), f"mvs depth {self.root}", name, maps)
 
     def depth_fingerprint(self, name: str, raw: bool = False) -> str | None:
         """The fingerprint stored in a view's depth map; None when missing or damaged."""
@@ -635,14 +638,21 @@ class Workspace:
         write_colmap_array(self.colmap_depth_path(name), depth)
         write_colmap_array(self.colmap_normal_path(name), normal)
 
-    def remove_depth_view(self, name: str) -> None:
-        """Every depth file of a view that is no view any more."""
-        for path in (
+    def depth_view_files(self, name: str) -> list[Path]:
+        """Every file the depth stage writes for a view: its map, preview and COLMAP layout."""
+        return [
             self.depth_path(name),
             self.depth_preview_path(name),
             self.colmap_depth_path(name),
             self.colmap_normal_path(name),
-        ):
+        ]
+
+    def depth_view_complete(self, name: str) -> bool:
+        return all(p.is_file() for p in self.depth_view_files(name))
+
+    def remove_depth_view(self, name: str) -> None:
+        """Every depth file of a view that is no view any more."""
+        for path in self.depth_view_files(name):
             path.unlink(missing_ok=True)
 
     def save_colmap_stereo_configs(self, sources: dict[str, list[str]]) -> None:

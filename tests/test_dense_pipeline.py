@@ -201,3 +201,15 @@ def test_a_deleted_depth_map_is_made_again_alone(dense_copy: Workspace):
     np.testing.assert_array_equal(dense_copy.load_depth_map(name).depth, before)
     assert dense_copy.depth_path(VIEWS[0]).stat().st_mtime_ns == untouched
     assert depth.run(dense_copy, cfg, names=VIEWS).skipped
+
+
+def test_a_lost_colmap_layout_is_written_again(dense_copy: Workspace):
+    """The stereo layout is the depth stage's output too: without it (undistort replaces
+    WS/dense) the views are refiltered, though their maps are current."""
+    cfg = dataclasses.replace(load_config().depth, num_sources=3)
+    shutil.rmtree(dense_copy.stereo_dir)
+    res = depth.run(dense_copy, cfg, names=VIEWS)
+    assert not res.skipped and res.counts["computed"] == 0
+    for name in VIEWS:
+        d = read_colmap_array(dense_copy.colmap_depth_path(name))
+        np.testing.assert_array_equal(d, dense_copy.load_depth_map(name, maps=()).depth)

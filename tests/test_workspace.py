@@ -34,6 +34,7 @@ def test_depth_maps_round_trip_by_image_name_with_sub_folders(tmp_path: Path):
     np.testing.assert_array_equal(back.cam_from_world, want.cam_from_world)
     assert back.confidence is not None and float(back.confidence.mean()) == 0.5
     assert back.normal is None and back.cost is None
+    assert ws.load_depth_map("c/b.jpg", maps=()).confidence is None  # only what is asked for
     raw = ws.load_depth_map("x.jpg", raw=True)
     assert raw.cost is not None and ws.depth_maps(["x.jpg"]) == {}  # raw maps apart
 

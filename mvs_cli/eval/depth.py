@@ -97,7 +97,7 @@ def evaluate_workspace(ws: Workspace, gt_dir: Path) -> list[DepthScore]:
         gt_path = _gt_file(gt_dir, name)
         if gt_path is None:
             continue
-        depth = ws.load_depth_map(name).depth
+        depth = ws.load_depth_map(name, maps=()).depth
         scores.append(score_depth(name, depth, load_gt_depth(gt_path)))
     if not scores:
         raise GroundTruthError(

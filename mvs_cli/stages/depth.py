@@ -142,7 +142,7 @@ def compute_filtered(task: FilterTask) -> tuple[str, float]:
     raw = ws.load_depth_map(task.ref.name, raw=True)
     sources = []
     for name in task.sources:
-        src = ws.load_depth_map(name, raw=True)
+        src = ws.load_depth_map(name, raw=True, maps=("cost",))
         d = np.where(src.cost <= settings.max_cost, src.depth, 0)
         sources.append(dataclasses.replace(src, depth=d))
     ref = DepthMap(raw.name, raw.depth, task.ref.K, task.ref.cam_from_world)
@@ -324,7 +324,7 @@ def action(ctx: Context) -> Outcome:
                 len(plan.sources),
             )
         fp = hash_items([raw_fp[name], [raw_fp[s] for s in srcs], dataclasses.asdict(settings)])
-        if not force and ws.depth_fingerprint(name) == fp:
+        if not force and ws.depth_fingerprint(name) == fp and ws.depth_view_complete(name):
             continue
         filter_tasks.append(FilterTask(ws, plan.ref, tuple(srcs), settings, fp))
     n = max(1, min(workers, len(filter_tasks)))
@@ -340,7 +340,7 @@ def action(ctx: Context) -> Outcome:
         {p.ref.name: [s.name for s in p.sources] for p in all_plans if p.ref.name in existing}
     )
 
-    valid = [float((ws.load_depth_map(p.ref.name).depth > 0).mean()) for p in plans]
+    valid = [float((ws.load_depth_map(p.ref.name, maps=()).depth > 0).mean()) for p in plans]
     pixels = [p.ref.width_px * p.ref.height_px for p in plans]
     computed = [p for p in plans if p.ref.name in times]
     counts: dict[str, Any] = {
@@ -360,7 +360,7 @@ def action(ctx: Context) -> Outcome:
         max_pixels=int(max(pixels)),
     )
     warnings = tuple(f"{s.name}: {s.reason}" for s in skipped)
-    return Outcome(counts, [ws.depth_dir], details, warnings)
+    return Outcome(counts, [ws.depth_dir, ws.stereo_dir], details, warnings)
 
 
 def prepare(ctx: Context) -> list[Any]:

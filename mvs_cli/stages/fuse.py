@@ -63,7 +63,7 @@ def _streamer(ws: Workspace, names: list[str], cfg: FuseConfig):
     def views(desc: str | None = None) -> Iterator[DepthMap]:
         disable = True if desc is None else progress_enabled()
         for name in tqdm(names, desc=desc, unit="view", disable=disable):
-            yield ws.load_depth_map(name).for_fusion(cfg.min_confidence)
+            yield ws.load_depth_map(name, maps=("confidence",)).for_fusion(cfg.min_confidence)
 
     return views
 
