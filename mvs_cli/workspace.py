@@ -91,10 +91,13 @@ def _is_sqlite(path: Path) -> bool:
 
 class DenseFolder:
     """The folder ``WS/dense`` being built by ``mvs undistort`` (a temporary sibling that replaces
-    it on success): where the undistorted images and their model go."""
+    it on success): where the undistorted images and their model go, laid out as the
+    workspace's ``dense_images_dir`` and ``dense_sparse_dir``."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, ws: Workspace):
         self.root = root
+        self.images_dir = root / ws.dense_images_dir.relative_to(ws.dense_dir)
+        self.sparse_dir = root / ws.dense_sparse_dir.relative_to(ws.dense_dir)
 
     def save_image(self, name: str, rgb: np.ndarray, jpeg_quality: int) -> None:
         """An undistorted image, in the format of its name's suffix (written with Pillow:
@@ -102,7 +105,7 @@ class DenseFolder:
         different zlib builds)."""
         from PIL import Image
 
-        path = self.root / "images" / name
+        path = self.images_dir / name
         path.parent.mkdir(parents=True, exist_ok=True)
         ext = path.suffix.lower()
         fmt = Image.registered_extensions().get(ext)
@@ -113,9 +116,8 @@ class DenseFolder:
             Image.fromarray(rgb).save(tmp, format=fmt, **kwargs)
 
     def save_model(self, rec: Any) -> None:
-        out = self.root / "sparse"
-        out.mkdir(parents=True, exist_ok=True)
-        rec.write_binary(str(out))
+        self.sparse_dir.mkdir(parents=True, exist_ok=True)
+        rec.write_binary(str(self.sparse_dir))
 
 
 class SparseFolder:
@@ -530,7 +532,7 @@ class Workspace:
         """``WS/dense`` built in a temporary folder that replaces it (and the stereo layout in
         it) only on success: the depth maps of old images do not belong to new ones."""
         with atomic_dir(self.dense_dir) as tmp:
-            yield DenseFolder(tmp)
+            yield DenseFolder(tmp, self)
 
     def load_dense_model(self, for_command: str) -> Any:
         """The PINHOLE model of the undistorted images (pycolmap.Reconstruction)."""
