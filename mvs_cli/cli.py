@@ -6,9 +6,11 @@ adds the traceback. Nothing else happens here: the work is in the stages.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import traceback
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -110,11 +112,27 @@ def _resolve(
     return load_config(preset, config_file, overrides, labels, workspace_config=ws_config)
 
 
-def _keep_settings(workspace: Path, cfg: PipelineConfig) -> None:
-    """After a command's stages succeeded: its resolved settings become the workspace's."""
+@contextlib.contextmanager
+def _stage_command(
+    name: str,
+    workspace: Path,
+    preset: str | None,
+    config_file: Path | None,
+    flags: dict[str, Any],
+    sections: tuple[str, ...] | None = None,
+    create: bool = False,
+) -> Iterator[tuple[Any, PipelineConfig]]:
+    """What every stage command does around its stages: resolve the settings (of ``sections``,
+    by default the command's own), hold the workspace's lock (``create``: make the folder),
+    and when the stages succeeded keep the settings as the workspace's. Yields (workspace,
+    settings)."""
     from mvs_cli.config import to_plain
 
-    _ws(workspace).save_settings(to_plain(cfg))
+    cfg = _resolve(preset, config_file, sections or (name,), flags, workspace)
+    ws = _ws(workspace)
+    with ws.locked(name, create=create):
+        yield ws, cfg
+        ws.save_settings(to_plain(cfg))
 
 
 def _report(result) -> None:
@@ -145,10 +163,9 @@ def features(
     WS/database.db."""
     from mvs_cli.stages import features as stage
 
-    cfg = _resolve(preset, config_file, ("features",), flags, workspace)
-    with _ws(workspace).locked("features", create=True):
-        _report(stage.run(images, _ws(workspace), cfg.features, force=force))
-        _keep_settings(workspace, cfg)
+    args = (workspace, preset, config_file, flags)
+    with _stage_command("features", *args, create=True) as (ws, cfg):
+        _report(stage.run(images, ws, cfg.features, force=force))
 
 
 @cli.command(short_help="Match tie points and verify pairs geometrically.")
@@ -161,10 +178,8 @@ def match(
     """Matching and geometric verification of the tie points in WS."""
     from mvs_cli.stages import match as stage
 
-    cfg = _resolve(preset, config_file, ("match",), flags, workspace)
-    with _ws(workspace).locked("match"):
-        _report(stage.run(_ws(workspace), cfg.match, force=force))
-        _keep_settings(workspace, cfg)
+    with _stage_command("match", workspace, preset, config_file, flags) as (ws, cfg):
+        _report(stage.run(ws, cfg.match, force=force))
 
 
 @cli.command(short_help="Orientation: camera poses, intrinsics and sparse points.")
@@ -188,19 +203,15 @@ def sfm(
     **flags: Any,
 ) -> None:
     """Orientation by incremental structure from motion into WS/sparse/<engine>/<k>/."""
-
-    cfg = _resolve(preset, config_file, ("sfm",), flags, workspace)
-    ws = _ws(workspace)
-    with ws.locked("sfm"):
-        _sfm(ws, cfg, known_poses, check, force, workspace)
+    with _stage_command("sfm", workspace, preset, config_file, flags) as (ws, cfg):
+        _sfm(ws, cfg, known_poses, check, force)
 
 
-def _sfm(ws, cfg: PipelineConfig, known_poses, check: bool, force: bool, workspace: Path) -> None:
+def _sfm(ws, cfg: PipelineConfig, known_poses: Path | None, check: bool, force: bool) -> None:
     from mvs_cli.stages import sfm as stage
 
     if not check:
         _report(stage.run(ws, cfg.sfm, force=force, known_poses=known_poses))
-        _keep_settings(workspace, cfg)
         return
     if known_poses is not None:
         raise click.UsageError("--check and --known-poses cannot be combined")
@@ -214,7 +225,6 @@ def _sfm(ws, cfg: PipelineConfig, known_poses, check: bool, force: bool, workspa
         click.echo(f"[{label}] ", nl=False)
         _report(res)
     click.echo(format_comparison(comparison, main, other, per_image=False))
-    _keep_settings(workspace, cfg)
 
 
 def _comparison_command(
@@ -306,10 +316,8 @@ def undistort(
     """Pinhole images of the largest model's views into WS/dense/ (images and model)."""
     from mvs_cli.stages import undistort as stage
 
-    cfg = _resolve(preset, config_file, ("undistort",), flags, workspace)
-    with _ws(workspace).locked("undistort"):
-        _report(stage.run(_ws(workspace), cfg.undistort, force=force))
-        _keep_settings(workspace, cfg)
+    with _stage_command("undistort", workspace, preset, config_file, flags) as (ws, cfg):
+        _report(stage.run(ws, cfg.undistort, force=force))
 
 
 @cli.command(short_help="Depth, normal and confidence maps by multi-view PatchMatch.")
@@ -333,10 +341,8 @@ def depth(
     """Per-view depth maps into WS/depth/<image>.npz (+ preview PNG, COLMAP layout)."""
     from mvs_cli.stages import depth as stage
 
-    cfg = _resolve(preset, config_file, ("depth",), flags, workspace)
-    with _ws(workspace).locked("depth"):
-        _report(stage.run(_ws(workspace), cfg.depth, force=force, names=list(images) or None))
-        _keep_settings(workspace, cfg)
+    with _stage_command("depth", workspace, preset, config_file, flags) as (ws, cfg):
+        _report(stage.run(ws, cfg.depth, force=force, names=list(images) or None))
 
 
 @cli.command("depth-eval", short_help="Score depth maps against ground-truth depth.")
@@ -418,10 +424,8 @@ def fuse(workspace: Path, preset: str, config_file: Path | None, force: bool, **
     also pycolmap's fusion (colmap_fused.ply) and the distances between the two."""
     from mvs_cli.stages import fuse as stage
 
-    cfg = _resolve(preset, config_file, ("fuse",), flags, workspace)
-    with _ws(workspace).locked("fuse"):
-        _report_fuse(stage.run(_ws(workspace), cfg.fuse, force=force))
-        _keep_settings(workspace, cfg)
+    with _stage_command("fuse", workspace, preset, config_file, flags) as (ws, cfg):
+        _report_fuse(stage.run(ws, cfg.fuse, force=force))
 
 
 @cli.command(short_help="Marching-cubes mesh of the fused volume, cleaned and exported.")
@@ -432,10 +436,8 @@ def mesh(workspace: Path, preset: str, config_file: Path | None, force: bool, **
     """Mesh WS/fused/ into WS/mesh/mesh.ply (vertex colours; --formats ply,obj,glb)."""
     from mvs_cli.stages import mesh as stage
 
-    cfg = _resolve(preset, config_file, ("mesh",), flags, workspace)
-    with _ws(workspace).locked("mesh"):
-        _report(stage.run(_ws(workspace), cfg.mesh, force=force))
-        _keep_settings(workspace, cfg)
+    with _stage_command("mesh", workspace, preset, config_file, flags) as (ws, cfg):
+        _report(stage.run(ws, cfg.mesh, force=force))
 
 
 @cli.command("mesh-eval", short_help="Score a mesh against a ground-truth mesh.")
@@ -531,11 +533,9 @@ def run(
     stage (--sfm-seed, --depth-seed)."""
     from mvs_cli.pipeline import run_pipeline
 
-    cfg = _resolve(preset, config_file, RUN_STAGES, flags, workspace)
-    ws = _ws(workspace)
-    with ws.locked("run", create=True):
+    args = (workspace, preset, config_file, flags, RUN_STAGES)
+    with _stage_command("run", *args, create=True) as (ws, cfg):
         run_pipeline(ws, cfg, images, until=until, force=force, on_result=_report_fuse)
-        _keep_settings(workspace, cfg)
     if until == RUN_STAGES[-1]:
         click.echo(f"run: mesh in {ws.mesh_path}")
 
