@@ -15,7 +15,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import Image, UnidentifiedImageError
 
 from mvs_cli.errors import ImageFolderError, UnreadableImageError
 
@@ -114,6 +114,24 @@ def read_exif(im: Image.Image) -> tuple[int, ExifCamera]:
     )
 
 
+_TIFF_SUFFIXES = frozenset({".tif", ".tiff"})
+
+
+def _tiff_header(path: Path) -> tuple[int, int, int] | None:
+    """(stored width, stored height, orientation) of a TIFF's first page by tifffile; None when
+    tifffile cannot read it (PIL is asked then)."""
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            page = tif.pages.first
+            tag = page.tags.get(_TAG_ORIENTATION)
+            orientation = int(tag.value) if tag is not None else 1
+            return int(page.imagewidth), int(page.imagelength), orientation
+    except Exception:  # any malformed TIFF: PIL gives the reason
+        return None
+
+
 def _probe(path: Path, name: str, max_pixels: int) -> ImageInfo:
     """Read an image's header; raise UnreadableImageError with the reason when unusable."""
     st = path.stat()
@@ -123,6 +141,10 @@ def _probe(path: Path, name: str, max_pixels: int) -> ImageInfo:
         with _pixel_limit(max_pixels), Image.open(path) as im:
             w, h = im.size
             orientation, exif = read_exif(im)
+        tiff = _tiff_header(path) if path.suffix.lower() in _TIFF_SUFFIXES else None
+        if tiff is not None:  # PIL's TIFF sizes are not always the stored ones
+            w, h, orientation = tiff
+            orientation = orientation if orientation in range(1, 9) else 1
     except UnidentifiedImageError:
         raise UnreadableImageError(name, "not an image, or corrupt") from None
     except (OSError, ValueError, SyntaxError) as e:
@@ -131,14 +153,16 @@ def _probe(path: Path, name: str, max_pixels: int) -> ImageInfo:
         raise UnreadableImageError(name, f"too small ({w}x{h} px)")
     if w * h > max_pixels:
         raise UnreadableImageError(
-            name, f"{w}x{h} px is over features.max_image_pixels = {max_pixels}"
+            name,
+            f"{w}x{h} px is over features.max_image_pixels = {max_pixels} (a guard against "
+            "decompression bombs: raise it to take this image)",
         )
     if orientation in _TRANSPOSED_ORIENTATIONS:
         w, h = h, w
     return ImageInfo(name, path, w, h, orientation, exif, st.st_size, st.st_mtime_ns)
 
 
-def scan_images(image_dir: Path, max_pixels: int = 400_000_000) -> ImageScan:
+def scan_images(image_dir: Path, max_pixels: int = 178_956_970) -> ImageScan:
     """List the readable images under ``image_dir`` (recursively, sorted by name).
 
     Unsupported, empty and corrupt files are returned in ``skipped`` with their reason.
@@ -184,47 +208,155 @@ def processing_size(width_px: int, height_px: int, max_size_px: int) -> tuple[in
     return max(1, round(width_px * scale)), max(1, round(height_px * scale))
 
 
-_OPENCV_SUFFIXES = frozenset({".png", ".bmp"})
+def orient(arr: np.ndarray, orientation: int) -> np.ndarray:
+    """``arr`` (H x W [x C]) as displayed under its EXIF ``orientation`` (1..8), as PIL's
+    ``ImageOps.exif_transpose`` does it."""
+    if orientation == 2:
+        return arr[:, ::-1]
+    if orientation == 3:
+        return arr[::-1, ::-1]
+    if orientation == 4:
+        return arr[::-1]
+    if orientation == 5:
+        return arr.swapaxes(0, 1)
+    if orientation == 6:
+        return arr.swapaxes(0, 1)[:, ::-1]
+    if orientation == 7:
+        return arr[::-1, ::-1].swapaxes(0, 1)
+    if orientation == 8:
+        return arr.swapaxes(0, 1)[::-1]
+    return arr
 
 
-def _read_with_opencv(info: ImageInfo, gray: bool) -> np.ndarray | None:
-    """PNG and BMP without EXIF rotation decode faster with OpenCV; None means: use PIL (which
-    also reports why a file is unreadable)."""
-    if info.orientation != 1 or info.path.suffix.lower() not in _OPENCV_SUFFIXES:
-        return None
-    flags = cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR
+def to_uint8(arr: np.ndarray) -> np.ndarray:
+    """Samples of any bit depth as 8-bit: integers by their type's full range (v / 257 for
+    16 bit, rounded; negative values are 0), floats by [0, 1] (clipped). No temporary larger
+    than the input is made (images of hundreds of megapixels pass here)."""
+    if arr.dtype == np.uint8:
+        return arr
+    if arr.dtype == np.bool_:
+        return arr.astype(np.uint8) * 255
+    if np.issubdtype(arr.dtype, np.floating):
+        arr = np.clip(np.nan_to_num(arr, copy=False), 0.0, 1.0)
+        return cv2.convertScaleAbs(arr.astype(np.float32, copy=False), alpha=255.0)
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"unsupported sample type {arr.dtype}")
+    top = float(np.iinfo(arr.dtype).max)
+    if np.iinfo(arr.dtype).min < 0:
+        arr = np.clip(arr, 0, None)
+    if arr.dtype in (np.uint16, np.int16, np.int32) and arr.ndim <= 3:
+        return cv2.convertScaleAbs(arr, alpha=255.0 / top)  # rounds, saturates
+    return (arr / top * 255.0 + 0.5).astype(np.uint8)
+
+
+def _drop_alpha(arr: np.ndarray) -> np.ndarray:
+    if arr.ndim == 3 and arr.shape[2] in (1, 2):  # gray (+ alpha)
+        return arr[..., 0]
+    if arr.ndim == 3 and arr.shape[2] == 4:
+        return arr[..., :3]
+    return arr
+
+
+def _channels(arr: np.ndarray, gray: bool, bgr: bool) -> np.ndarray:
+    """8-bit H x W (gray) or H x W x 3 RGB from gray, RGB or BGR samples."""
+    if arr.ndim == 2:
+        return arr if gray else np.repeat(arr[..., None], 3, axis=2)
+    arr = np.ascontiguousarray(arr)
+    if gray:
+        return cv2.cvtColor(arr, cv2.COLOR_BGR2GRAY if bgr else cv2.COLOR_RGB2GRAY)
+    return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB) if bgr else arr
+
+
+def _stored_size(info: ImageInfo) -> tuple[int, int]:
+    """(width, height) of the pixels as stored in the file, before the orientation."""
+    size = (info.width_px, info.height_px)
+    return size[::-1] if info.orientation in _TRANSPOSED_ORIENTATIONS else size
+
+
+def _decode_opencv(info: ImageInfo, gray: bool) -> tuple[np.ndarray, bool] | None:
+    """PNG, BMP, WebP and PNM as stored (8-bit, BGR); None when OpenCV cannot (PIL is tried
+    then, and reports why a file is unreadable)."""
+    if gray:
+        flags = cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH  # libpng converts while decoding
+    else:
+        flags = cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH
     arr = cv2.imread(str(info.path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
-    if arr is None or (arr.shape[1], arr.shape[0]) != (info.width_px, info.height_px):
+    if arr is None or (arr.shape[1], arr.shape[0]) != _stored_size(info):
         return None
-    return arr if gray else cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+    return to_uint8(arr), True
+
+
+def _decode_tifffile(info: ImageInfo) -> tuple[np.ndarray, bool] | None:
+    """A TIFF's first page as stored (8-bit, RGB); None when tifffile cannot."""
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(info.path) as tif:
+            page = tif.pages.first
+            arr = page.asarray()
+            photometric = int(page.photometric)
+            separate = int(page.planarconfig) == 2
+    except Exception:  # any TIFF tifffile cannot decode: PIL is tried, and gives the reason
+        return None
+    if photometric not in (0, 1, 2):  # not gray or RGB (palette, CMYK, YCbCr...): PIL
+        return None
+    if separate and arr.ndim == 3:
+        arr = np.moveaxis(arr, 0, -1)
+    arr = _drop_alpha(to_uint8(arr))
+    if photometric == 0:  # MinIsWhite
+        arr = 255 - arr
+    if (arr.shape[1], arr.shape[0]) != _stored_size(info):
+        return None
+    return arr, False
+
+
+def _decode_pil(info: ImageInfo, stored_target: tuple[int, int], gray: bool) -> np.ndarray:
+    """Any format PIL reads, as stored (8-bit, RGB); JPEG at reduced size where
+    ``stored_target`` allows."""
+    try:
+        with _pixel_limit(info.width_px * info.height_px), Image.open(info.path) as im:
+            if im.format in ("JPEG", "MPO"):
+                with contextlib.suppress(Exception):
+                    im.draft("L" if gray else "RGB", stored_target)  # 1/2, 1/4, 1/8 size
+            if im.mode in ("I;16", "I;16L", "I;16B", "I;16N", "I", "F", "1"):
+                arr = np.asarray(im)  # their own depth: converting in PIL would clip them
+                if im.mode == "I" and arr.size and 0 <= int(arr.min()) <= int(arr.max()) < 65536:
+                    arr = arr.astype(np.uint16)  # 16-bit samples PIL widened
+                return to_uint8(arr)
+            if im.mode not in ("L", "RGB"):
+                im = im.convert("RGBA" if "A" in im.mode or im.mode == "P" else "RGB")
+            return np.asarray(im)
+    except (OSError, ValueError, SyntaxError) as e:
+        raise UnreadableImageError(info.name, f"cannot be decoded ({e})") from None
+
+
+_PIL_FIRST = frozenset({".jpg", ".jpeg"})  # reduced-size decoding
 
 
 def load_image(info: ImageInfo, max_size_px: int | None = None, gray: bool = True) -> np.ndarray:
-    """Decode an image, apply its EXIF orientation and downscale it to ``max_size_px``.
+    """Decode an image, convert it to 8 bit, downscale it to ``max_size_px`` and apply its EXIF
+    orientation.
 
-    Returns uint8 HxW (gray) or HxWx3 (RGB). Raises UnreadableImageError for truncated or
-    corrupt data. JPEGs are decoded at reduced resolution where possible (memory stays bounded).
+    Returns uint8 HxW (gray) or HxWx3 (RGB). 16-bit and float samples keep their full range
+    (see :func:`to_uint8`). Raises UnreadableImageError for truncated or corrupt data. JPEGs
+    are decoded at reduced resolution where possible (memory stays bounded); other formats at
+    full size (PNG in one channel when gray is asked for), then downscaled.
     """
     target = (
         (info.width_px, info.height_px)
         if max_size_px is None
         else processing_size(info.width_px, info.height_px, max_size_px)
     )
-    arr = _read_with_opencv(info, gray)
-    if arr is not None:
-        if (arr.shape[1], arr.shape[0]) != target:
-            arr = cv2.resize(arr, target, interpolation=cv2.INTER_AREA)
-        return np.ascontiguousarray(arr)
-    try:
-        with _pixel_limit(info.width_px * info.height_px), Image.open(info.path) as im:
-            raw = target if info.orientation not in _TRANSPOSED_ORIENTATIONS else target[::-1]
-            with contextlib.suppress(Exception):
-                im.draft("L" if gray else "RGB", raw)  # JPEG: decode at 1/2, 1/4, 1/8 size
-            im = ImageOps.exif_transpose(im)
-            im = im.convert("L" if gray else "RGB")
-            arr = np.asarray(im)
-    except (OSError, ValueError, SyntaxError) as e:
-        raise UnreadableImageError(info.name, f"cannot be decoded ({e})") from None
-    if (arr.shape[1], arr.shape[0]) != target:
-        arr = cv2.resize(arr, target, interpolation=cv2.INTER_AREA)
+    stored_target = target[::-1] if info.orientation in _TRANSPOSED_ORIENTATIONS else target
+    suffix = info.path.suffix.lower()
+    decoded = None
+    if suffix in _TIFF_SUFFIXES:
+        decoded = _decode_tifffile(info)
+    elif suffix not in _PIL_FIRST:
+        decoded = _decode_opencv(info, gray)
+    arr, bgr = decoded if decoded is not None else (_decode_pil(info, stored_target, gray), False)
+    arr = _drop_alpha(arr)
+    if (arr.shape[1], arr.shape[0]) != stored_target:
+        arr = cv2.resize(np.ascontiguousarray(arr), stored_target, interpolation=cv2.INTER_AREA)
+    arr = _channels(orient(arr, info.orientation), gray, bgr)
     return np.ascontiguousarray(arr)
