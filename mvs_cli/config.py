@@ -190,7 +190,10 @@ class FeaturesConfig(_Section):
         None, "sensor width for EXIF FocalLength without a 35 mm equivalent", "mm", gt=0
     )
     max_image_pixels: int = _f(
-        400_000_000, "larger images are skipped as unreadable", "pixels", ge=1
+        178_956_970,
+        "larger images are skipped with a message (decompression-bomb guard, Pillow's limit)",
+        "pixels",
+        ge=1,
     )
     num_threads: int | None = _f(
         None, f"extraction worker processes, {_THREADS}", "count", ge=1, hashed=False
@@ -726,7 +729,9 @@ def _apply(
     """``cfg`` with ``overrides`` (section -> key -> value) applied and checked. Errors name
     ``source`` and the key, or the ``labels`` of a (section, key) (the option that set it)."""
     if not isinstance(overrides, dict):
-        raise ConfigError(f"{source}: expected a mapping of stage sections, got {overrides!r}")
+        got = repr(overrides)
+        got = got if len(got) <= 60 else got[:57] + "..."
+        raise ConfigError(f"{source}: expected a mapping of stage sections, got {got}")
     labels = labels or {}
 
     def where(section: str, key: str) -> str:
@@ -771,6 +776,8 @@ def _read_yaml(path: Path, label: str) -> dict[str, Any]:
         raise ConfigError(f"{label}: file not found: {path}") from None
     except OSError as e:
         raise ConfigError(f"{label}: cannot read {path}: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{label}: {path} is not a text file") from None
     return _read_yaml_text(text, label, path)
 
 
@@ -804,11 +811,16 @@ def load_config(
     cfg = PipelineConfig()
     if preset is None and workspace_config is not None and Path(workspace_config).is_file():
         path = Path(workspace_config)
-        cfg = _apply(
-            cfg,
-            _read_yaml(path, "workspace settings"),
-            f"{path} (the workspace's settings; a --preset replaces them)",
-        )
+        try:
+            cfg = _apply(
+                cfg,
+                _read_yaml(path, "workspace settings"),
+                f"{path} (the workspace's settings; a --preset replaces them)",
+            )
+        except ConfigError as e:
+            raise ConfigError(
+                f"{e}; fix or delete it, or give --preset to start from a preset"
+            ) from None
     else:
         name = preset or "default"
         cfg = _apply(cfg, _read_yaml_text(preset_text(name), "--preset", name), name)
