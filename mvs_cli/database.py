@@ -9,6 +9,8 @@ convention that the centre of the top-left pixel is at (0.5, 0.5).
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import sqlite3
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,12 +18,72 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from mvs_cli.errors import DamagedFileError
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def _remade_by(path: Path) -> str:
+    return f"mvs features {Path(path).parent} --force"
+
+
+def database_digest(path: Path) -> str | None:
+    """A hash of the rows of every table of a database: what it holds, not its bytes (SQLite
+    rewrites pages and times whenever pycolmap opens it, even to read). None when the file is
+    missing, is no SQLite database, or SQLite cannot read all of it (truncated, damaged)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            if f.read(16) != _SQLITE_MAGIC:
+                return None
+    except OSError:
+        return None
+    h = hashlib.sha256()
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    except sqlite3.Error:
+        return None
+    try:
+        tables = [
+            r[0]
+            for r in con.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table' "
+                "AND name NOT LIKE 'sqlite_%' ORDER BY name"
+            )
+        ]
+        for table in tables:
+            h.update(table.encode() + b"\0")
+            for row in con.execute(f'SELECT * FROM "{table}" ORDER BY rowid'):
+                for value in row:
+                    h.update(value if isinstance(value, bytes) else repr(value).encode())
+                    h.update(b"\0")
+    except sqlite3.Error:
+        return None
+    finally:
+        con.close()
+    return h.hexdigest()[:16]
+
 
 @contextlib.contextmanager
 def open_database(path: Path) -> Iterator[pycolmap.Database]:
-    db = pycolmap.Database.open(str(path))
+    """pycolmap's database at ``path``; DamagedFileError naming it when it is no database."""
+    path = Path(path)
+    if path.is_file() and path.stat().st_size:
+        with open(path, "rb") as f:
+            if f.read(16) != _SQLITE_MAGIC:
+                raise DamagedFileError(path, "is not an SQLite database", _remade_by(path))
+    try:
+        db = pycolmap.Database.open(str(path))
+    except RuntimeError as e:
+        raise DamagedFileError(path, f"cannot be opened ({e})", _remade_by(path)) from None
     try:
         yield db
+    except RuntimeError as e:
+        if "database disk image is malformed" in str(e) or "not a database" in str(e):
+            raise DamagedFileError(
+                path, "is damaged (SQLite: malformed)", _remade_by(path)
+            ) from None
+        raise
     finally:
         db.close()
 

@@ -29,6 +29,7 @@ import datetime as _dt
 import errno
 import hashlib
 import json
+import logging
 import os
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -50,6 +51,8 @@ from mvs_cli.errors import (
     WorkspaceError,
 )
 from mvs_cli.records import StageRecord, record_from_json, record_to_json
+
+log = logging.getLogger(__name__)
 
 MANIFEST_VERSION = 2
 
@@ -79,14 +82,6 @@ def file_signature(paths: Iterable[Path], root: Path) -> list[tuple[str, int, in
             continue
         out.append((Path(p).relative_to(root).as_posix(), st.st_size, st.st_mtime_ns))
     return out
-
-
-def _is_sqlite(path: Path) -> bool:
-    try:
-        with open(path, "rb") as f:
-            return f.read(16) == b"SQLite format 3\x00"
-    except OSError:
-        return False
 
 
 class DenseFolder:
@@ -144,6 +139,7 @@ class Workspace:
 
     def __init__(self, root: Path | str):
         self.root = Path(root)
+        self._digests: dict[tuple[str, int, int, int], str | None] = {}
 
     def __repr__(self) -> str:
         return f"Workspace({str(self.root)!r})"
@@ -347,12 +343,26 @@ class Workspace:
             data = json.loads(self.manifest_path.read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise DamagedFileError(
-                self.manifest_path, f"is unreadable ({e})", "mvs run ... --force"
+                self.manifest_path, f"is unreadable ({e})", f"mvs run IMAGES {self.root}"
             ) from None
         if not isinstance(data, dict) or not isinstance(data.get("stages", {}), dict):
-            raise DamagedFileError(self.manifest_path, "is not a manifest", "mvs run ... --force")
+            raise DamagedFileError(
+                self.manifest_path, "is not a manifest", f"mvs run IMAGES {self.root}"
+            )
         data.setdefault("stages", {})
         return data
+
+    def recover_manifest(self) -> None:
+        """Set a damaged manifest aside (``workspace.json.damaged``) with a warning, so that
+        the stages run again instead of failing on it: what `mvs run` does."""
+        try:
+            self.load_manifest()
+        except DamagedFileError as e:
+            aside = self.manifest_path.with_name(self.manifest_path.name + ".damaged")
+            os.replace(self.manifest_path, aside)
+            log.warning(
+                "%s %s: set aside as %s; every stage runs again", e.path, e.problem, aside.name
+            )
 
     def record(self, stage: str) -> StageRecord | None:
         """The typed record of a finished stage, or None."""
@@ -381,13 +391,26 @@ class Workspace:
             else:
                 files.append(path)
         # SQLite databases change (bytes and time) whenever pycolmap opens them, even to read:
-        # for them only that they are there and are databases
+        # for them what they hold
         dbs = [p for p in files if p.suffix == ".db"]
         sig = [
             file_signature([p for p in files if p.suffix != ".db"], self.root),
-            [(self.relative(p), _is_sqlite(p)) for p in dbs],
+            [(self.relative(p), self._database_digest(p)) for p in dbs],
         ]
         return hashlib.sha256(repr(sig).encode()).hexdigest()[:16]
+
+    def _database_digest(self, path: Path) -> str | None:
+        """:func:`database.database_digest`, kept while the file's size and time stay."""
+        from mvs_cli.database import database_digest
+
+        try:
+            st = path.stat()
+        except OSError:
+            return None
+        key = (str(path), st.st_ino, st.st_size, st.st_mtime_ns)
+        if key not in self._digests:
+            self._digests[key] = database_digest(path)
+        return self._digests[key]
 
     def outputs_intact(self, rec: StageRecord) -> bool:
         """The record's outputs are all there, as the stage left them."""
@@ -619,8 +642,9 @@ class Workspace:
         return depthmap.load_npz(self._depth_file(name, raw), f"mvs depth {self.root}", name, maps)
 
     def depth_fingerprint(self, name: str, raw: bool = False) -> str | None:
-        """The fingerprint stored in a view's depth map; None when missing or damaged."""
-        return depthmap.read_fingerprint(self._depth_file(name, raw))
+        """The fingerprint stored in a view's depth map; None when the file is missing or any
+        of its arrays is damaged."""
+        return depthmap.read_fingerprint(self._depth_file(name, raw), verify=True)
 
     def save_depth_map(self, dm: DepthMap, raw: bool = False) -> None:
         """Raw maps are stored uncompressed: written once, read by every view they serve."""
