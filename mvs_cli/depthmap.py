@@ -13,6 +13,7 @@ writes them.
 from __future__ import annotations
 
 import zipfile
+import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -121,7 +122,7 @@ def save_npz(path: Path, dm: DepthMap, compress: bool = True) -> None:
         (np.savez_compressed if compress else np.savez)(f, **arrays)
 
 
-_READ_ERRORS = (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile)
+_READ_ERRORS = (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
 
 
 MAPS = ("normal", "confidence", "cost")
@@ -190,11 +191,15 @@ def load_npz(
     )
 
 
-def read_fingerprint(path: Path) -> str | None:
+def read_fingerprint(path: Path, verify: bool = False) -> str | None:
     """The fingerprint stored in a depth map file; None when it is missing or damaged (so it is
-    computed again)."""
+    computed again). ``verify``: read every array too (their checksums are checked), so that a
+    file damaged after its fingerprint also gives None."""
     try:
         with np.load(path) as f:
+            if verify:
+                for key in f.files:
+                    f[key]
             return str(f["fingerprint"])
     except _READ_ERRORS:
         return None
