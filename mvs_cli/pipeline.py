@@ -7,14 +7,18 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from mvs_cli.config import PipelineConfig
+from mvs_cli.errors import DamagedFileError
 from mvs_cli.stages import depth, features, fuse, match, mesh, sfm, undistort
-from mvs_cli.stages.lifecycle import Stage, StageResult, run_stage
+from mvs_cli.stages.lifecycle import Stage, StageResult, downstream, run_stage
 from mvs_cli.workspace import Workspace
+
+log = logging.getLogger(__name__)
 
 PIPELINE: tuple[Stage, ...] = (
     features.STAGE,
@@ -48,20 +52,51 @@ def run_pipeline(
 
     ``image_dir`` is the features stage's input; ``params`` gives other stages theirs by name
     (``{"sfm": {"known_poses": MODEL}, "depth": {"names": [...]}}``). ``on_result`` sees each
-    stage's result as soon as it is done (for progress lines).
+    stage's result as soon as it is done (for progress lines). A damaged manifest is set aside
+    first: every stage then runs again (views whose depth maps are current are not recomputed).
     """
     params = {k: dict(v) for k, v in (params or {}).items()}
+    ws.recover_manifest()
     if image_dir is not None:
         params.setdefault("features", {})["image_dir"] = image_dir
     i, j = STAGE_NAMES.index(start), STAGE_NAMES.index(until)
     results = []
-    for s in PIPELINE[i : j + 1]:
+    remade: set[str] = set()
+    k = i
+    while k <= j:
+        s = PIPELINE[k]
         section = getattr(cfg, s.section)
-        if s is fuse.STAGE:
-            res = fuse.run(ws, section, force=force, **params.get(s.name, {}))
-        else:
-            res = run_stage(s, ws, section, force, **params.get(s.name, {}))
+        try:
+            if s is fuse.STAGE:
+                res = fuse.run(ws, section, force=force, **params.get(s.name, {}))
+            else:
+                res = run_stage(s, ws, section, force, **params.get(s.name, {}))
+        except DamagedFileError as e:
+            owner = _owner(ws, e.path, PIPELINE[i:k])
+            if owner is None or owner in remade:
+                raise
+            # damaged in a way its size and time do not show: make it again, once
+            log.warning("%s %s: running %s again", e.path, e.problem, owner)
+            remade.add(owner)
+            ws.invalidate(owner, *downstream(owner, ALL_STAGES))
+            k = STAGE_NAMES.index(owner)
+            continue
         results.append(res)
         if on_result is not None:
             on_result(res)
+        k += 1
     return results
+
+
+def _owner(ws: Workspace, path: Path, stages: tuple[Stage, ...]) -> str | None:
+    """The stage among ``stages`` whose recorded outputs hold ``path`` (a file or folder)."""
+    path = Path(path).resolve()
+    if path == ws.root.resolve():
+        return None
+    for s in stages:
+        rec = ws.record(s.name)
+        for out in rec.outputs if rec is not None else ():
+            out_path = (ws.root / out).resolve()
+            if path == out_path or out_path in path.parents or path in out_path.parents:
+                return s.name
+    return None

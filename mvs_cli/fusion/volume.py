@@ -235,7 +235,8 @@ class TsdfVolume:
         try:
             grid = open3d().t.geometry.VoxelBlockGrid.load(str(folder / VOLUME_FILE))
         except RuntimeError as e:
-            raise VolumeFileError(f"cannot read {folder / VOLUME_FILE}: {e}") from None
+            why = " ".join(str(e).split()) or type(e).__name__  # open3d's are multi-line
+            raise VolumeFileError(f"cannot read {folder / VOLUME_FILE}: {why}") from None
         return cls(grid, spec)
 
 
