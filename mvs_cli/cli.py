@@ -36,6 +36,15 @@ class _Group(click.Group):
                 traceback.print_exc()
             click.echo(f"mvs: error: {e}", err=True)
             ctx.exit(2)
+        except OSError as e:  # a full disk or a forbidden folder outside any stage's work
+            from mvs_cli.atomic import storage_error
+
+            named = Path(e.filename) if isinstance(e.filename, str) else Path.cwd()
+            mapped = storage_error(e, named, writing=False)
+            if mapped is None:
+                raise
+            click.echo(f"mvs: error: {mapped}", err=True)
+            ctx.exit(2)
         except Terminated:
             click.echo("mvs: terminated; finished artifacts are kept", err=True)
             ctx.exit(143)

@@ -40,7 +40,9 @@ def database_digest(path: Path) -> str | None:
         return None
     h = hashlib.sha256()
     try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        # read-write, though only read: a read-only connection to a database in WAL mode
+        # leaves its -wal and -shm files behind
+        con = sqlite3.connect(path)
     except sqlite3.Error:
         return None
     try:

@@ -42,6 +42,34 @@ class WorkspaceError(UserInputError):
     """The workspace folder cannot be created or written."""
 
 
+class StorageError(WorkspaceError):
+    """A file cannot be written: the disk is full, or the folder is read-only or not ours. The
+    message names the file and, for a full disk, the free space; what was computed before is
+    kept (every write is atomic)."""
+
+    def __init__(
+        self,
+        path: Path | str,
+        reason: str,
+        free_bytes: int | None = None,
+        needed_bytes: int | None = None,
+        verb: str = "write",
+    ):
+        self.path, self.reason, self.verb = Path(path), reason, verb
+        self.free_bytes, self.needed_bytes = free_bytes, needed_bytes
+        space = ""
+        if free_bytes is not None:
+            space = f" ({free_bytes / 1e6:.1f} MB free on its disk"
+            space += f", about {needed_bytes / 1e6:.1f} MB needed)" if needed_bytes else ")"
+        super().__init__(
+            f"cannot {verb} {path}: {reason}{space}; earlier results are kept, rerun when fixed"
+        )
+
+    def __reduce__(self):  # picklable across process pools
+        args = (self.path, self.reason, self.free_bytes, self.needed_bytes, self.verb)
+        return (type(self), args)
+
+
 class WorkspaceBusyError(WorkspaceError):
     """Another mvs process holds the workspace's lock."""
 

@@ -41,11 +41,12 @@ import numpy as np
 import yaml
 
 from mvs_cli import depthmap
-from mvs_cli.atomic import atomic_dir, atomic_path, atomic_write_text
+from mvs_cli.atomic import atomic_dir, atomic_path, atomic_write_text, storage_error
 from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import (
     DamagedFileError,
     MissingInputError,
+    StorageError,
     VolumeFileError,
     WorkspaceBusyError,
     WorkspaceError,
@@ -326,8 +327,11 @@ class Workspace:
                     self.root,
                 )
             me = f"process {os.getpid()} on {socket.gethostname()} (mvs {command})"
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, me.encode(), 0)
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, me.encode(), 0)
+            except OSError as e:  # a full disk: nothing else could be written either
+                raise (storage_error(e, self.lock_path) or e) from None
             try:
                 yield
             finally:
@@ -491,6 +495,7 @@ class Workspace:
         with atomic_path(self.database_path) as tmp:
             tmp.unlink()  # pycolmap creates the file itself
             yield tmp
+            self._settle_database(tmp)
 
     @contextlib.contextmanager
     def updating_database(self) -> Iterator[Path]:
@@ -500,6 +505,35 @@ class Workspace:
         with atomic_path(self.database_path) as tmp:
             shutil.copyfile(self.database_path, tmp)
             yield tmp
+            self._settle_database(tmp)
+
+    def _settle_database(self, tmp: Path) -> None:
+        """Fold SQLite's write-ahead log into a database built under a temporary name, before it
+        is renamed (the log keeps that name: left unfolded, the renamed file lacks rows). A
+        full disk is a StorageError naming the database."""
+        import sqlite3
+
+        from mvs_cli.atomic import free_bytes
+
+        if not Path(f"{tmp}-wal").exists():
+            return
+        try:
+            con = sqlite3.connect(tmp)
+            try:
+                busy = con.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()[0]
+                con.execute("PRAGMA journal_mode=DELETE").fetchone()
+            finally:
+                con.close()
+        except sqlite3.OperationalError as e:
+            full = "full" in str(e)
+            reason = "no space left on the device" if full else "SQLite cannot finish it"
+            raise StorageError(
+                self.database_path, f"{reason} (SQLite: {e})", free_bytes(tmp)
+            ) from None
+        if busy or Path(f"{tmp}-wal").exists():
+            raise StorageError(
+                self.database_path, "SQLite cannot finish it (its log is still open)"
+            )
 
     @contextlib.contextmanager
     def new_vocab_tree(self) -> Iterator[Path]:

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from mvs_cli.atomic import atomic_path, atomic_write_text
+from mvs_cli.atomic import atomic_path, atomic_write_text, check_free_space
 from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import VolumeFileError
 from mvs_cli.fusion.plan import BlockGrid, Region
@@ -217,6 +217,8 @@ class TsdfVolume:
         """``folder/volume.npz`` (open3d's format) and ``folder/volume.json`` (the spec), each
         written under a temporary name and renamed."""
         folder = Path(folder)
+        # open3d aborts the process on a full disk: make sure the file fits first
+        check_free_space(folder / VOLUME_FILE, int(self.nbytes * 1.02) + (1 << 20))
         with atomic_path(folder / VOLUME_FILE, keep_suffix=True) as tmp:
             self._grid.save(str(tmp))
         atomic_write_text(folder / SPEC_FILE, json.dumps(asdict(self.spec), indent=2))

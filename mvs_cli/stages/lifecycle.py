@@ -26,12 +26,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mvs_cli.atomic import free_bytes, storage_error
 from mvs_cli.config import config_hash, to_plain
-from mvs_cli.errors import MissingInputError
+from mvs_cli.errors import MissingInputError, StorageError
 from mvs_cli.records import NoDetails, StageRecord
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
+
+
+def _disk_full(message: str, root: Path) -> bool:
+    """Whether a native library's error means the disk is full (SQLite says "disk I/O error"
+    for other faults too: then only when the disk has under 64 MB left)."""
+    text = message.lower()
+    if "disk is full" in text or "no space left" in text:
+        return True
+    free = free_bytes(root)
+    return "disk i/o error" in text and free is not None and free < 64 << 20
 
 
 def hash_items(items: Iterable[Any]) -> str:
@@ -148,7 +159,20 @@ def run_stage(
         elif (old.input_hash, old.config_hash) == (h_in, h_cfg):
             log.debug("%s: up to date in %s (use --force to redo)", stage.name, ws.root)
             return StageResult(stage.name, True, 0.0, old.counts)
-    outcome = stage.action(ctx)
+    try:
+        outcome = stage.action(ctx)
+    except OSError as e:
+        named = Path(e.filename) if isinstance(e.filename, str) else ws.root
+        mapped = storage_error(e, named, writing=False)
+        if mapped is None:
+            raise
+        raise mapped from None
+    except RuntimeError as e:  # SQLite through pycolmap: "database or disk is full", ...
+        if not _disk_full(str(e), ws.root):
+            raise
+        raise StorageError(
+            ws.root, f"no space left on the device ({str(e).strip()[:80]})", free_bytes(ws.root)
+        ) from None
     wall = time.perf_counter() - t0
     outputs = [ws.relative(p) for p in outcome.outputs]
     ws.save_record(
