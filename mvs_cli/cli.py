@@ -362,15 +362,22 @@ def depth(
     type=click.Path(path_type=Path),
     help="Folder of ground-truth depth maps <image name>.npz (key 'depth').",
 )
+@click.option(
+    "--gt-cameras",
+    type=click.Path(path_type=Path),
+    help="The ground truth's COLMAP model: a self-calibrated workspace is aligned to its "
+    "cameras (its scale) first.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
-def depth_eval(workspace: Path, gt_depth: Path, as_json: bool) -> None:
+def depth_eval(workspace: Path, gt_depth: Path, gt_cameras: Path | None, as_json: bool) -> None:
     """Per view and mean: fraction of ground-truth pixels within 0.5/1/2 % of the truth,
-    completeness, accuracy of the estimated pixels, median relative error."""
+    completeness, accuracy of the estimated pixels, median relative error, in the ground
+    truth's units (a self-calibrated workspace needs --gt-cameras)."""
     import json
 
     from mvs_cli.eval.depth import evaluate_workspace, format_scores, scores_to_dict
 
-    scores = evaluate_workspace(_ws(workspace), gt_depth)
+    scores = evaluate_workspace(_ws(workspace), gt_depth, gt_cameras)
     if as_json:
         click.echo(json.dumps(scores_to_dict(scores), indent=2))
     else:

@@ -3,12 +3,18 @@
 Depth maps (``mvs depth-eval``): per view, over the pixels with a ground-truth depth, the
 fraction whose estimate lies within 0.5 %, 1 % and 2 % of the truth (a missing estimate counts
 as a miss), the completeness (the fraction with any estimate), the same tolerances over the
-pixels that have an estimate (accuracy), and the median relative error. The workspace must be
-oriented in the ground truth's frame (``mvs sfm --known-poses``).
+pixels that have an estimate (accuracy), and the median relative error.
+
+Depths are compared in the ground truth's units. A workspace oriented on the true cameras
+(``mvs sfm --known-poses``) is in them already; a self-calibrated one (plain ``mvs sfm``) has a
+scale of its own: it is scored after the similarity that aligns its cameras to the ground
+truth's (``gt_cameras``, a COLMAP model; a similarity scales every depth by its scale), and
+refused without them.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +24,8 @@ import numpy as np
 from mvs_cli.errors import GroundTruthError, MissingInputError
 from mvs_cli.eval.tables import align_columns
 from mvs_cli.workspace import Workspace
+
+log = logging.getLogger(__name__)
 
 TOLERANCES = (0.005, 0.01, 0.02)
 
@@ -84,20 +92,52 @@ def _gt_file(gt_dir: Path, name: str) -> Path | None:
     return None
 
 
-def evaluate_workspace(ws: Workspace, gt_dir: Path) -> list[DepthScore]:
-    """Scores of every depth map of ``ws`` with a ground truth in ``gt_dir``."""
+def depth_scale(ws: Workspace, gt_cameras: Path | None) -> float:
+    """The factor that takes the workspace's depths into the ground truth's units: 1 for a
+    workspace oriented on known poses, else the scale of the similarity aligning its cameras
+    to ``gt_cameras``; GroundTruthError when it cannot be known."""
+    sfm_details = ws.details("sfm")
+    self_calibrated = sfm_details is not None and not sfm_details.known_poses
+    if gt_cameras is None:
+        if self_calibrated:
+            raise GroundTruthError(
+                f"{ws.root} was oriented by SfM without known poses, so its depths have a "
+                "scale of their own: give --gt-cameras (the ground truth's COLMAP model) to "
+                "align its cameras first, or orient it with `mvs sfm --known-poses`"
+            )
+        return 1.0
+    from mvs_cli.colmap_model import load_model
+    from mvs_cli.errors import ModelFileError
+    from mvs_cli.eval.sfm import compare_models
+
+    try:
+        gt_rec = load_model(Path(gt_cameras))
+    except ModelFileError as e:
+        raise GroundTruthError(f"--gt-cameras: {e}") from None
+    comparison = compare_models(gt_rec, ws.load_dense_model("depth-eval"))
+    scale = float(comparison.alignment["scale"])
+    log.info("depth-eval: the cameras align to %s at scale %.6g", gt_cameras, scale)
+    return scale
+
+
+def evaluate_workspace(
+    ws: Workspace, gt_dir: Path, gt_cameras: Path | None = None
+) -> list[DepthScore]:
+    """Scores of every depth map of ``ws`` with a ground truth in ``gt_dir``, in the ground
+    truth's units (see :func:`depth_scale`)."""
     gt_dir = Path(gt_dir)
     if not gt_dir.is_dir():
         raise GroundTruthError(f"--gt-depth: {gt_dir} is not a folder")
     files = ws.depth_maps()
     if not files:
         raise MissingInputError(f"no depth maps in {ws.depth_dir}: run `mvs depth` first")
+    scale = depth_scale(ws, gt_cameras)
     scores = []
     for name in files:
         gt_path = _gt_file(gt_dir, name)
         if gt_path is None:
             continue
-        depth = ws.load_depth_map(name, maps=()).depth
+        depth = ws.load_depth_map(name, maps=()).depth * scale
         scores.append(score_depth(name, depth, load_gt_depth(gt_path)))
     if not scores:
         raise GroundTruthError(
