@@ -312,6 +312,7 @@ def action(ctx: Context) -> Outcome:
         n for n in others if n in raw_fp and ws.depth_fingerprint(n, raw=True) == raw_fp[n]
     }
     filter_tasks = []
+    relayout: list[str] = []
     for plan in plans:
         name = plan.ref.name
         srcs = [s.name for s in plan.sources if s.name in current]
@@ -324,11 +325,18 @@ def action(ctx: Context) -> Outcome:
                 len(plan.sources),
             )
         fp = hash_items([raw_fp[name], [raw_fp[s] for s in srcs], dataclasses.asdict(settings)])
-        if not force and ws.depth_fingerprint(name) == fp and ws.depth_view_complete(name):
-            continue
+        if not force and ws.depth_fingerprint(name) == fp:
+            if ws.depth_view_complete(name):
+                continue
+            if ws.depth_preview_path(name).is_file():
+                relayout.append(name)  # only COLMAP's copy is gone (undistort rewrote WS/dense)
+                continue
         filter_tasks.append(FilterTask(ws, plan.ref, tuple(srcs), settings, fp))
     n = max(1, min(workers, len(filter_tasks)))
     _run_pool(compute_filtered, filter_tasks, n, max(1, cores // n), "filter")
+    for name in relayout:  # the map is current: its file stays as it is
+        dm = ws.load_depth_map(name, maps=("normal",))
+        ws.save_colmap_depth(name, dm.depth, dm.normal)
 
     # Views of earlier runs that are not views any more must not be fused.
     if names is None:
