@@ -12,10 +12,15 @@ to run, so their bytes differ).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -217,3 +222,56 @@ def test_depth_eval_aligns_a_self_calibrated_workspace_or_refuses(finished, stil
     assert r.exit_code == 0, r.output
     mean = json.loads(r.stdout)["mean"]
     assert mean["accuracy"]["1%"] > 0.9, mean  # 0.000 on every view without the alignment
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        with contextlib.suppress(OSError):
+            out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
+    return {
+        p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
+        for p in root.rglob("*")
+        if p.is_file()
+    }
+
+
+def test_nothing_is_written_after_a_depth_run_is_killed(finished, tmp_path):
+    """kill -9 of `mvs depth` while its workers compute: within a second no worker lives, and
+    no file of the workspace changes after that."""
+    ws = _copy(finished, tmp_path)
+    started = time.time_ns()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mvs_cli.cli", "depth", str(ws.root), "--force"]
+        + ["--num-workers", "2"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # until the first new raw map is there
+            if any(p.stat().st_mtime_ns > started for p in ws.root.glob("depth_raw/*.npz")):
+                break
+            time.sleep(0.05)
+        workers = _children(proc.pid)
+        assert workers, "the depth pool should be running"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        time.sleep(1.0)
+        assert not [w for w in workers if _alive(w)]
+        before = _snapshot(ws.root)
+        time.sleep(3.0)
+        assert _snapshot(ws.root) == before
+    finally:
+        proc.kill()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
