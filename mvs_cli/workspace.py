@@ -332,12 +332,29 @@ class Workspace:
                 os.pwrite(fd, me.encode(), 0)
             except OSError as e:  # a full disk: nothing else could be written either
                 raise (storage_error(e, self.lock_path) or e) from None
+            self._remove_stale_temporaries()
             try:
                 yield
             finally:
                 os.ftruncate(fd, 0)
         finally:
             os.close(fd)  # releases the flock
+
+    def _remove_stale_temporaries(self) -> None:
+        """Temporary files and folders of writes that never finished (a process killed with
+        -9, a power cut): with the lock held nobody else is writing them."""
+        import re
+        import shutil
+
+        pattern = re.compile(r"^\..+\.([a-z0-9_]{8}(\.[A-Za-z0-9]+)?(-wal|-shm|-journal)?|old)$")
+        for path in sorted(self.root.rglob(".*"), reverse=True):
+            if path == self.lock_path or not pattern.match(path.name):
+                continue
+            log.warning("removing %s, left by an interrupted write", self.relative(path))
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
 
     # ---- manifest --------------------------------------------------------------------------
     def load_manifest(self) -> dict[str, Any]:

@@ -107,3 +107,23 @@ def test_sigterm_stops_a_command_like_ctrl_c(tmp_path: Path):
     assert proc.returncode == 143, err
     assert err.strip().splitlines() == ["mvs: terminated; finished artifacts are kept"]
     assert not any(p.name.startswith(".mvs-sample-") for p in tmp_path.iterdir())
+
+
+def test_temporaries_of_an_interrupted_write_are_removed_under_the_lock(tmp_path: Path):
+    ws = Workspace(tmp_path / "ws")
+    ws.ensure_writable()
+    (ws.root / "depth").mkdir()
+    left = [
+        ws.root / "depth" / ".view_003.png.npz.k2j4_x9a.tmp",  # atomic_path's
+        ws.root / "fused" / ".volume.npz.ab12cd34.npz",  # with the suffix kept
+        ws.root / ".database.db.zz99yy88.tmp-wal",  # SQLite's side file of one
+        ws.root / ".sparse.q1w2e3r4" / "0" / "images.bin",  # atomic_dir's
+    ]
+    kept = [ws.root / "depth" / "view_003.png.npz", ws.root / ".hidden-by-the-user"]
+    for p in left + kept:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"x")
+    with ws.locked("run"):
+        pass
+    assert [p for p in left if p.exists()] == [] and not (ws.root / ".sparse.q1w2e3r4").exists()
+    assert all(p.exists() for p in kept)
