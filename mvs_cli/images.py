@@ -96,7 +96,14 @@ def _as_text(value: object) -> str | None:
 def read_exif(im: Image.Image) -> tuple[int, ExifCamera]:
     """(EXIF orientation 1..8, camera facts) of an opened image."""
     try:
-        exif = im.getexif()
+        if im.format == "PNG":
+            # PIL's PNG getexif() decodes the whole image to look for an eXIf chunk after the
+            # pixels; one before them (where the PNG spec puts it) is read at open
+            exif = Image.Exif()
+            if im.info.get("exif"):
+                exif.load(im.info["exif"])
+        else:
+            exif = im.getexif()
     except Exception:  # malformed EXIF is common; it must not make the image unreadable
         return 1, ExifCamera()
     orientation = exif.get(_TAG_ORIENTATION, 1)
@@ -331,6 +338,26 @@ def _decode_pil(info: ImageInfo, stored_target: tuple[int, int], gray: bool) -> 
 
 
 _PIL_FIRST = frozenset({".jpg", ".jpeg"})  # reduced-size decoding
+# PNGs this large, shrunk at least this much, are decoded band by band (mvs_cli.pngstream)
+_STREAM_MIN_PIXELS = 4_000_000
+_STREAM_MIN_SHRINK = 4.0
+
+
+def _decode_png_reduced(
+    info: ImageInfo, stored_target: tuple[int, int], gray: bool
+) -> tuple[np.ndarray, bool] | None:
+    """A large PNG decoded straight to ``stored_target`` (memory: the target's width times the
+    image's height, not the whole image); None when not worth it or not handled."""
+    from mvs_cli.pngstream import PngFormatError, read_png_reduced
+
+    stored = info.width_px * info.height_px
+    if stored < _STREAM_MIN_PIXELS or stored < _STREAM_MIN_SHRINK * np.prod(stored_target):
+        return None
+    try:
+        arr = read_png_reduced(info.path, stored_target, gray)
+    except (OSError, PngFormatError) as e:
+        raise UnreadableImageError(info.name, f"cannot be decoded ({e})") from None
+    return None if arr is None else (arr, False)
 
 
 def load_image(info: ImageInfo, max_size_px: int | None = None, gray: bool = True) -> np.ndarray:
@@ -339,8 +366,8 @@ def load_image(info: ImageInfo, max_size_px: int | None = None, gray: bool = Tru
 
     Returns uint8 HxW (gray) or HxWx3 (RGB). 16-bit and float samples keep their full range
     (see :func:`to_uint8`). Raises UnreadableImageError for truncated or corrupt data. JPEGs
-    are decoded at reduced resolution where possible (memory stays bounded); other formats at
-    full size (PNG in one channel when gray is asked for), then downscaled.
+    are decoded at reduced resolution where possible and large PNGs band by band into the
+    reduced size (memory stays bounded); other formats at full size, then downscaled.
     """
     target = (
         (info.width_px, info.height_px)
@@ -353,7 +380,10 @@ def load_image(info: ImageInfo, max_size_px: int | None = None, gray: bool = Tru
     if suffix in _TIFF_SUFFIXES:
         decoded = _decode_tifffile(info)
     elif suffix not in _PIL_FIRST:
-        decoded = _decode_opencv(info, gray)
+        if suffix == ".png":
+            decoded = _decode_png_reduced(info, stored_target, gray)
+        if decoded is None:
+            decoded = _decode_opencv(info, gray)
     arr, bgr = decoded if decoded is not None else (_decode_pil(info, stored_target, gray), False)
     arr = _drop_alpha(arr)
     if (arr.shape[1], arr.shape[0]) != stored_target:
