@@ -95,6 +95,11 @@ class ImageFolderError(UserInputError):
     """The image folder is missing, empty, or holds fewer than two readable images."""
 
 
+class PngFormatError(MvsError):
+    """A PNG's structure or data are damaged (the band reader of large PNGs); the image is
+    then skipped as unreadable."""
+
+
 class UnreadableImageError(MvsError):
     """One image cannot be decoded; the caller skips it with a warning."""
 

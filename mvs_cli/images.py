@@ -348,7 +348,8 @@ def _decode_png_reduced(
 ) -> tuple[np.ndarray, bool] | None:
     """A large PNG decoded straight to ``stored_target`` (memory: the target's width times the
     image's height, not the whole image); None when not worth it or not handled."""
-    from mvs_cli.pngstream import PngFormatError, read_png_reduced
+    from mvs_cli.errors import PngFormatError
+    from mvs_cli.pngstream import read_png_reduced
 
     stored = info.width_px * info.height_px
     if stored < _STREAM_MIN_PIXELS or stored < _STREAM_MIN_SHRINK * np.prod(stored_target):

@@ -20,13 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mvs_cli.errors import PngFormatError
+
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> samples per pixel
 _BAND_BYTES = 4 << 20  # unfiltered bytes per band
-
-
-class PngFormatError(ValueError):
-    """The file is not a PNG this reader handles, or its data are damaged."""
 
 
 def _unfilter_kernel():

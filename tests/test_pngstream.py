@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mvs_cli.pngstream import PngFormatError, read_png_reduced
+from mvs_cli.errors import PngFormatError
+from mvs_cli.pngstream import read_png_reduced
 
 COLOUR_TYPE = {1: 0, 2: 4, 3: 2, 4: 6}  # channels -> PNG colour type
 
