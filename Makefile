@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh
+.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode
 
 setup: $(STAMP)
 
@@ -31,7 +31,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) work *.egg-info
 
-bench: bench-features bench-sfm bench-ba bench-depth bench-mesh
+bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode
 
 bench-features: setup
 	$(BIN)/python benchmarks/bench_features.py
@@ -47,3 +47,6 @@ bench-depth: setup
 
 bench-mesh: setup
 	$(BIN)/python benchmarks/bench_mesh.py
+
+bench-decode: setup
+	$(BIN)/python benchmarks/bench_decode.py

@@ -1,0 +1,163 @@
+"""Memory and time of decoding large PNGs to the feature extractor's size.
+
+``mvs_cli.images.load_image`` (band-by-band PNG decoding straight into the reduced size) against
+decoding the whole image with OpenCV and then downscaling it (what it did before), each in a
+fresh process, on: a 19000 x 19000 PNG of 1 MB (the decompression bomb of the robustness issue;
+over the default pixel limit, so it is given a higher one here), gray and RGB, and an
+8000 x 6000 RGB photo-like PNG. Peak memory is the process's maximum resident set, read in the
+process (VmHWM), minus what it held before the decode (the imports and, for ours, numba's compiled
+kernel, loaded on a tiny PNG first).
+
+Writes the section ``## Image decoding`` of ``BENCHMARKS.md``.
+
+Usage: python benchmarks/bench_decode.py [--out BENCHMARKS.md] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+
+SECTION_TITLE = "## Image decoding"
+TARGET_PX = 2000  # features.max_image_size_px of the default preset
+
+CHILD = r"""
+import json, sys, time
+from pathlib import Path
+import cv2
+import numpy as np
+from mvs_cli.images import _probe, load_image, processing_size
+
+path, how, gray, tiny = Path(sys.argv[1]), sys.argv[2], sys.argv[3] == "gray", Path(sys.argv[4])
+target = int(sys.argv[5])
+def rss_mb():  # VmHWM: this process's peak (ru_maxrss would carry the parent's over exec)
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+if how == "ours":
+    from mvs_cli import images
+    images._STREAM_MIN_PIXELS = 0  # so that the tiny PNG goes through the band reader too
+    load_image(_probe(tiny, tiny.name, 10**10), 16, gray=gray)  # numba's kernel, once
+before = rss_mb()
+t0 = time.perf_counter()
+info = _probe(path, path.name, 10**10)
+if how == "ours":
+    out = load_image(info, target, gray=gray)
+else:
+    flags = cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR
+    whole = cv2.imread(str(path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
+    size = processing_size(info.width_px, info.height_px, target)
+    out = cv2.resize(whole, size, interpolation=cv2.INTER_AREA)
+seconds = time.perf_counter() - t0
+print(json.dumps({"peak_mb": rss_mb() - before, "seconds": seconds, "shape": out.shape}))
+"""
+
+
+def make_images(folder: Path) -> dict[str, Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    out = {}
+    bomb = np.zeros((19000, 19000), np.uint8)
+    bomb[::97] = 200
+    out["bomb gray 19000x19000"] = folder / "bomb_gray.png"
+    cv2.imwrite(str(out["bomb gray 19000x19000"]), bomb, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    out["bomb RGB 19000x19000"] = folder / "bomb_rgb.png"
+    cv2.imwrite(
+        str(out["bomb RGB 19000x19000"]),
+        np.repeat(bomb[..., None], 3, axis=2),
+        [cv2.IMWRITE_PNG_COMPRESSION, 9],
+    )
+    del bomb
+    rng = np.random.default_rng(0)
+    small = rng.integers(0, 256, (600, 800, 3)).astype(np.uint8)
+    photo = cv2.resize(small, (8000, 6000), interpolation=cv2.INTER_CUBIC)
+    photo = np.clip(photo + rng.normal(0, 3, photo.shape), 0, 255).astype(np.uint8)
+    out["photo RGB 8000x6000"] = folder / "photo.png"
+    cv2.imwrite(str(out["photo RGB 8000x6000"]), photo)
+    cv2.imwrite(str(folder / "tiny.png"), small[:32, :32])
+    return out
+
+
+def measure(path: Path, how: str, gray: bool, tiny: Path) -> dict:
+    r = subprocess.run(
+        [sys.executable, "-c", CHILD, str(path), how, "gray" if gray else "rgb", str(tiny)]
+        + [str(TARGET_PX)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=bf.REPO_ROOT / "BENCHMARKS.md")
+    ap.add_argument("--keep", type=Path, help="keep the test images in this folder")
+    args = ap.parse_args()
+    folder = args.keep or Path(tempfile.mkdtemp(prefix="bench-decode-"))
+    try:
+        files = make_images(folder)
+        rows = []
+        for label, path in files.items():
+            size_mb = path.stat().st_size / 1e6
+            for gray in (True, False):
+                whole = measure(path, "whole", gray, folder / "tiny.png")
+                ours = measure(path, "ours", gray, folder / "tiny.png")
+                rows.append(
+                    [
+                        f"{label} ({size_mb:.1f} MB)",
+                        "gray" if gray else "RGB",
+                        f"{whole['peak_mb']:.0f}",
+                        f"{ours['peak_mb']:.0f}",
+                        f"{ours['peak_mb'] / max(whole['peak_mb'], 1):.2f}",
+                        f"{whole['seconds']:.1f}",
+                        f"{ours['seconds']:.1f}",
+                        f"{ours['seconds'] / whole['seconds']:.2f}",
+                    ]
+                )
+                print(rows[-1], flush=True)
+    finally:
+        if args.keep is None:
+            shutil.rmtree(folder, ignore_errors=True)
+    header = [
+        "image (file size)",
+        "decoded as",
+        "whole MB",
+        "ours MB",
+        "memory ours/whole",
+        "whole s",
+        "ours s",
+        "time ours/whole",
+    ]
+    section = "\n".join(
+        [
+            SECTION_TITLE,
+            "",
+            "`python benchmarks/bench_decode.py` — decoding a large PNG to the extractor's size "
+            f"(largest side {TARGET_PX} px): `load_image` (PNGs of 4 Mpx and more, shrunk 4x "
+            "or more, are decoded band by band into the reduced size) against OpenCV decoding "
+            "the whole image, then `cv2.resize`. Peak: the process's maximum resident set "
+            "above what it held before the decode. Each figure from its own fresh process, "
+            "measured in the same run.",
+            "",
+            f"Machine: {bf.machine_info()}.",
+            "",
+            bf.md_table(header, rows),
+            "",
+        ]
+    )
+    bf.write_markdown(args.out, section, SECTION_TITLE)
+
+
+if __name__ == "__main__":
+    main()
