@@ -113,7 +113,7 @@ def bench_stereo(work: Path, scenes: list[str] | None) -> list[PairRow]:
     cfg = load_config()
     rows = []
     for scene in stereo_eval.find_scenes(STEREO, scenes):
-        ours = stereo_eval.evaluate_scene(scene, work / "stereo", cfg, force=True)
+        ours = stereo_eval.score_scene(scene, work / "stereo", cfg, force=True)  # failed: all bad
         s_all, s_nonocc, s_s = sgbm(scene)
         rows.append(
             PairRow(

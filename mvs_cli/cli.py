@@ -406,7 +406,9 @@ def stereo_eval(
     force: bool,
 ) -> None:
     """Orient each pair from its gt_colmap, compute the depth of im0.png with im1.png as its
-    source, and score bad-2.0 (all pixels and non-occluded; missing counts as bad)."""
+    source, and score bad-2.0 (all pixels and non-occluded; missing counts as bad). A pair that
+    fails is reported and counted as all pixels bad, the others are still scored, and the exit
+    status is then 1."""
     import json
 
     from mvs_cli.eval import stereo
@@ -417,6 +419,12 @@ def stereo_eval(
         click.echo(json.dumps([r.to_dict() for r in results], indent=2))
     else:
         click.echo(stereo.format_results(results))
+    failed = [r.scene for r in results if r.error is not None]
+    if failed:
+        click.echo(
+            f"mvs: {len(failed)} of {len(results)} pairs failed: {', '.join(failed)}", err=True
+        )
+        click.get_current_context().exit(1)
 
 
 def _report_fuse(res) -> None:

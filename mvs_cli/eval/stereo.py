@@ -67,12 +67,15 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
 
 @dataclass(frozen=True)
 class StereoResult:
+    """One pair's scores; a pair that failed has ``error`` and counts as all pixels bad."""
+
     scene: str
     bad2_all: float
     bad2_nonocc: float
     completeness: float
     seconds: float
     depth_seconds: float
+    error: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -164,17 +167,31 @@ def evaluate(
     scenes: list[str] | None = None,
     force: bool = False,
 ) -> list[StereoResult]:
-    results = []
-    for scene in find_scenes(dataset_dir, scenes):
+    """Every scene scored in turn (see :func:`score_scene`)."""
+    return [score_scene(scene, work, cfg, force) for scene in find_scenes(dataset_dir, scenes)]
+
+
+def score_scene(scene: Path, work: Path, cfg: PipelineConfig, force: bool = False) -> StereoResult:
+    """:func:`evaluate_scene`, or, when the pair fails, a result with its ``error`` and every
+    pixel bad (logged), so that the pairs after it are still scored."""
+    t0 = time.perf_counter()
+    try:
         r = evaluate_scene(scene, work, cfg, force=force)
-        log.info("%s: bad-2.0 %.3f (non-occluded %.3f)", r.scene, r.bad2_all, r.bad2_nonocc)
-        results.append(r)
-    return results
+    except Exception as e:  # any failure of one pair: reported, and the run goes on
+        why = " ".join(str(e).split()) or type(e).__name__
+        log.error("%s: failed, counted as all pixels bad: %s", scene.name, why)
+        log.debug("%s failed", scene.name, exc_info=True)
+        return StereoResult(scene.name, 1.0, 1.0, 0.0, time.perf_counter() - t0, 0.0, why)
+    log.info("%s: bad-2.0 %.3f (non-occluded %.3f)", r.scene, r.bad2_all, r.bad2_nonocc)
+    return r
 
 
 def format_results(results: list[StereoResult]) -> str:
     rows = [["scene", "bad-2.0 all", "bad-2.0 nonocc", "complete", "depth s", "total s"]]
     for r in results:
+        if r.error is not None:
+            rows.append([r.scene, "1.000", "1.000", "0.000", "-", f"{r.seconds:.1f}"])
+            continue
         rows.append(
             [
                 r.scene,
@@ -196,7 +213,8 @@ def format_results(results: list[StereoResult]) -> str:
                 f"{np.mean([r.seconds for r in results]):.1f}",
             ]
         )
-    return align_columns(rows)
+    failed = [f"{r.scene} FAILED: {r.error}" for r in results if r.error is not None]
+    return "\n".join([align_columns(rows), *failed])
 
 
 # ---- Middlebury 2014 files and scores ------------------------------------------------------
