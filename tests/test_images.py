@@ -164,15 +164,18 @@ def _stored_for(displayed: np.ndarray, orientation: int) -> np.ndarray:
     return {1: displayed, 3: displayed[::-1, ::-1], 6: np.rot90(displayed, 1)}[orientation]
 
 
+_KINDS = ["gray8", "gray16", "rgb8", "rgb16", "rgba16", "grayf32"]
+_ENCODINGS = [
+    (k, f) for k in _KINDS for f in ("png", "tif", "tif-lzw") if (k, f) != ("grayf32", "png")
+]
+
+
 @pytest.mark.parametrize("orientation", [1, 3, 6])
-@pytest.mark.parametrize("fmt", ["png", "tif", "tif-lzw"])
-@pytest.mark.parametrize("kind", ["gray8", "gray16", "rgb8", "rgb16", "rgba16", "grayf32"])
+@pytest.mark.parametrize(("kind", "fmt"), _ENCODINGS)  # PNG has no float samples
 def test_every_depth_and_mode_decodes_to_the_known_image(tmp_path, kind, fmt, orientation):
     import cv2
     import tifffile
 
-    if kind == "grayf32" and fmt == "png":
-        pytest.skip("PNG has no float samples")
     want_rgb = _known_rgb()
     want_gray = cv2.cvtColor(want_rgb, cv2.COLOR_RGB2GRAY)
     shown = want_gray if kind.startswith("gray") else want_rgb
