@@ -399,6 +399,14 @@ class DepthConfig(_Section):
     max_scale_ratio: float = _f(
         2.0, "source views: largest ratio of point depths in the two", "ratio", ge=1
     )
+    min_parallax_px: float = _f(
+        1.0,
+        "a view with no source at min_tri_angle_deg or more takes sources whose points move "
+        "at least this much between the two (narrow baselines)",
+        "px",
+        gt=0,
+        le=1000,
+    )
     depth_margin: float = _f(
         0.25, "depth range: sparse depths' 1-99 percentiles widened by this", "fraction", ge=0
     )

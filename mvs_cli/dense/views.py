@@ -5,6 +5,13 @@ seen under a useful triangulation angle (a few degrees up to about 60) and at a 
 (depth ratio, focal lengths considered). Each shared point adds ``min(angle / best, 1) ** 1.5``
 to the source's score (narrow angles give poor depth, so they count less); the ``num_sources``
 best sources are used.
+
+A view with no such source (an aerial strip, a short stereo rig, a distant facade: every angle
+under ``min_tri_angle_deg``) is not skipped: its sources are then chosen among the views whose
+shared points still move by ``min_parallax_px`` or more between the two images (an angle of
+``min_parallax_px / focal`` radians; below that no depth can be told apart), by the same score,
+and its plan says so (``narrow``). Only a view that no other view sees with any measurable
+parallax is skipped.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ class ViewSettings:
     max_tri_angle_deg: float = 60.0
     best_tri_angle_deg: float = 10.0
     max_scale_ratio: float = 2.0
+    min_parallax_px: float = 1.0
     depth_margin: float = 0.25
     seed_from_points: bool = True
 
@@ -57,6 +65,7 @@ class ViewPlan:
     source_scores: tuple[float, ...]
     depth_range: tuple[float, float]
     seeds_cam: np.ndarray = field(repr=False)  # (N, 3) sparse points in the reference frame
+    narrow: bool = False  # sources under min_tri_angle_deg (no better one): less precise
 
 
 @dataclass(frozen=True)
@@ -132,8 +141,11 @@ def source_scores(
     other: ViewCamera,
     xyz_shared: np.ndarray,
     cfg: ViewSettings,
+    min_angle_deg: float | None = None,
 ) -> float:
-    """Score of ``other`` as a source of ``ref`` from the points both see (0 = unusable)."""
+    """Score of ``other`` as a source of ``ref`` from the points both see (0 = unusable);
+    ``min_angle_deg`` replaces ``cfg.min_tri_angle_deg`` (the narrow-baseline fallback)."""
+    low = cfg.min_tri_angle_deg if min_angle_deg is None else min_angle_deg
     if len(xyz_shared) < cfg.min_source_points:
         return 0.0
     a = xyz_shared - ref.center
@@ -142,7 +154,7 @@ def source_scores(
         np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12
     )
     angle_deg = np.degrees(np.arccos(np.clip(cos, -1, 1)))
-    usable = (angle_deg >= cfg.min_tri_angle_deg) & (angle_deg <= cfg.max_tri_angle_deg)
+    usable = (angle_deg >= low) & (angle_deg <= cfg.max_tri_angle_deg)
     if usable.sum() < cfg.min_source_points:
         return 0.0
     z_ref = _depths(ref, xyz_shared[usable])
@@ -172,25 +184,25 @@ def plan_views(
         ref = cams[image_id]
         if wanted is not None and ref.name not in wanted:
             continue
-        scored = []
+        candidates = []
         for other_id, other in cams.items():
             if other_id == image_id:
                 continue
             shared = sets[image_id] & sets[other_id]
-            if len(shared) < cfg.min_source_points:
-                continue
-            rows = np.fromiter(shared, dtype=np.int64)
-            s = source_scores(ref, other, xyz[rows], cfg)
-            if s > 0:
-                scored.append((s, other.name, other))
-        scored.sort(key=lambda t: (-t[0], t[1]))
-        scored = scored[: cfg.num_sources]
+            if len(shared) >= cfg.min_source_points:
+                candidates.append((other, xyz[np.fromiter(shared, dtype=np.int64)]))
+        scored = _best_sources(ref, candidates, cfg, None)
+        narrow = False
+        if not scored:  # narrow baselines: angles that still give measurable parallax
+            floor_deg = float(np.degrees(cfg.min_parallax_px / ref.K[0, 0]))
+            scored = _best_sources(ref, candidates, cfg, min(floor_deg, cfg.min_tri_angle_deg))
+            narrow = bool(scored)
         if not scored:
             skipped.append(
                 SkippedView(
                     ref.name,
                     f"no source view shares {cfg.min_source_points} or more sparse points "
-                    f"seen at {cfg.min_tri_angle_deg:g}-{cfg.max_tri_angle_deg:g} deg",
+                    f"that move {cfg.min_parallax_px:g} px or more between the two",
                 )
             )
             continue
@@ -207,6 +219,23 @@ def plan_views(
                 tuple(round(s, 3) for s, _, _ in scored),
                 rng,
                 seeds.astype(np.float64),
+                narrow,
             )
         )
     return plans, skipped
+
+
+def _best_sources(
+    ref: ViewCamera,
+    candidates: list[tuple[ViewCamera, np.ndarray]],
+    cfg: ViewSettings,
+    min_angle_deg: float | None,
+) -> list[tuple[float, str, ViewCamera]]:
+    """The ``num_sources`` best (score, name, view) among ``candidates`` (view, shared points)."""
+    scored = []
+    for other, xyz_shared in candidates:
+        s = source_scores(ref, other, xyz_shared, cfg, min_angle_deg)
+        if s > 0:
+            scored.append((s, other.name, other))
+    scored.sort(key=lambda t: (-t[0], t[1]))
+    return scored[: cfg.num_sources]

@@ -11,6 +11,7 @@ z forward).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -95,6 +96,8 @@ class RigSpec:
         jitter_target: Random offset of each view's look-at point, world units (uniform, +-).
         jitter_roll_deg: Random roll about each view's optical axis, degrees (uniform, +-).
         jitter_azimuth_deg: Random change of each view's azimuth, degrees (uniform, +-).
+        azimuth_span_deg: The arc the views are spread over, ``span * i / num_views`` from the
+            first (360: a whole ring).
     """
 
     num_views: int
@@ -109,6 +112,7 @@ class RigSpec:
     jitter_target: float = 0.05
     jitter_roll_deg: float = 2.0
     jitter_azimuth_deg: float = 2.0
+    azimuth_span_deg: float = 360.0
 
     def intrinsics(self) -> FloatArray:
         """The 3x3 camera matrix ``K`` (pixels), COLMAP's pixel convention."""
@@ -241,7 +245,34 @@ def _scene_plane_box() -> SceneSpec:
     )
 
 
-_SCENES = {"still_life": _scene_still_life, "plane_box": _scene_plane_box}
+def _scene_narrow() -> SceneSpec:
+    """plane_box seen from four views 0.5 deg apart on an arc (triangulation angles 0.5-1.5
+    deg): a short stereo rig or a distant facade."""
+    box = _scene_plane_box()
+    return dataclasses.replace(
+        box,
+        name="narrow",
+        description="the plane_box scene from 4 views 0.5 deg apart (narrow baselines); 640x480",
+        rig=RigSpec(
+            num_views=4,
+            distance=3.2,
+            elevations_deg=(35.0,),
+            target=(0.0, 0.0, 0.2),
+            azimuth_start_deg=30.0,
+            azimuth_span_deg=2.0,
+            jitter_distance=0.0,
+            jitter_target=0.0,
+            jitter_roll_deg=1.0,
+            jitter_azimuth_deg=0.0,
+        ),
+    )
+
+
+_SCENES = {
+    "still_life": _scene_still_life,
+    "plane_box": _scene_plane_box,
+    "narrow": _scene_narrow,
+}
 
 
 def scene_names() -> list[str]:
@@ -328,7 +359,9 @@ def camera_poses(spec: SceneSpec) -> list[tuple[FloatArray, FloatArray]]:
     for i in range(rig.num_views):
         j = rng.uniform(-1.0, 1.0, size=6)
         az = np.deg2rad(
-            rig.azimuth_start_deg + 360.0 * i / rig.num_views + rig.jitter_azimuth_deg * j[0]
+            rig.azimuth_start_deg
+            + rig.azimuth_span_deg * i / rig.num_views
+            + rig.jitter_azimuth_deg * j[0]
         )
         el = np.deg2rad(rig.elevations_deg[i % len(rig.elevations_deg)])
         dist = rig.distance * (1.0 + rig.jitter_distance * j[1])

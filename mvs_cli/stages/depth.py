@@ -274,6 +274,15 @@ def action(ctx: Context) -> Outcome:
         skipped = [s for s in skipped if s.name in wanted]
     for s in skipped:
         log.warning("depth: %s skipped: %s", s.name, s.reason)
+    for p in plans:
+        if p.narrow:
+            log.warning(
+                "depth: %s: no source sees its points at %g deg or more (a narrow baseline); "
+                "using the %d best at smaller angles: its depths are less precise",
+                p.ref.name,
+                cfg.min_tri_angle_deg,
+                len(p.sources),
+            )
     if not plans:
         reason = skipped[0].reason if skipped else "the model has no registered image"
         raise NoDepthViewsError(
@@ -357,6 +366,8 @@ def action(ctx: Context) -> Outcome:
         "computed": len(computed),
         "mean_valid_fraction": round(float(np.mean(valid)), 4),
     }
+    if any(p.narrow for p in plans):
+        counts["narrow_baseline_views"] = sum(p.narrow for p in plans)
     if computed:  # throughput of pass 1 on all cores, not one worker's time
         mpix = sum(p.ref.width_px * p.ref.height_px / 1e6 for p in computed)
         counts["s_per_view"] = round(pass1_s / len(computed), 2)
