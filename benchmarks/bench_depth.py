@@ -13,10 +13,13 @@ multi-view scenes with ground-truth cameras.
    ``middlebury_mview_templeSparseRing`` (no depth ground truth: valid fraction only); seconds
    per view (throughput of the depth stage on all cores) and per megapixel; plus one view of
    the sample scene alone (all cores on one view) for the 640x480, 5-source time.
+3. Narrow baselines: the sample scene ``narrow`` (four views 0.5 deg apart: triangulation
+   angles 0.5-1.5 deg) on its true cameras: every view must get a depth map; within 2 %.
 
 Targets (PASS/FAIL; exit 1 when one fails): mean bad-2.0 (all pixels) over the pairs at most
 0.7 x SGBM's; sample scene >= 90 % of the estimated pixels within 1 % at completeness >= 80 %;
-one 640x480 view with 5 sources in under 10 s.
+one 640x480 view with 5 sources in under 10 s; narrow: a map for every view and >= 80 % of the
+pixels within 2 %.
 
 Writes the section ``## Depth maps`` of ``BENCHMARKS.md``.
 
@@ -68,7 +71,7 @@ class Part:
     key: str
 
 
-PARTS = [Part("stereo"), Part("sample"), Part("temple")]
+PARTS = [Part("stereo"), Part("sample"), Part("temple"), Part("narrow")]
 
 
 @dataclass
@@ -143,6 +146,7 @@ class MultiRow:
     views: int
     size: str
     within_1: float | None
+    within_2: float | None
     accuracy_1: float | None
     completeness: float | None
     valid: float
@@ -174,6 +178,7 @@ def bench_multi(name: str, ws: Workspace, cfg, gt_depth: Path | None) -> MultiRo
         None,
         None,
         None,
+        None,
         c["mean_valid_fraction"],
         c["s_per_view"],
         c["s_per_view_mpix"],
@@ -181,6 +186,7 @@ def bench_multi(name: str, ws: Workspace, cfg, gt_depth: Path | None) -> MultiRo
     if gt_depth is not None:
         m = summarise(evaluate_workspace(ws, gt_depth))
         row.within_1 = m["within"]["1%"]
+        row.within_2 = m["within"]["2%"]
         row.accuracy_1 = m["accuracy"]["1%"]
         row.completeness = m["completeness"]
     return row
@@ -314,12 +320,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             if "temple" in parts and TEMPLE.is_dir():
                 ws, cfg = _oriented(TEMPLE, TEMPLE / "gt_colmap", work / "temple_ws")
                 multi.append(bench_multi("temple", ws, cfg, None))
+            if "narrow" in parts:
+                scene = write_scene("narrow", work / "narrow_scene")
+                ws, cfg = _oriented(
+                    scene.out_dir / "images", scene.out_dir / "gt" / "sparse", work / "narrow_ws"
+                )
+                row = bench_multi("narrow (0.5-1.5 deg)", ws, cfg, scene.out_dir / "gt" / "depth")
+                multi.append(row)
+                every = row.views == scene.num_views
+                verdicts.append(
+                    (
+                        "narrow: a map for every view, >= 80 % within 2 %",
+                        f"{row.views}/{scene.num_views} views, {row.within_2:.3f}",
+                        every and row.within_2 >= 0.8,
+                    )
+                )
             if multi:
                 header = [
                     "dataset",
                     "views",
                     "size",
                     "within 1 %",
+                    "within 2 %",
                     "accuracy 1 %",
                     "completeness",
                     "valid px",
@@ -332,6 +354,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         str(r.views),
                         r.size,
                         _f(r.within_1),
+                        _f(r.within_2),
                         _f(r.accuracy_1),
                         _f(r.completeness),
                         _f(r.valid),

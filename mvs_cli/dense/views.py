@@ -10,7 +10,8 @@ A view with no such source (an aerial strip, a short stereo rig, a distant facad
 under ``min_tri_angle_deg``) is not skipped: its sources are then chosen among the views whose
 shared points still move by ``min_parallax_px`` or more between the two images (an angle of
 ``min_parallax_px / focal`` radians; below that no depth can be told apart), by the same score,
-and its plan says so (``narrow``). Only a view that no other view sees with any measurable
+and its plan says so (``narrow``); its depth range reaches out to where that parallax is lost
+(:func:`_measurable_far_bound`). Only a view that no other view sees with any measurable
 parallax is skipped.
 """
 
@@ -210,6 +211,8 @@ def plan_views(
         if rng is None:
             skipped.append(SkippedView(ref.name, "no sparse point lies in front of it"))
             continue
+        if narrow:
+            rng = _measurable_far_bound(ref, [o for _, _, o in scored], rng, cfg)
         R, t = ref.cam_from_world[:, :3], ref.cam_from_world[:, 3]
         seeds = xyz[seen[image_id]] @ R.T + t if cfg.seed_from_points else np.zeros((0, 3))
         plans.append(
@@ -223,6 +226,23 @@ def plan_views(
             )
         )
     return plans, skipped
+
+
+_MAX_FAR_EXTENSION = 10.0  # a narrow view's far bound: at most this times the sparse points'
+
+
+def _measurable_far_bound(
+    ref: ViewCamera, sources: list[ViewCamera], rng: tuple[float, float], cfg: ViewSettings
+) -> tuple[float, float]:
+    """A narrow-baseline view's depth range, its far end moved out to the depth where its
+    widest source's parallax falls to ``min_parallax_px`` (f * baseline / parallax): SfM keeps
+    no point under its own least triangulation angle, so on narrow baselines the sparse points
+    stop well short of the far surfaces and their range would clip them. PatchMatch samples
+    inverse depth, so the longer range costs little."""
+    baseline = max(float(np.linalg.norm(s.center - ref.center)) for s in sources)
+    far = ref.K[0, 0] * baseline / cfg.min_parallax_px
+    lo, hi = rng
+    return lo, max(hi, min(far, _MAX_FAR_EXTENSION * hi))
 
 
 def _best_sources(
