@@ -59,3 +59,18 @@ def test_wide_baselines_are_not_narrow_and_no_parallax_is_skipped():
     )
     assert plans == [] and len(skipped) == 4
     assert "move 100 px or more" in skipped[0].reason
+
+
+def test_a_narrow_views_depth_range_reaches_where_parallax_is_lost():
+    """The arc's points lie at depths 2.6-3.8; SfM would keep no point farther off on so
+    narrow a baseline, so the far bound comes from the parallax: f * baseline / 1 px, at most
+    10x the points' far end."""
+    narrow, _ = plan_views(_arc_model([0.0, 0.5, 1.0, 1.5]), ViewSettings(num_sources=3))
+    wide, _ = plan_views(_arc_model([0.0, 10.0, 20.0]), ViewSettings(num_sources=3))
+    lo_w, hi_w = wide[0].depth_range
+    assert hi_w < 5.0  # the sparse points' range, widened by its 25 % margin
+    lo_n, hi_n = narrow[0].depth_range
+    assert lo_n == lo_w
+    baseline = 2 * 3.2 * np.sin(np.radians(1.5) / 2)  # to the widest source, 1.5 deg away
+    assert np.isclose(hi_n, min(704.0 * baseline / 1.0, 10 * hi_w))
+    assert hi_n > 5 * hi_w
