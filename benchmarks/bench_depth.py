@@ -275,6 +275,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     ]
                 )
                 print(bf.text_table(header, table))
+                held = [r for r in rows if r.scene not in stereo_eval.TUNED_ON]
+                held_ratio = float(
+                    np.mean([r.ours_all for r in held]) / np.mean([r.sgbm_all for r in held])
+                )
                 ratio = m["ours_all"] / m["sgbm_all"]
                 verdicts.append(
                     (
@@ -283,6 +287,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                         ratio <= 0.7,
                     )
                 )
+                if held:
+                    verdicts.append(
+                        (
+                            "held-out pairs (not in two_view_config's fold): <= 0.65 x SGBM's",
+                            f"{len(held)} pairs: x{held_ratio:.2f}",
+                            held_ratio <= 0.65,
+                        )
+                    )
                 sections += [
                     "### Middlebury 2014 pairs (bad-2.0, missing counted bad)",
                     "",
@@ -291,7 +303,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     '"ours s" is the whole `depth` stage for the pair (both views, PatchMatch '
                     "and filtering, worker start-up); the first pair's includes loading or "
                     "compiling the numba kernels. Two-view settings: "
-                    "`mvs_cli/eval/stereo.py: two_view_config`, the same for every pair.",
+                    "`mvs_cli/eval/stereo.py: two_view_config`, the same for every pair, "
+                    "chosen on fold A of `benchmarks/cv_stereo.py` (`stereo.TUNED_ON`): "
+                    "the pairs outside it are the held-out evidence.",
                     "",
                 ]
             elif "stereo" in parts:

@@ -145,10 +145,12 @@ def test_middlebury_pair_beats_a_bound(tmp_path: Path):
     from mvs_cli.eval import stereo
 
     data = dataset("middlebury_stereo_2014_trainingQ")
-    (result,) = stereo.evaluate(data, tmp_path, load_config(), scenes=["Adirondack"])
-    # OpenCV's StereoSGBM gives 0.224 / 0.158 here (missing counted bad); we gave 0.09.
+    # a pair of fold B: the two-view settings were not chosen on it (stereo.TUNED_ON)
+    assert "Motorcycle" not in stereo.TUNED_ON
+    (result,) = stereo.evaluate(data, tmp_path, load_config(), scenes=["Motorcycle"])
+    # OpenCV's StereoSGBM gives 0.215 / 0.128 here (missing counted bad); we gave 0.110.
     assert result.bad2_all < 0.15, result
-    assert result.bad2_nonocc < 0.12, result
+    assert result.bad2_nonocc < 0.10, result
 
 
 def test_fuse_engine_colmap_agrees_with_our_fusion(dense_copy: Workspace):

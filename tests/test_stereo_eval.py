@@ -25,7 +25,7 @@ def _dataset(root: Path, names: list[str]) -> Path:
 def test_a_failing_pair_is_reported_and_the_others_scored(tmp_path: Path, monkeypatch):
     data = _dataset(tmp_path / "data", ["Alpha", "Beta", "Gamma"])
 
-    def fake(scene: Path, work: Path, cfg, force: bool = False) -> stereo.StereoResult:
+    def fake(scene: Path, work: Path, cfg, force=False, two_view=None) -> stereo.StereoResult:
         if scene.name == "Beta":
             raise NoDepthViewsError("no view of Beta can get a depth map (narrow baseline)")
         return stereo.StereoResult(scene.name, 0.1, 0.05, 0.9, 1.0, 0.5)

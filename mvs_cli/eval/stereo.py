@@ -36,6 +36,18 @@ from mvs_cli.workspace import Workspace
 log = logging.getLogger(__name__)
 
 REQUIRED = ("im0.png", "im1.png", "calib.txt", "disp0GT.pfm", "gt_colmap")
+# The pairs two_view_config was chosen on (fold A of benchmarks/cv_stereo.py): a figure on
+# them is not evidence for it.
+TUNED_ON = (
+    "Adirondack",
+    "Jadeplant",
+    "MotorcycleE",
+    "PianoL",
+    "Playroom",
+    "PlaytableP",
+    "Shelves",
+    "Vintage",
+)
 
 
 def two_view_config(cfg: DepthConfig) -> DepthConfig:
@@ -44,10 +56,13 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
     One source, so the cost is that source's and the geometric filter is the left-right check
     with it, at 2 px and without the multi-view depth tolerance (a stereo pair's depth error
     grows with depth squared). With a single view to match, wide textureless areas decide the
-    score: one more pyramid level, a wider window (13 px, still 25 samples) and sharper
-    bilateral weights (chosen on Adirondack, then fixed for all 15 pairs). The pixels the
-    left-right check rejects are filled from their farther row neighbour (mostly occlusions,
-    which see the background), with confidence 0.
+    score: one more pyramid level, an 11 px window sampled every 2 px, and sharper bilateral
+    weights. These were chosen by ``benchmarks/cv_stereo.py`` on fold A of the Middlebury 2014
+    Q pairs (Adirondack, Jadeplant, MotorcycleE, PianoL, Playroom, PlaytableP, Shelves,
+    Vintage); fold B (ArtL, Motorcycle, Piano, Pipes, Playtable, Recycle, Teddy) is held out,
+    and tests score only its pairs. The pixels the left-right check rejects are filled from
+    their farther row neighbour (mostly occlusions, which see the background), with
+    confidence 0.
     """
     return dataclasses.replace(
         cfg,
@@ -58,8 +73,8 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
         geom_max_rel_depth=0.1,
         max_cost=2.0,
         num_levels=3,
-        window_radius_px=6,
-        window_step_px=3,
+        window_radius_px=5,
+        window_step_px=2,
         sigma_color=0.1,
         fill_holes=True,
     )
@@ -117,8 +132,14 @@ def _image_folder(scene: Path, ws_root: Path) -> Path:
 
 
 def evaluate_scene(
-    scene: Path, work: Path, cfg: PipelineConfig, force: bool = False
+    scene: Path,
+    work: Path,
+    cfg: PipelineConfig,
+    force: bool = False,
+    two_view: dict[str, Any] | None = None,
 ) -> StereoResult:
+    """Score one pair; ``two_view`` changes settings of :func:`two_view_config` (the
+    cross-validation of ``benchmarks/cv_stereo.py``)."""
     t0 = time.perf_counter()
     ws = Workspace(Path(work) / scene.name)
     ws.ensure_writable()
@@ -126,7 +147,7 @@ def evaluate_scene(
     cfg = dataclasses.replace(
         cfg,
         features=dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE),
-        depth=two_view_config(cfg.depth),
+        depth=dataclasses.replace(two_view_config(cfg.depth), **(two_view or {})),
     )
     params = {"sfm": {"known_poses": scene / "gt_colmap"}}
     run_pipeline(ws, cfg, images, until="undistort", force=force, params=params)
@@ -171,12 +192,18 @@ def evaluate(
     return [score_scene(scene, work, cfg, force) for scene in find_scenes(dataset_dir, scenes)]
 
 
-def score_scene(scene: Path, work: Path, cfg: PipelineConfig, force: bool = False) -> StereoResult:
+def score_scene(
+    scene: Path,
+    work: Path,
+    cfg: PipelineConfig,
+    force: bool = False,
+    two_view: dict[str, Any] | None = None,
+) -> StereoResult:
     """:func:`evaluate_scene`, or, when the pair fails, a result with its ``error`` and every
     pixel bad (logged), so that the pairs after it are still scored."""
     t0 = time.perf_counter()
     try:
-        r = evaluate_scene(scene, work, cfg, force=force)
+        r = evaluate_scene(scene, work, cfg, force=force, two_view=two_view)
     except Exception as e:  # any failure of one pair: reported, and the run goes on
         why = " ".join(str(e).split()) or type(e).__name__
         log.error("%s: failed, counted as all pixels bad: %s", scene.name, why)
