@@ -174,8 +174,21 @@ def test_consistency_counts_agreeing_sources():
     count = consistent_views(ref_view, good, 1.0, 0.01)
     inner = count[10:-10, 10:-10]
     assert (inner == 2).mean() > 0.95
-    bad = [DepthMap("src", d * 1.05, K, P) for d, P in zip(z_srcs, P_srcs, strict=True)]
+    # 10 % off moves the points 2 px or more in these sources (8 deg away, f = 150 px)
+    bad = [DepthMap("src", d * 1.10, K, P) for d, P in zip(z_srcs, P_srcs, strict=True)]
     assert consistent_views(ref_view, bad, 1.0, 0.01).max() == 0
+
+
+def test_consistency_asks_no_finer_depth_than_a_source_can_measure():
+    """Sources 0.7 deg away (baseline 0.05 at depth 4, f = 150 px) move a point about 0.2 px
+    for a 10 % change of depth: they cannot contradict a depth 10 % off, while sources 8 deg
+    away do (it moves the point 2 px there)."""
+    for baseline, agreeing in ((0.05, 2), (0.6, 0)):
+        _, z, _, _, P_ref, P_srcs = _two_views("plane", baseline)
+        ref_view = DepthMap("ref", z, K, P_ref)
+        off = [DepthMap("s", render(P, "plane")[1] * 1.10, K, P) for P in P_srcs]
+        inner = consistent_views(ref_view, off, 1.0, 0.01)[10:-10, 10:-10]
+        assert (inner == agreeing).mean() > 0.95, baseline
 
 
 def test_small_regions_are_removed_and_large_ones_kept():

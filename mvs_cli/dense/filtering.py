@@ -3,8 +3,11 @@
 Geometric consistency (forward-backward reprojection, as in COLMAP's and ACMM's filters): a
 pixel's 3D point is projected into a source view, the source's depth there is back-projected
 and projected again into the reference; the source agrees when the round trip lands within
-``max_error_px`` of the pixel and the depths differ by less than ``max_rel_depth``. With a
-single source (a stereo pair) this is the left-right check.
+``max_error_px`` of the pixel and the depths differ by less than ``max_rel_depth``, or, where
+the source cannot measure depth that finely, by less than the depth change that moves the
+point ``max_error_px`` in the source (narrow baselines: a source 1 deg away at 700 px focal
+cannot tell depths 1 % apart). With a single source (a stereo pair) this is the left-right
+check.
 """
 
 from __future__ import annotations
@@ -57,10 +60,17 @@ def consistent_views(
         # The source's own point at that spot: its ray through (us, vs) at its depth.
         Xs = backproject(src.K, src.cam_from_world, us, vs, ds)
         ub, vb, zb = _project(Xs, ref.K, ref.cam_from_world)
-        with np.errstate(invalid="ignore"):
+        # what the source can resolve: the relative depth change that moves the point
+        # max_error_px in it
+        step = 1e-3
+        Xf = backproject(ref.K, ref.cam_from_world, u0, v0, d0 * (1 + step))
+        uf, vf, _ = _project(Xf, src.K, src.cam_from_world)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            px_per_rel = np.hypot(uf - us, vf - vs) / step
+            resolvable = np.where(px_per_rel > 0, max_error_px / px_per_rel, np.inf)
             err = np.hypot(ub - u0, vb - v0)
             rel = np.abs(zb - d0) / d0
-            agree = inside & (err <= max_error_px) & (rel <= max_rel_depth)
+            agree = inside & (err <= max_error_px) & (rel <= np.maximum(max_rel_depth, resolvable))
         count[valid] += agree
     return count
 
