@@ -15,11 +15,15 @@ multi-view scenes with ground-truth cameras.
    the sample scene alone (all cores on one view) for the 640x480, 5-source time.
 3. Narrow baselines: the sample scene ``narrow`` (four views 0.5 deg apart: triangulation
    angles 0.5-1.5 deg) on its true cameras: every view must get a depth map; within 2 %.
+4. Speed at realistic sizes: one view of ``strecha_fountain-P11`` (on its true cameras, 5
+   sources, the default depth settings) undistorted to 640, 1000 and 2000 px on its largest
+   side, PatchMatch alone on all cores in this process: seconds, seconds per megapixel, and
+   the share of each phase (``patchmatch(..., timings=)``).
 
 Targets (PASS/FAIL; exit 1 when one fails): mean bad-2.0 (all pixels) over the pairs at most
 0.7 x SGBM's; sample scene >= 90 % of the estimated pixels within 1 % at completeness >= 80 %;
 one 640x480 view with 5 sources in under 10 s; narrow: a map for every view and >= 80 % of the
-pixels within 2 %.
+pixels within 2 %; speed: seconds per megapixel at 2000 px no worse than at 640 px.
 
 Writes the section ``## Depth maps`` of ``BENCHMARKS.md``.
 
@@ -71,7 +75,11 @@ class Part:
     key: str
 
 
-PARTS = [Part("stereo"), Part("sample"), Part("temple"), Part("narrow")]
+PARTS = [Part("stereo"), Part("sample"), Part("temple"), Part("narrow"), Part("speed")]
+FOUNTAIN = DATASETS / "strecha_fountain-P11"
+SPEED_SIZES = (640, 1000, 2000)
+SPEED_VIEW = "0005.jpg"
+PHASES = ("pyramid", "weights", "initialise", "upsample", "select_views", "sweep")
 
 
 @dataclass
@@ -199,6 +207,46 @@ def one_view_seconds(ws: Workspace, cfg) -> float:
     t0 = time.perf_counter()
     depth.run(ws, plan_cfg, force=True, names=[name])
     return time.perf_counter() - t0
+
+
+def bench_speed(work: Path) -> list[list[str]]:
+    """One fountain view at each of SPEED_SIZES: [size, MP, s, s/MP, phase shares...]."""
+    from mvs_cli.dense.patchmatch import patchmatch, relative_poses
+    from mvs_cli.dense.views import plan_views
+    from mvs_cli.stages.depth import patchmatch_params, view_settings
+
+    ws, cfg = _oriented(FOUNTAIN / "images", FOUNTAIN / "gt_colmap", work / "fountain_ws")
+    rows = []
+    for size in SPEED_SIZES:
+        cfg = dataclasses.replace(
+            cfg, undistort=dataclasses.replace(cfg.undistort, max_image_size_px=size)
+        )
+        run_pipeline(ws, cfg, start="undistort", until="undistort")
+        plans, _ = plan_views(ws.load_dense_model("bench"), view_settings(cfg.depth))
+        plan = next(p for p in plans if p.ref.name == SPEED_VIEW)
+        ref = ws.load_undistorted_gray(plan.ref.name)
+        srcs = [ws.load_undistorted_gray(s.name) for s in plan.sources]
+        poses = relative_poses(plan.ref.cam_from_world, [s.cam_from_world for s in plan.sources])
+        args = (ref, plan.ref.K, srcs, [s.K for s in plan.sources], poses, plan.depth_range)
+        patchmatch(*args, patchmatch_params(cfg.depth))  # kernels compiled or loaded once
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        patchmatch(*args, patchmatch_params(cfg.depth), plan.seeds_cam, timings=timings)
+        seconds = time.perf_counter() - t0
+        mpix = ref.shape[0] * ref.shape[1] / 1e6
+        shares = [f"{100 * timings.get(k, 0.0) / seconds:.0f} %" for k in PHASES]
+        rows.append(
+            [
+                f"{ref.shape[1]}x{ref.shape[0]}",
+                f"{mpix:.2f}",
+                str(len(srcs)),
+                f"{seconds:.1f}",
+                f"{seconds / mpix:.1f}",
+                *shares,
+            ]
+        )
+        log.info("fountain %s: %.1f s, %.1f s/MP", rows[-1][0], seconds, seconds / mpix)
+    return rows
 
 
 def _f(x: float | None, digits: int = 3) -> str:
@@ -390,6 +438,30 @@ def main(argv: Sequence[str] | None = None) -> int:
                         f"{one_view:.1f} s.",
                         "",
                     ]
+            if "speed" in parts and FOUNTAIN.is_dir():
+                rows = bench_speed(work)
+                header = ["size", "MP", "sources", "s", "s / MP", *PHASES]
+                print(bf.text_table(header, rows))
+                per_mp = {int(r[0].split("x")[0]): float(r[4]) for r in rows}
+                small, large = per_mp[min(per_mp)], per_mp[max(per_mp)]
+                verdicts.append(
+                    (
+                        "speed: s / MP at 2000 px <= at 640 px",
+                        f"{large:.1f} vs {small:.1f} (x{large / small:.2f})",
+                        large <= small,
+                    )
+                )
+                sections += [
+                    "### One view at realistic sizes (fountain-P11, PatchMatch alone)",
+                    "",
+                    f"View {SPEED_VIEW}, the default depth settings, all cores on the one "
+                    "view, measured in the same run; the phases' shares of its time.",
+                    "",
+                    bf.md_table(header, rows),
+                    "",
+                ]
+            elif "speed" in parts:
+                log.warning("skipping speed: %s is absent", FOUNTAIN)
     finally:
         if args.keep is None:
             shutil.rmtree(work, ignore_errors=True)

@@ -698,6 +698,7 @@ def patchmatch(
     depth_range: tuple[float, float],
     params: PatchMatchParams,
     seeds_cam: np.ndarray | None = None,
+    timings: dict[str, float] | None = None,
 ) -> PatchMatchResult:
     """Run PatchMatch for one reference view, coarse to fine.
 
@@ -709,7 +710,12 @@ def patchmatch(
     The coarsest level starts from random planes and scores every candidate on the ``top_k``
     best of all sources; each finer level starts from the planes of the level above and, with
     ``view_selection``, scores candidates on the ``top_k`` sources that fit each pixel best.
+
+    ``timings``, when given, gets the wall seconds of each phase added to it (``pyramid``,
+    ``weights`` (bilateral weights and level set-up), ``initialise``, ``upsample``,
+    ``select_views``, ``sweep``), for ``make bench-depth``.
     """
+    clock = _PhaseClock(timings)
     use_threading_layer()
     if not srcs:
         raise ValueError("patchmatch needs at least one source view")
@@ -721,6 +727,7 @@ def patchmatch(
     levels = max(1, int(params.num_levels))
     ref_pyr = _pyramid(ref, levels)
     src_pyr = [_pyramid(s, levels) for s in srcs]
+    clock.lap("pyramid")
     top_k = int(min(params.top_k, len(srcs)))
     seed = int(params.seed)
     areas, area_len = propagation_areas()
@@ -740,15 +747,19 @@ def patchmatch(
         level = _Level(r, K_l, srcs_l, Ks_l, poses, params)
         cost = np.zeros((H, W), np.float32)
         views = np.zeros((H, W), np.uint32)
+        clock.lap("weights")
         if depth is None:
             depth = _rasterise_seeds(seeds_cam, K_l, (H, W))
             seeded = depth > 0
             normal = np.zeros((H, W, 3), np.float32)
             initialise(depth, normal, cost, seeded, *level.common, dmin, dmax, top_k, seed)
+            clock.lap("initialise")
             iterations, n_refine = params.coarse_iterations, params.coarse_refinements
         else:
             depth, normal = upsample_planes(depth, normal, K_prev, K_l, (H, W), (dmin, dmax))
+            clock.lap("upsample")
             select_views(depth, normal, cost, views, *level.common, top_k)
+            clock.lap("select_views")
             if not params.view_selection:
                 views[:] = 0
             iterations, n_refine = params.fine_iterations, params.fine_refinements
@@ -774,5 +785,23 @@ def patchmatch(
                     seed,
                 )
             step += 1
+        clock.lap("sweep")
         K_prev = K_l
     return PatchMatchResult(depth, normal, cost)
+
+
+class _PhaseClock:
+    """Adds the seconds since the last lap to ``timings[name]`` (nothing when it is None)."""
+
+    def __init__(self, timings: dict[str, float] | None):
+        import time
+
+        self._timings, self._now = timings, time.perf_counter
+        self._last = self._now()
+
+    def lap(self, name: str) -> None:
+        if self._timings is None:
+            return
+        now = self._now()
+        self._timings[name] = self._timings.get(name, 0.0) + now - self._last
+        self._last = now
