@@ -8,18 +8,23 @@
 3. peak memory of ``fuse`` (a fresh process per run, its ``ru_maxrss``) on the ground-truth
    depth maps of the first 5, 10 and 20 views, at one voxel size and region;
 4. the same chain on ``middlebury_mview_templeSparseRing`` and ``strecha_fountain-P11``
-   (images at 1000 px, undistorted at 640 px): vertices, faces and times (no ground-truth mesh).
+   (images at 1000 px, undistorted at 640 px): vertices, faces and times (no ground-truth mesh);
+5. ``templeSparseRing`` and ``dinoSparseRing`` on their true cameras (``sfm --known-poses``,
+   undistorted at 640 px): the share of the mesh's area (faces by their centroid) inside the
+   object's bounding box from the dataset's ``README.txt`` grown by 5 % of its size on every
+   side; the rest is backdrop and shadow made into surface.
 
 Scores: F-score at tau = 0.5 % and 1 % of the diagonal of the visible ground truth's bounding
 box, accuracy and completeness (means, % of the diagonal), completeness only where the true
 cameras see. Targets (PASS/FAIL; exit 1 when one fails): ground-truth depth F@0.5 % >= 0.97;
-ours F@1 % >= 0.90 and accuracy <= 1 % of the diagonal.
+ours F@1 % >= 0.90 and accuracy <= 1 % of the diagonal; temple and dino: >= 98 % of the mesh
+area inside the grown box.
 
 Writes the section ``## Fusion and meshing`` of ``BENCHMARKS.md``.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_mesh.py [--parts gt,ours,memory,temple,fountain]
+    .venv/bin/python benchmarks/bench_mesh.py [--parts gt,ours,memory,temple,fountain,inside]
         [--out BENCHMARKS.md] [--keep DIR]
 """
 
@@ -36,6 +41,8 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from mvs_cli.config import CameraMode, load_config
 from mvs_cli.eval.ground_truth import write_ground_truth_views
@@ -61,7 +68,15 @@ class Part:
     key: str
 
 
-PARTS = [Part("gt"), Part("ours"), Part("memory"), Part("temple"), Part("fountain")]
+PARTS = [
+    Part("gt"),
+    Part("ours"),
+    Part("memory"),
+    Part("temple"),
+    Part("fountain"),
+    Part("inside"),
+]
+DINO = DATASETS / "middlebury_mview_dinoSparseRing"
 
 
 @dataclass
@@ -127,6 +142,37 @@ def bench_real(name: str, images: Path, work: Path) -> Row:
     return Row(name, None, None, None, None, counts["vertices"], counts["faces"], times)
 
 
+def readme_box(folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The object's bounding box from a Middlebury multi-view README.txt: two "(x y z)" lines."""
+    import re
+
+    text = (folder / "README.txt").read_text()
+    corners = re.findall(r"\(\s*(-?[\d.]+)\s+(-?[\d.]+)\s+(-?[\d.]+)\s*\)", text)
+    lo, hi = (np.array([float(v) for v in c]) for c in corners[:2])
+    return np.minimum(lo, hi), np.maximum(lo, hi)
+
+
+def bench_inside(name: str, folder: Path, work: Path) -> tuple[str, int, float, float]:
+    """(name, faces, % of the mesh area inside the grown box, mesh seconds)."""
+    import trimesh
+
+    cfg = load_config(overrides={"undistort": {"max_image_size_px": 640}})
+    cfg = dataclasses.replace(
+        cfg, features=dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE)
+    )
+    ws = Workspace(work / f"{name}_true_ws")
+    params = {"sfm": {"known_poses": folder / "gt_colmap"}}
+    results = run_pipeline(ws, cfg, folder, force=True, params=params)
+    mesh = trimesh.load(ws.mesh_path, process=False)
+    lo, hi = readme_box(folder)
+    grow = 0.05 * (hi - lo)
+    centroids = np.asarray(mesh.triangles_center)
+    inside = np.all((centroids >= lo - grow) & (centroids <= hi + grow), axis=1)
+    area = np.asarray(mesh.area_faces)
+    share = 100.0 * float(area[inside].sum() / max(area.sum(), 1e-300))
+    return name, len(mesh.faces), share, sum(r.wall_time_s for r in results)
+
+
 CHILD = """
 import json, resource, sys
 import mvs_cli
@@ -187,6 +233,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     verdicts = []
     rows: list[Row] = []
     memory = []
+    inside_rows: list[tuple[str, int, float, float]] = []
     try:
         with bf.quiet_colmap(work / "logs"):
             scene = None
@@ -213,6 +260,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                     rows.append(bench_real(name, images, work))
                 elif key in parts:
                     log.warning("skipping %s: %s is absent", key, images)
+            if "inside" in parts:
+                for name, folder in (("templeSparseRing", TEMPLE), ("dinoSparseRing", DINO)):
+                    if not folder.is_dir():
+                        log.warning("skipping %s: %s is absent", name, folder)
+                        continue
+                    r = bench_inside(name, folder, work)
+                    inside_rows.append(r)
+                    verdicts.append(
+                        (f"{name}: >= 98 % of the mesh area inside the box", f"{r[2]:.1f} %",
+                         r[2] >= 98.0)
+                    )  # fmt: skip
     finally:
         if args.keep is None:
             shutil.rmtree(work, ignore_errors=True)
@@ -235,6 +293,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if table:
         print(bf.text_table(header, table))
         sections += [bf.md_table(header, table), ""]
+    if inside_rows:
+        ih = ["dataset (true cameras)", "faces", "area inside the box + 5 %", "pipeline s"]
+        it = [[n, str(f), f"{a:.1f} %", f"{t:.0f}"] for n, f, a, t in inside_rows]
+        print(bf.text_table(ih, it))
+        sections += [
+            "The mesh on the true cameras against the object's bounding box (README.txt) grown "
+            "by 5 % on every side: the share of its area inside.",
+            "",
+            bf.md_table(ih, it),
+            "",
+        ]
     if memory:
         mh = ["views", "peak RSS MB", "volume MB", "fuse s"]
         mt = [[str(n), f"{pk:.0f}", f"{vol:.0f}", f"{s:.1f}"] for n, pk, vol, s in memory]
