@@ -39,8 +39,7 @@ class _Group(click.Group):
         except OSError as e:  # a full disk or a forbidden folder outside any stage's work
             from mvs_cli.atomic import storage_error
 
-            named = Path(e.filename) if isinstance(e.filename, str) else Path.cwd()
-            mapped = storage_error(e, named, writing=False)
+            mapped = storage_error(e, Path.cwd(), writing=False)  # names e.filename if any
             if mapped is None:
                 raise
             click.echo(f"mvs: error: {mapped}", err=True)

@@ -23,6 +23,15 @@ from mvs_cli.errors import DamagedFileError
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
+def _is_sqlite(path: Path) -> bool:
+    """Whether the file starts with SQLite's header (False when it cannot be read)."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(16) == _SQLITE_MAGIC
+    except OSError:
+        return False
+
+
 def _remade_by(path: Path) -> str:
     return f"mvs features {Path(path).parent} --force"
 
@@ -32,11 +41,7 @@ def database_digest(path: Path) -> str | None:
     rewrites pages and times whenever pycolmap opens it, even to read). None when the file is
     missing, is no SQLite database, or SQLite cannot read all of it (truncated, damaged)."""
     path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            if f.read(16) != _SQLITE_MAGIC:
-                return None
-    except OSError:
+    if not _is_sqlite(path):
         return None
     h = hashlib.sha256()
     try:
@@ -70,10 +75,8 @@ def database_digest(path: Path) -> str | None:
 def open_database(path: Path) -> Iterator[pycolmap.Database]:
     """pycolmap's database at ``path``; DamagedFileError naming it when it is no database."""
     path = Path(path)
-    if path.is_file() and path.stat().st_size:
-        with open(path, "rb") as f:
-            if f.read(16) != _SQLITE_MAGIC:
-                raise DamagedFileError(path, "is not an SQLite database", _remade_by(path))
+    if path.is_file() and path.stat().st_size and not _is_sqlite(path):
+        raise DamagedFileError(path, "is not an SQLite database", _remade_by(path))
     try:
         db = pycolmap.Database.open(str(path))
     except RuntimeError as e:

@@ -41,7 +41,13 @@ import numpy as np
 import yaml
 
 from mvs_cli import depthmap
-from mvs_cli.atomic import atomic_dir, atomic_path, atomic_write_text, storage_error
+from mvs_cli.atomic import (
+    atomic_dir,
+    atomic_path,
+    atomic_write_text,
+    free_bytes,
+    storage_error,
+)
 from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import (
     DamagedFileError,
@@ -529,8 +535,6 @@ class Workspace:
         is renamed (the log keeps that name: left unfolded, the renamed file lacks rows). A
         full disk is a StorageError naming the database."""
         import sqlite3
-
-        from mvs_cli.atomic import free_bytes
 
         if not Path(f"{tmp}-wal").exists():
             return

@@ -41,8 +41,10 @@ def _disk_full(message: str, root: Path) -> bool:
     text = message.lower()
     if "disk is full" in text or "no space left" in text:
         return True
+    if "disk i/o error" not in text:
+        return False
     free = free_bytes(root)
-    return "disk i/o error" in text and free is not None and free < 64 << 20
+    return free is not None and free < 64 << 20
 
 
 def hash_items(items: Iterable[Any]) -> str:
@@ -162,8 +164,7 @@ def run_stage(
     try:
         outcome = stage.action(ctx)
     except OSError as e:
-        named = Path(e.filename) if isinstance(e.filename, str) else ws.root
-        mapped = storage_error(e, named, writing=False)
+        mapped = storage_error(e, ws.root, writing=False)  # names e.filename when it has one
         if mapped is None:
             raise
         raise mapped from None
