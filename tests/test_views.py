@@ -23,7 +23,7 @@ def _arc_model(angles_deg: list[float], distance: float = 3.2, n: int = 200):
     K = cam.calibration_matrix()
     for i, a in enumerate(np.radians(angles_deg), start=1):
         c = distance * np.array([np.sin(a), 0.0, -np.cos(a)])
-        R = Rotation.from_rotvec([0.0, -a, 0.0]).as_matrix()  # looking at the origin
+        R = Rotation.from_rotvec([0.0, a, 0.0]).as_matrix()  # looking at the origin
         uvw = (pts @ R.T - R @ c) @ K.T
         uv = uvw[:, :2] / uvw[:, 2:]
         im = pycolmap.Image(
@@ -74,3 +74,20 @@ def test_a_narrow_views_depth_range_reaches_where_parallax_is_lost():
     baseline = 2 * 3.2 * np.sin(np.radians(1.5) / 2)  # to the widest source, 1.5 deg away
     assert np.isclose(hi_n, min(704.0 * baseline / 1.0, 10 * hi_w))
     assert hi_n > 5 * hi_w
+
+
+def test_check_views_are_the_sources_then_wider_views():
+    """The filter checks against the sources first, then the views past
+    ``max_tri_angle_deg`` (any angle checks depth), up to ``num_check_views``; never the view
+    itself, and never a view under ``min_tri_angle_deg``."""
+    rec = _arc_model([0.0, 1.0, 10.0, 20.0, 30.0, 80.0, 90.0])
+    cfg = ViewSettings(num_sources=2, num_check_views=4)
+    plans, _ = plan_views(rec, cfg)
+    first = plans[0]
+    assert [s.name for s in first.sources] == ["v4.png", "v5.png"]  # 20 and 30 deg: best
+    assert first.check_views[:2] == ("v4.png", "v5.png")
+    assert len(first.check_views) == 4
+    assert set(first.check_views[2:]) <= {"v3.png", "v6.png", "v7.png"}
+    assert "v1.png" not in first.check_views and "v2.png" not in first.check_views
+    everything = plan_views(rec, ViewSettings(num_sources=2, num_check_views=20))[0][0]
+    assert set(everything.check_views) == {"v3.png", "v4.png", "v5.png", "v6.png", "v7.png"}

@@ -4,7 +4,9 @@ As COLMAP and OpenMVS choose them: a source view must share sparse points with t
 seen under a useful triangulation angle (a few degrees up to about 60) and at a similar scale
 (depth ratio, focal lengths considered). Each shared point adds ``min(angle / best, 1) ** 1.5``
 to the source's score (narrow angles give poor depth, so they count less); the ``num_sources``
-best sources are used.
+best sources are used. The filter checks each pixel against more views: the
+``num_check_views`` best by the same score (the sources first), since a point near the image
+border or behind an occluder from one side is often seen by none or one of the few sources.
 
 A view with no such source (an aerial strip, a short stereo rig, a distant facade: every angle
 under ``min_tri_angle_deg``) is not skipped: its sources are then chosen among the views whose
@@ -18,7 +20,7 @@ parallax is skipped.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pycolmap
@@ -30,13 +32,14 @@ log = logging.getLogger(__name__)
 class ViewSettings:
     """How source views are chosen; :class:`mvs_cli.config.DepthConfig` documents each."""
 
-    num_sources: int = 5
+    num_sources: int = 8
     min_source_points: int = 10
     min_tri_angle_deg: float = 2.0
     max_tri_angle_deg: float = 60.0
     best_tri_angle_deg: float = 10.0
     max_scale_ratio: float = 2.0
     min_parallax_px: float = 1.0
+    num_check_views: int = 16
     depth_margin: float = 0.25
     seed_from_points: bool = True
 
@@ -67,6 +70,7 @@ class ViewPlan:
     depth_range: tuple[float, float]
     seeds_cam: np.ndarray = field(repr=False)  # (N, 3) sparse points in the reference frame
     narrow: bool = False  # sources under min_tri_angle_deg (no better one): less precise
+    check_views: tuple[str, ...] = ()  # raw maps the filter checks it against (sources first)
 
 
 @dataclass(frozen=True)
@@ -211,6 +215,7 @@ def plan_views(
         if rng is None:
             skipped.append(SkippedView(ref.name, "no sparse point lies in front of it"))
             continue
+        check = _check_views(ref, candidates, cfg, [o.name for _, _, o in scored])
         if narrow:
             rng = _measurable_far_bound(ref, [o for _, _, o in scored], rng, cfg)
         R, t = ref.cam_from_world[:, :3], ref.cam_from_world[:, 3]
@@ -223,6 +228,7 @@ def plan_views(
                 rng,
                 seeds.astype(np.float64),
                 narrow,
+                check,
             )
         )
     return plans, skipped
@@ -259,3 +265,22 @@ def _best_sources(
             scored.append((s, other.name, other))
     scored.sort(key=lambda t: (-t[0], t[1]))
     return scored[: cfg.num_sources]
+
+
+def _check_views(
+    ref: ViewCamera,
+    candidates: list[tuple[ViewCamera, np.ndarray]],
+    cfg: ViewSettings,
+    sources: list[str],
+) -> tuple[str, ...]:
+    """The views the filter checks ``ref``'s depths against: its sources, then the views of
+    the best scores with no upper bound on the angle (a view across the object checks depth
+    as well as a neighbour, better even), up to ``num_check_views``."""
+    wide = replace(cfg, max_tri_angle_deg=180.0, num_sources=len(candidates))
+    names = list(sources)
+    for _, name, _ in _best_sources(ref, candidates, wide, None):
+        if len(names) >= cfg.num_check_views:
+            break
+        if name not in names:
+            names.append(name)
+    return tuple(names)
