@@ -383,7 +383,7 @@ class DepthConfig(_Section):
 
     SECTION: ClassVar[str] = "depth"
 
-    num_sources: int = _f(5, "source views per reference view", "count", ge=1, le=16)
+    num_sources: int = _f(8, "source views per reference view", "count", ge=1, le=16)
     min_source_points: int = _f(
         10, "source views share at least this many sparse points", "count", ge=1
     )
@@ -407,6 +407,14 @@ class DepthConfig(_Section):
         gt=0,
         le=1000,
     )
+    num_check_views: int = _f(
+        16,
+        "filter: views whose raw maps each pixel is checked against (the sources first, then "
+        "the next best by the same score)",
+        "count",
+        ge=1,
+        le=64,
+    )
     depth_margin: float = _f(
         0.25, "depth range: sparse depths' 1-99 percentiles widened by this", "fraction", ge=0
     )
@@ -415,9 +423,17 @@ class DepthConfig(_Section):
     window_step_px: int = _f(2, "matching window: every this many pixels", "px", ge=1)
     sigma_spatial_px: float = _f(5.0, "bilateral weights: spatial sigma", "px", gt=0)
     sigma_color: float = _f(0.2, "bilateral weights: intensity sigma", "intensity in [0, 1]", gt=0)
-    top_k: int = _f(3, "cost: mean over the best this many source views", "count", ge=1)
-    num_levels: int = _f(
-        2, "coarse-to-fine pyramid levels (each halves the size)", "count", ge=1, le=5
+    top_k: int = _f(2, "cost: mean over the best this many source views", "count", ge=1)
+    num_levels: int | None = _f(
+        None,
+        "coarse-to-fine pyramid levels (each halves the size); None = as many as halve the "
+        "largest side to coarse_max_size_px or less",
+        "count",
+        ge=1,
+        le=5,
+    )
+    coarse_max_size_px: int = _f(
+        500, "automatic pyramid: largest side of the coarsest level at most", "px", ge=32
     )
     coarse_iterations: int = _f(3, "PatchMatch iterations at the coarsest level", "count", ge=1)
     fine_iterations: int = _f(1, "PatchMatch iterations at each finer level", "count", ge=0)
@@ -450,6 +466,11 @@ class DepthConfig(_Section):
     )
     fill_holes: bool = _f(
         False, "fill rejected pixels along rows with the farther neighbour (stereo pairs)"
+    )
+    fill_from_views: bool = _f(
+        True,
+        "filter: a rejected pixel takes the nearest surface that min_consistent_views other "
+        "views' maps agree on there, when its own image matches it (cost <= max_cost)",
     )
     seed: int = _f(0, "random seed of PatchMatch (deterministic runs)", ge=0)
     num_workers: int | None = _f(

@@ -3,13 +3,22 @@ two-view scenes (a slanted plane, a sphere) with exact depth."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pycolmap
 import pytest
 
 from mvs_cli.dense import patchmatch as pm
 from mvs_cli.dense.colmap_io import ColmapArrayError, read_colmap_array, write_colmap_array
-from mvs_cli.dense.filtering import consistent_views, remove_small_regions
+from mvs_cli.dense.filtering import (
+    FilterSettings,
+    consensus_depth,
+    consistent_views,
+    filter_depth,
+    remove_small_regions,
+    warp_views,
+)
 from mvs_cli.dense.undistort import undistort_maps, undistort_points, undistorted_camera
 from mvs_cli.depthmap import DepthMap
 
@@ -191,6 +200,93 @@ def test_consistency_asks_no_finer_depth_than_a_source_can_measure():
         assert (inner == agreeing).mean() > 0.95, baseline
 
 
+def _plane_normal_cam(P: np.ndarray) -> np.ndarray:
+    """The slanted plane's unit normal in the camera frame of P, facing the camera."""
+    n_world = np.array([0.25, -0.1, 1.0])
+    n = P[:, :3] @ n_world
+    n /= np.linalg.norm(n)
+    return -n if n[2] > 0 else n
+
+
+def _plane_map(name: str, P: np.ndarray, scale: float = 1.0) -> DepthMap:
+    z = render(P, "plane")[1] * scale
+    normal = np.broadcast_to(_plane_normal_cam(P), (H, W, 3)).astype(np.float32).copy()
+    return DepthMap(name, z, K, P, normal=normal)
+
+
+def test_warped_views_give_the_reference_depth_and_normal():
+    """Each source's plane, seen from the reference, is the reference's own depth (the four
+    pixels around every projected point are covered, so no holes inside the overlap)."""
+    _, z, _, _, P_ref, P_srcs = _two_views("plane")
+    ref = DepthMap("ref", z, K, P_ref)
+    warped, normals = warp_views(ref, [_plane_map(f"s{i}", P) for i, P in enumerate(P_srcs)])
+    assert warped.shape == (2, H, W) and normals.shape == (2, H, W, 3)
+    inner = (slice(15, -15), slice(15, -15))
+    for k in range(2):
+        w = warped[k][inner]
+        assert (w > 0).mean() > 0.97
+        rel = np.abs(w[w > 0] - z[inner][w > 0]) / z[inner][w > 0]
+        assert np.percentile(rel, 99) < 1e-3
+        n = normals[k][inner][w > 0]
+        assert np.abs(n @ _plane_normal_cam(P_ref) - 1).max() < 1e-4
+
+
+def test_consensus_takes_the_nearest_depth_enough_views_agree_on():
+    d = np.array(
+        [
+            [[2.0, 0.0, 5.0]],
+            [[2.01, 3.0, 5.02]],
+            [[4.0, 0.0, 1.0]],
+            [[4.02, 3.01, 9.0]],
+        ],
+        np.float32,
+    )  # (V=4, 1, 3): three pixels
+    normals = np.zeros(d.shape + (3,), np.float32)
+    normals[..., 2] = -np.arange(1, 5)[:, None, None]  # tells the views apart
+    depth, normal, count = consensus_depth(d, normals, need=2, max_rel_depth=0.01)
+    # pixel 0: two pairs agree (2.0 and 4.0): the nearer; pixel 1: only 3.0 and 3.01;
+    # pixel 2: no two agree within 1 % (5.0 and 5.02 are 0.4 % apart: they do)
+    np.testing.assert_allclose(depth[0], [2.0, 3.0, 5.0])
+    np.testing.assert_array_equal(count[0], [2, 2, 2])
+    assert normal[0, 0, 2] == -1 and normal[0, 1, 2] == -2
+    depth3, _, count3 = consensus_depth(d, normals, need=3, max_rel_depth=0.01)
+    assert (depth3 == 0).all() and (count3 == 0).all()
+
+
+def test_filter_fills_a_wrong_plane_from_the_views_that_agree():
+    """A block of the reference map is off by 20 %: the geometric check rejects it, and the
+    filling takes the true plane back from the sources where the image matches it (and
+    leaves it empty when the costs say the image does not)."""
+    ref_img, z, srcs, poses, P_ref, P_srcs = _two_views("plane")
+    n_ref = _plane_normal_cam(P_ref)
+    raw = z.copy()
+    raw[40:80, 60:110] *= 0.8
+    normal = np.broadcast_to(n_ref, (H, W, 3)).astype(np.float32).copy()
+    ref = DepthMap("ref", raw, K, P_ref, normal=normal)
+    views = [_plane_map(f"s{i}", P) for i, P in enumerate(P_srcs)]
+    cost = np.zeros((H, W), np.float32)
+    settings = FilterSettings(min_region_px=0)
+
+    def matching(rows, cols, depth, normal):
+        return pm.plane_costs(
+            ref_img, K, srcs, [K] * 2, poses, pm.PatchMatchParams(top_k=2), (rows, cols),
+            depth, normal,
+        )  # fmt: skip
+
+    block = (slice(45, 75), slice(65, 105))
+    plain, _, _ = filter_depth(ref, cost, views, replace(settings, fill_from_views=False))
+    assert (plain[block] == 0).all()
+    filled, conf, filled_normal = filter_depth(ref, cost, views, settings, matching)
+    assert (filled[block] > 0).mean() > 0.99
+    assert np.abs(filled[block] - z[block]).max() / z[block].min() < 1e-3
+    assert np.abs(filled_normal[block] @ n_ref - 1).max() < 1e-4
+    assert (conf[block] > 0).all()
+    refused, _, _ = filter_depth(
+        ref, cost, views, settings, lambda r, c, d, n: np.full(len(r), 1.5)
+    )
+    assert (refused[block] == 0).all()
+
+
 def test_small_regions_are_removed_and_large_ones_kept():
     depth = np.zeros((50, 50), np.float32)
     depth[5:30, 5:30] = 2.0  # 625 px
@@ -282,3 +378,13 @@ def test_depth_range_of_a_view_without_its_own_sparse_points():
     assert (lo2, hi2) == pytest.approx((lo, hi), rel=0.05)
     behind = pts * [1, 1, -1]
     assert depth_range_of(view, np.zeros((0, 3)), behind, 0.25) is None
+
+
+def test_pyramid_levels_keep_the_coarsest_level_near_one_size():
+    auto = pm.PatchMatchParams()
+    assert pm.pyramid_levels((480, 640), auto) == 2  # 320 px at the top
+    assert pm.pyramid_levels((667, 1000), auto) == 2  # 500
+    assert pm.pyramid_levels((1333, 2000), auto) == 3  # 500
+    assert pm.pyramid_levels((2048, 3072), auto) == 4  # 384
+    assert pm.pyramid_levels((100, 120), auto) == 1
+    assert pm.pyramid_levels((1333, 2000), pm.PatchMatchParams(num_levels=2)) == 2

@@ -12,66 +12,119 @@ check.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import cv2
+import numba as nb
 import numpy as np
 
-from mvs_cli.depthmap import DepthMap, backproject
+from mvs_cli.depthmap import DepthMap
+
+# (rows, cols, depths, normals) -> matching costs of those planes at those pixels
+CostFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
-def _pixel_grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    H, W = shape
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    return u, v
+def _intrinsics(K: np.ndarray) -> np.ndarray:
+    """(fx, fy, cx, cy) of a COLMAP pinhole matrix (pixel centres at +0.5)."""
+    return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
 
 
-def _project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray):
-    x = points @ cam_from_world[:, :3].T + cam_from_world[:, 3]
-    z = x[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * x[..., 0] / z + K[0, 2]
-        v = K[1, 1] * x[..., 1] / z + K[1, 2]
-    return u, v, z
+def _relative(ref: DepthMap, other: DepthMap) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) taking ``ref``'s camera frame to ``other``'s."""
+    R_r, t_r = ref.cam_from_world[:, :3], ref.cam_from_world[:, 3]
+    R_o, t_o = other.cam_from_world[:, :3], other.cam_from_world[:, 3]
+    R = R_o @ R_r.T
+    return R, t_o - R @ t_r
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def _count_agreeing(depth, cam, src_depth, src_hw, src_cam, R, t, max_error_px, max_rel_depth,
+                    count):  # fmt: skip
+    H, W = depth.shape
+    step = 1e-3
+    for i in nb.prange(H):
+        for j in range(W):
+            d0 = depth[i, j]
+            if d0 <= 0:
+                continue
+            u0, v0 = j + 0.5, i + 0.5
+            rx, ry = (u0 - cam[2]) / cam[0], (v0 - cam[3]) / cam[1]
+            for s in range(src_depth.shape[0]):
+                fx, fy, cx, cy = src_cam[s, 0], src_cam[s, 1], src_cam[s, 2], src_cam[s, 3]
+                # the point in the source, and its depth there one step further along the ray
+                px, py, pz = rx * d0, ry * d0, d0
+                xs = R[s, 0, 0] * px + R[s, 0, 1] * py + R[s, 0, 2] * pz + t[s, 0]
+                ys = R[s, 1, 0] * px + R[s, 1, 1] * py + R[s, 1, 2] * pz + t[s, 1]
+                zs = R[s, 2, 0] * px + R[s, 2, 1] * py + R[s, 2, 2] * pz + t[s, 2]
+                if zs <= 0:
+                    continue
+                us, vs = fx * xs / zs + cx, fy * ys / zs + cy
+                js, is_ = math.floor(us), math.floor(vs)
+                if js < 0 or js >= src_hw[s, 1] or is_ < 0 or is_ >= src_hw[s, 0]:
+                    continue
+                ds = src_depth[s, is_, js]
+                if ds <= 0:
+                    continue
+                # the source's own point on its ray through (us, vs), back in the reference
+                qx, qy, qz = (
+                    (us - cx) / fx * ds - t[s, 0],
+                    (vs - cy) / fy * ds - t[s, 1],
+                    ds - t[s, 2],
+                )
+                bx = R[s, 0, 0] * qx + R[s, 1, 0] * qy + R[s, 2, 0] * qz
+                by = R[s, 0, 1] * qx + R[s, 1, 1] * qy + R[s, 2, 1] * qz
+                bz = R[s, 0, 2] * qx + R[s, 1, 2] * qy + R[s, 2, 2] * qz
+                if bz <= 0:
+                    continue
+                ub, vb = cam[0] * bx / bz + cam[2], cam[1] * by / bz + cam[3]
+                err = math.hypot(ub - u0, vb - v0)
+                if err > max_error_px:
+                    continue
+                # what the source can resolve: the relative depth change that moves the point
+                # max_error_px in it
+                fxs = xs + step * (xs - t[s, 0])
+                fys = ys + step * (ys - t[s, 1])
+                fzs = zs + step * (zs - t[s, 2])
+                moved = math.hypot(fx * fxs / fzs + cx - us, fy * fys / fzs + cy - vs) / step
+                tol = max_rel_depth
+                if moved > 0:
+                    tol = max(tol, max_error_px / moved)
+                if abs(bz - d0) <= tol * d0:
+                    count[i, j] += 1
+
+
+def _stack(maps: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Depth maps of any sizes in one zero-padded (S, H, W) float32 array, and their (H, W)."""
+    hw = np.array([m.shape[:2] for m in maps], np.int64).reshape(-1, 2)
+    out = np.zeros((len(maps), int(hw[:, 0].max()), int(hw[:, 1].max())), np.float32)
+    for k, m in enumerate(maps):
+        out[k, : m.shape[0], : m.shape[1]] = m
+    return out, hw
 
 
 def consistent_views(
     ref: DepthMap, sources: list[DepthMap], max_error_px: float, max_rel_depth: float
 ) -> np.ndarray:
     """Per reference pixel, how many source depth maps agree with its depth (int array)."""
-    H, W = ref.depth.shape
-    valid = ref.depth > 0
-    count = np.zeros((H, W), np.int32)
-    if not valid.any():
+    count = np.zeros(ref.depth.shape, np.int32)
+    if not sources or not (ref.depth > 0).any():
         return count
-    u0, v0 = _pixel_grid((H, W))
-    X = backproject(ref.K, ref.cam_from_world, u0, v0, ref.depth.astype(np.float64))[valid]
-    u0, v0, d0 = u0[valid], v0[valid], ref.depth[valid].astype(np.float64)
-    for src in sources:
-        Hs, Ws = src.depth.shape
-        us, vs, zs = _project(X, src.K, src.cam_from_world)
-        js = np.floor(us)
-        is_ = np.floor(vs)
-        inside = (zs > 0) & (js >= 0) & (js < Ws) & (is_ >= 0) & (is_ < Hs)
-        js = np.where(inside, js, 0).astype(np.int64)
-        is_ = np.where(inside, is_, 0).astype(np.int64)
-        ds = src.depth[is_, js].astype(np.float64)
-        inside &= ds > 0
-        # The source's own point at that spot: its ray through (us, vs) at its depth.
-        Xs = backproject(src.K, src.cam_from_world, us, vs, ds)
-        ub, vb, zb = _project(Xs, ref.K, ref.cam_from_world)
-        # what the source can resolve: the relative depth change that moves the point
-        # max_error_px in it
-        step = 1e-3
-        Xf = backproject(ref.K, ref.cam_from_world, u0, v0, d0 * (1 + step))
-        uf, vf, _ = _project(Xf, src.K, src.cam_from_world)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            px_per_rel = np.hypot(uf - us, vf - vs) / step
-            resolvable = np.where(px_per_rel > 0, max_error_px / px_per_rel, np.inf)
-            err = np.hypot(ub - u0, vb - v0)
-            rel = np.abs(zb - d0) / d0
-            agree = inside & (err <= max_error_px) & (rel <= np.maximum(max_rel_depth, resolvable))
-        count[valid] += agree
+    stack, hw = _stack([s.depth for s in sources])
+    poses = [_relative(ref, s) for s in sources]
+    _count_agreeing(
+        np.ascontiguousarray(ref.depth, dtype=np.float32),
+        _intrinsics(ref.K),
+        stack,
+        hw,
+        np.array([_intrinsics(s.K) for s in sources]),
+        np.array([R for R, _ in poses]),
+        np.array([t for _, t in poses]),
+        float(max_error_px),
+        float(max_rel_depth),
+        count,
+    )
     return count
 
 
@@ -108,6 +161,7 @@ class FilterSettings:
     min_region_px: int = 50
     region_max_rel_step: float = 0.02
     fill_holes: bool = False
+    fill_from_views: bool = True
 
 
 def fill_along_rows(depth: np.ndarray) -> np.ndarray:
@@ -131,23 +185,176 @@ def filter_depth(
     cost: np.ndarray,
     sources: list[DepthMap],
     s: FilterSettings,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The filtered depth (0 where rejected) and a confidence in [0, 1]: the fraction of
-    sources that agree, times the mean NCC mapped to [0, 1] (``1 - cost / 2``). With
-    ``fill_holes`` the rejected pixels are filled along rows (:func:`fill_along_rows`) and
-    get confidence 0, so that fusion can leave them out."""
+    cost_at: CostFn | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The filtered depth (0 where rejected), a confidence in [0, 1] and the normals (0 where
+    rejected).
+
+    ``ref``: the raw map (depth, normal); ``sources``: the raw maps of the views to check it
+    against (their cost-rejected pixels set to 0). The confidence is the fraction of those
+    that agree, times the NCC mapped to [0, 1] (``1 - cost / 2``).
+
+    With ``fill_from_views`` and ``cost_at`` (the matching cost of given planes at given
+    pixels, :func:`mvs_cli.dense.patchmatch.plane_costs`), a rejected pixel takes the nearest
+    surface that ``min_consistent_views`` of the other views' maps agree on there
+    (:func:`warp_views`, :func:`consensus_depth`), when the reference image matches that
+    plane (cost <= ``max_cost``) and it passes the same geometric check: where PatchMatch in
+    this view settled on the wrong plane (an occluder's, next to its edge) or only one of its
+    sources sees the surface, the views that see it well still give it.
+
+    With ``fill_holes`` the rejected pixels are filled along rows (:func:`fill_along_rows`) and
+    get confidence 0, so that fusion can leave them out.
+    """
     depth = np.where(cost <= s.max_cost, ref.depth, 0).astype(np.float32)
+    normal = (
+        np.zeros(depth.shape + (3,), np.float32)
+        if ref.normal is None
+        else ref.normal.astype(np.float32, copy=True)
+    )
+    cost = cost.astype(np.float32, copy=True)
     need = min(s.min_consistent_views, len(sources))
     if sources and need > 0:
         count = consistent_views(
             replace(ref, depth=depth), sources, s.max_error_px, s.max_rel_depth
         )
         depth[count < need] = 0
+        if s.fill_from_views and cost_at is not None and need >= 2:
+            _fill_from_views(ref, depth, normal, cost, count, sources, need, s, cost_at)
         agree = count / len(sources)
     else:
         agree = np.ones(depth.shape)
     depth = remove_small_regions(depth, s.min_region_px, s.region_max_rel_step)
     confidence = np.where(depth > 0, agree * np.clip(1 - cost / 2, 0, 1), 0).astype(np.float32)
+    normal[depth <= 0] = 0
     if s.fill_holes:
-        depth = fill_along_rows(depth)
-    return depth, confidence
+        depth = fill_along_rows(depth)  # the filled pixels keep no normal
+    return depth, confidence, normal
+
+
+def _fill_from_views(
+    ref: DepthMap,
+    depth: np.ndarray,
+    normal: np.ndarray,
+    cost: np.ndarray,
+    count: np.ndarray,
+    sources: list[DepthMap],
+    need: int,
+    s: FilterSettings,
+    cost_at: CostFn,
+) -> None:
+    """:func:`filter_depth`'s filling from the other views, in place."""
+    warped, warped_normal = warp_views(ref, sources)
+    cand, cand_normal, _ = consensus_depth(warped, warped_normal, need, s.max_rel_depth)
+    rows, cols = np.nonzero((depth <= 0) & (cand > 0))
+    if len(rows) == 0:
+        return
+    c = cost_at(rows, cols, cand[rows, cols], cand_normal[rows, cols])
+    ok = c <= s.max_cost
+    rows, cols = rows[ok], cols[ok]
+    filled = np.zeros(depth.shape, np.float32)
+    filled[rows, cols] = cand[rows, cols]
+    n = consistent_views(replace(ref, depth=filled), sources, s.max_error_px, s.max_rel_depth)
+    keep = n[rows, cols] >= need
+    rows, cols = rows[keep], cols[keep]
+    depth[rows, cols] = cand[rows, cols]
+    normal[rows, cols] = cand_normal[rows, cols]
+    cost[rows, cols] = c[ok][keep]
+    count[rows, cols] = n[rows, cols]
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _warp_into(depth, normal, cam_v, R, t, cam, max_run, out_depth, out_normal):
+    """Splat one view's planes into the reference (see :func:`warp_views`); ``R, t`` take
+    the view's camera frame to the reference's."""
+    H, W = out_depth.shape
+    for i in range(depth.shape[0]):
+        for j in range(depth.shape[1]):
+            d = depth[i, j]
+            if d <= 0:
+                continue
+            vx, vy = (j + 0.5 - cam_v[2]) / cam_v[0] * d, (i + 0.5 - cam_v[3]) / cam_v[1] * d
+            x0 = R[0, 0] * vx + R[0, 1] * vy + R[0, 2] * d + t[0]
+            x1 = R[1, 0] * vx + R[1, 1] * vy + R[1, 2] * d + t[1]
+            x2 = R[2, 0] * vx + R[2, 1] * vy + R[2, 2] * d + t[2]
+            if x2 <= 0:
+                continue
+            m0, m1, m2 = normal[i, j, 0], normal[i, j, 1], normal[i, j, 2]
+            n0 = R[0, 0] * m0 + R[0, 1] * m1 + R[0, 2] * m2
+            n1 = R[1, 0] * m0 + R[1, 1] * m1 + R[1, 2] * m2
+            n2 = R[2, 0] * m0 + R[2, 1] * m1 + R[2, 2] * m2
+            offset = n0 * x0 + n1 * x1 + n2 * x2  # the plane n . p = offset
+            if offset >= 0:  # faces away from the reference camera
+                continue
+            uc = cam[0] * x0 / x2 + cam[2] - 0.5  # array-index coordinates
+            vc = cam[1] * x1 / x2 + cam[3] - 0.5
+            j0, i0 = math.floor(uc), math.floor(vc)
+            for di in range(2):
+                for dj in range(2):
+                    ii, jj = i0 + di, j0 + dj
+                    if ii < 0 or ii >= H or jj < 0 or jj >= W:
+                        continue
+                    den = n0 * (jj + 0.5 - cam[2]) / cam[0] + n1 * (ii + 0.5 - cam[3]) / cam[1] + n2
+                    if den >= 0:
+                        continue
+                    z = offset / den
+                    if abs(z - x2) > max_run * x2:  # a grazing plane runs off
+                        continue
+                    if out_depth[ii, jj] == 0 or z < out_depth[ii, jj]:
+                        out_depth[ii, jj] = z
+                        out_normal[ii, jj, 0] = n0
+                        out_normal[ii, jj, 1] = n1
+                        out_normal[ii, jj, 2] = n2
+
+
+def warp_views(ref: DepthMap, views: list[DepthMap]) -> tuple[np.ndarray, np.ndarray]:
+    """Each view's surface as the reference camera would see it: (V, H, W) depths, 0 where
+    the view has none, and (V, H, W, 3) unit normals in the reference frame.
+
+    A view's valid pixel is a small plane (its depth and normal); its point is projected into
+    the reference and the plane is intersected with the rays of the four reference pixels
+    around the projection (a nearest-pixel splat leaves holes where the reference sees the
+    surface larger), as long as that stays within 5 % of the point's depth. The nearest
+    surface wins where several land on one pixel; planes that face away from the reference
+    camera are dropped.
+    """
+    H, W = ref.depth.shape
+    depth_out = np.zeros((len(views), H, W), np.float32)
+    normal_out = np.zeros((len(views), H, W, 3), np.float32)
+    cam = _intrinsics(ref.K)
+    for k, view in enumerate(views):
+        if view.normal is None:
+            continue
+        R, t = _relative(view, ref)
+        _warp_into(
+            np.ascontiguousarray(view.depth, dtype=np.float32),
+            np.ascontiguousarray(view.normal, dtype=np.float32),
+            _intrinsics(view.K),
+            R,
+            t,
+            cam,
+            0.05,
+            depth_out[k],
+            normal_out[k],
+        )
+    return depth_out, normal_out
+
+
+def consensus_depth(
+    warped: np.ndarray, normals: np.ndarray, need: int, max_rel_depth: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel, the nearest warped depth that at least ``need`` views agree on (within
+    ``max_rel_depth``, itself included), its normal and the number of views agreeing; depth 0
+    where none has that support. ``warped``: (V, ...) depths, 0 = none; ``normals``: (V, ..., 3)."""
+    V = warped.shape[0]
+    has = warped > 0
+    support = np.zeros(warped.shape, np.int32)
+    for a in range(V):
+        close = np.abs(warped - warped[a]) <= max_rel_depth * warped[a]
+        support[a] = np.sum(close & has, axis=0) * has[a]
+    score = np.where(support >= need, warped, np.inf)
+    pick = np.argmin(score, axis=0)
+    depth = np.take_along_axis(warped, pick[None], 0)[0]
+    count = np.take_along_axis(support, pick[None], 0)[0]
+    found = np.isfinite(np.take_along_axis(score, pick[None], 0)[0])
+    normal = np.take_along_axis(normals, pick[None, ..., None], 0)[0]
+    return np.where(found, depth, 0), np.where(found[..., None], normal, 0), count * found

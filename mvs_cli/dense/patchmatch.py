@@ -97,8 +97,9 @@ class PatchMatchParams:
     window_step_px: int = 2
     sigma_spatial_px: float = 5.0
     sigma_color: float = 0.2
-    top_k: int = 3
-    num_levels: int = 2
+    top_k: int = 2
+    num_levels: int | None = None
+    coarse_max_size_px: int = 500
     coarse_iterations: int = 3
     fine_iterations: int = 1
     coarse_refinements: int = 3
@@ -557,6 +558,16 @@ def sweep(color, it, depth, normal, cost, views, ref, weights, sum_w, mean, var,
             normal[y, x, 2] = b2
 
 
+@nb.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
+def _costs_at(ys, xs, depth, normal, out, ref, weights, sum_w, mean, var, oy, ox, srcs, src_hw,
+              A, b, cam, top_k):  # fmt: skip
+    for i in nb.prange(len(ys)):
+        buf = np.empty(MAX_SOURCES, np.float64)
+        out[i] = _cost(ys[i], xs[i], depth[i], normal[i, 0], normal[i, 1], normal[i, 2], ref,
+                       weights, sum_w, mean, var, oy, ox, srcs, src_hw, A, b, cam, top_k, 0,
+                       0.0, buf)  # fmt: skip
+
+
 # ---- driver --------------------------------------------------------------------------------
 @dataclass
 class PatchMatchResult:
@@ -663,6 +674,20 @@ def _index_matrix(K: np.ndarray) -> np.ndarray:
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
 
+def pyramid_levels(shape: tuple[int, ...], params: PatchMatchParams) -> int:
+    """How many levels the pyramid of an image of ``shape`` (H, W) has: ``num_levels``, or by
+    default as many as it takes to halve the largest side to ``coarse_max_size_px`` or less
+    (2 for 640 px with 500, 3 for 2000 px): the coarse level, where most iterations run, is
+    then about the same size at any resolution, so a larger image costs no more per pixel."""
+    if params.num_levels is not None:
+        return max(1, int(params.num_levels))
+    side, levels = max(shape[:2]), 1
+    while side > params.coarse_max_size_px and levels < 5:
+        side //= 2
+        levels += 1
+    return levels
+
+
 class _Level:
     """One pyramid level of a reference view and its sources, ready for the kernels."""
 
@@ -724,7 +749,7 @@ def patchmatch(
     dmin, dmax = float(depth_range[0]), float(depth_range[1])
     if not (0 < dmin < dmax):
         raise ValueError(f"bad depth range {depth_range}")
-    levels = max(1, int(params.num_levels))
+    levels = pyramid_levels(ref.shape, params)
     ref_pyr = _pyramid(ref, levels)
     src_pyr = [_pyramid(s, levels) for s in srcs]
     clock.lap("pyramid")
@@ -805,3 +830,36 @@ class _PhaseClock:
         now = self._now()
         self._timings[name] = self._timings.get(name, 0.0) + now - self._last
         self._last = now
+
+
+def plane_costs(
+    ref: np.ndarray,
+    K_ref: np.ndarray,
+    srcs: list[np.ndarray],
+    K_srcs: list[np.ndarray],
+    poses: list[tuple[np.ndarray, np.ndarray]],
+    params: PatchMatchParams,
+    pixels: tuple[np.ndarray, np.ndarray],
+    depth: np.ndarray,
+    normal: np.ndarray,
+) -> np.ndarray:
+    """The matching cost (PatchMatch's: the mean of the ``top_k`` best sources' 1 - NCC) of
+    the planes ``depth`` (N,), ``normal`` (N, 3) (reference frame, facing the camera) at the
+    pixels ``(rows, cols)`` of the full-size reference view."""
+    use_threading_layer()
+    rows, cols = (np.ascontiguousarray(a, dtype=np.int64) for a in pixels)
+    out = np.empty(len(rows), np.float64)
+    if len(rows) == 0:
+        return out
+    level = _Level(ref, K_ref, srcs, K_srcs, poses, params)
+    top_k = int(min(params.top_k, len(srcs)))
+    _costs_at(
+        rows,
+        cols,
+        np.ascontiguousarray(depth, dtype=np.float64),
+        np.ascontiguousarray(normal, dtype=np.float64),
+        out,
+        *level.common,
+        top_k,
+    )
+    return out

@@ -79,9 +79,11 @@ class RawTask:
 class FilterTask:
     ws: Workspace
     ref: ViewCamera
-    sources: tuple[str, ...]
+    sources: tuple[str, ...]  # the views it is checked against
     settings: FilterSettings
     fingerprint: str
+    plan: ViewPlan  # for the matching costs of the planes filled from other views
+    params: PatchMatchParams
 
 
 def compute_raw(task: RawTask) -> tuple[str, float]:
@@ -142,12 +144,13 @@ def compute_filtered(task: FilterTask) -> tuple[str, float]:
     raw = ws.load_depth_map(task.ref.name, raw=True)
     sources = []
     for name in task.sources:
-        src = ws.load_depth_map(name, raw=True, maps=("cost",))
+        src = ws.load_depth_map(name, raw=True, maps=("cost", "normal"))
         d = np.where(src.cost <= settings.max_cost, src.depth, 0)
         sources.append(dataclasses.replace(src, depth=d))
-    ref = DepthMap(raw.name, raw.depth, task.ref.K, task.ref.cam_from_world)
-    filtered, confidence = filter_depth(ref, raw.cost, sources, settings)
-    normal = np.where((filtered > 0)[..., None], raw.normal, 0).astype(np.float32)
+    ref = DepthMap(raw.name, raw.depth, task.ref.K, task.ref.cam_from_world, normal=raw.normal)
+    filtered, confidence, normal = filter_depth(
+        ref, raw.cost, sources, settings, _cost_function(task)
+    )
     ws.save_depth_map(
         DepthMap(
             task.ref.name,
@@ -162,6 +165,32 @@ def compute_filtered(task: FilterTask) -> tuple[str, float]:
     ws.save_depth_preview(task.ref.name, preview_image(filtered))
     ws.save_colmap_depth(task.ref.name, filtered, normal)
     return task.ref.name, float((filtered > 0).mean())
+
+
+def _cost_function(task: FilterTask):
+    """The matching cost of given planes in the task's view, against its PatchMatch sources
+    (the images are read when it is called)."""
+    from mvs_cli.dense.patchmatch import plane_costs
+
+    plan, ws = task.plan, task.ws
+
+    def cost_at(rows, cols, depth, normal):
+        ref = ws.load_undistorted_gray(plan.ref.name)
+        srcs = [ws.load_undistorted_gray(s.name) for s in plan.sources]
+        poses = relative_poses(plan.ref.cam_from_world, [s.cam_from_world for s in plan.sources])
+        return plane_costs(
+            ref,
+            plan.ref.K,
+            srcs,
+            [s.K for s in plan.sources],
+            poses,
+            task.params,
+            (rows, cols),
+            depth,
+            normal,
+        )
+
+    return cost_at
 
 
 def _init_worker(threads: int, parent_pid: int | None = None) -> None:
@@ -316,7 +345,7 @@ def action(ctx: Context) -> Outcome:
     settings = filter_settings(cfg)
     # Raw maps to check against: this run's, and others' still up to date (each read once).
     planned = {p.ref.name for p in plans}
-    others = {s.name for p in plans for s in p.sources if s.name not in planned}
+    others = {s for p in plans for s in p.check_views if s not in planned}
     current = planned | {
         n for n in others if n in raw_fp and ws.depth_fingerprint(n, raw=True) == raw_fp[n]
     }
@@ -324,14 +353,14 @@ def action(ctx: Context) -> Outcome:
     relayout: list[str] = []
     for plan in plans:
         name = plan.ref.name
-        srcs = [s.name for s in plan.sources if s.name in current]
-        if len(srcs) < min(cfg.min_consistent_views, len(plan.sources)):
+        srcs = [s for s in plan.check_views if s in current]
+        if len(srcs) < min(cfg.min_consistent_views, len(plan.check_views)):
             log.warning(
-                "depth: %s: only %d of its %d sources have depth maps to check it against "
+                "depth: %s: only %d of the %d views to check it against have depth maps "
                 "(compute them too, or run without --image)",
                 name,
                 len(srcs),
-                len(plan.sources),
+                len(plan.check_views),
             )
         fp = hash_items([raw_fp[name], [raw_fp[s] for s in srcs], dataclasses.asdict(settings)])
         if not force and ws.depth_fingerprint(name) == fp:
@@ -340,7 +369,7 @@ def action(ctx: Context) -> Outcome:
             if ws.depth_preview_path(name).is_file():
                 relayout.append(name)  # only COLMAP's copy is gone (undistort rewrote WS/dense)
                 continue
-        filter_tasks.append(FilterTask(ws, plan.ref, tuple(srcs), settings, fp))
+        filter_tasks.append(FilterTask(ws, plan.ref, tuple(srcs), settings, fp, plan, params))
     n = max(1, min(workers, len(filter_tasks)))
     _run_pool(compute_filtered, filter_tasks, n, max(1, cores // n), "filter")
     for name in relayout:  # the map is current: its file stays as it is
