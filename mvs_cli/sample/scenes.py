@@ -268,10 +268,49 @@ def _scene_narrow() -> SceneSpec:
     )
 
 
+def _scene_yard() -> SceneSpec:
+    """A scene of its own for choosing depth settings, so that the sample scene they are
+    reported on (still_life) stays unseen: other objects, places, textures, heights and
+    lighting, and 16 views."""
+    objects = (
+        ObjectSpec("ground", "ground", (4.0, 4.0), (0.0, 0.0, 0.0), 0.0, ("ground",)),
+        ObjectSpec(
+            "box",
+            "tower",
+            (0.45, 0.45, 1.1),
+            (0.45, 0.4, 0.0),
+            -20.0,
+            ("rocket", "chelsea", "astronaut", "camera", "gravel", "brick"),
+        ),
+        ObjectSpec("sphere", "ball", (0.3,), (-0.55, 0.45, 0.3), 40.0, ("hubble",), (1.0, 1.0)),
+        ObjectSpec(
+            "cylinder", "drum", (0.35, 0.5), (-0.4, -0.5, 0.0), 0.0, ("brick", "grass"), (2.0, 1.0)
+        ),
+        ObjectSpec("wedge", "ramp", (0.7, 0.5, 0.3), (0.55, -0.55, 0.0), 70.0, ("ihc", "coffee")),
+    )
+    return SceneSpec(
+        name="yard",
+        description="a tower, ball, drum and ramp on a paved ground plane, for choosing depth "
+        "settings away from still_life; 16 views, 640x480",
+        seed=31337,
+        objects=objects,
+        textures=_textures(),
+        rig=RigSpec(
+            num_views=16,
+            distance=3.4,
+            elevations_deg=(22.0, 34.0),
+            azimuth_start_deg=10.0,
+            target=(0.0, 0.0, 0.35),
+        ),
+        light=LightSpec(sun_azimuth_deg=200.0, sun_elevation_deg=48.0),
+    )
+
+
 _SCENES = {
     "still_life": _scene_still_life,
     "plane_box": _scene_plane_box,
     "narrow": _scene_narrow,
+    "yard": _scene_yard,
 }
 
 
