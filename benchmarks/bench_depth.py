@@ -15,15 +15,17 @@ multi-view scenes with ground-truth cameras.
    the sample scene alone (all cores on one view) for the 640x480, 5-source time.
 3. Narrow baselines: the sample scene ``narrow`` (four views 0.5 deg apart: triangulation
    angles 0.5-1.5 deg) on its true cameras: every view must get a depth map; within 2 %.
-4. Speed at realistic sizes: one view of ``strecha_fountain-P11`` (on its true cameras, 5
-   sources, the default depth settings) undistorted to 640, 1000 and 2000 px on its largest
+4. Speed at realistic sizes: one view of ``strecha_fountain-P11`` (on its true cameras, the
+   default depth settings and sources) undistorted to 640, 1000 and 2000 px on its largest
    side, PatchMatch alone on all cores in this process: seconds, seconds per megapixel, and
    the share of each phase (``patchmatch(..., timings=)``).
 
 Targets (PASS/FAIL; exit 1 when one fails): mean bad-2.0 (all pixels) over the pairs at most
-0.7 x SGBM's; sample scene >= 90 % of the estimated pixels within 1 % at completeness >= 80 %;
-one 640x480 view with 5 sources in under 10 s; narrow: a map for every view and >= 80 % of the
-pixels within 2 %; speed: seconds per megapixel at 2000 px no worse than at 640 px.
+0.55 x SGBM's, the held-out pairs' at most 0.65 x, no pair worse than SGBM; sample scene
+(``still_life``, held out of ``cv_multi.py``'s choice of the multi-view settings):
+completeness >= 92 % with >= 99 % of the estimated pixels within 1 %; one 640x480 view with 5
+sources in under 10 s; narrow: a map for every view and >= 80 % of the pixels within 2 %;
+speed: seconds per megapixel at 2000 px no worse than at 640 px.
 
 Writes the section ``## Depth maps`` of ``BENCHMARKS.md``.
 
@@ -330,11 +332,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ratio = m["ours_all"] / m["sgbm_all"]
                 verdicts.append(
                     (
-                        "mean bad-2.0 (all) <= 0.7 x SGBM's",
+                        "mean bad-2.0 (all) <= 0.55 x SGBM's",
                         f"{m['ours_all']:.3f} vs {m['sgbm_all']:.3f} (x{ratio:.2f})",
-                        ratio <= 0.7,
+                        ratio <= 0.55,
                     )
                 )
+                worse = [r.scene for r in rows if r.ours_all > r.sgbm_all]
+                verdicts.append(("no pair worse than SGBM", ", ".join(worse) or "none", not worse))
                 if held:
                     verdicts.append(
                         (
@@ -368,11 +372,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 row = bench_multi("sample", ws, cfg, scene.out_dir / "gt" / "depth")
                 multi.append(row)
                 one_view = one_view_seconds(ws, cfg)
-                ok = row.accuracy_1 >= 0.9 and row.completeness >= 0.8
+                ok = row.accuracy_1 >= 0.99 and row.completeness >= 0.92
                 verdicts.append(
                     (
-                        "sample: >= 90 % within 1 % at completeness >= 80 %",
-                        f"{row.accuracy_1:.3f} at {row.completeness:.3f}",
+                        "sample (held out of cv_multi's choice): completeness >= 92 % with "
+                        ">= 99 % within 1 %",
+                        f"{row.completeness:.3f} at {row.accuracy_1:.3f}",
                         ok,
                     )
                 )
