@@ -17,8 +17,8 @@
 Scores: F-score at tau = 0.5 % and 1 % of the diagonal of the visible ground truth's bounding
 box, accuracy and completeness (means, % of the diagonal), completeness only where the true
 cameras see. Targets (PASS/FAIL; exit 1 when one fails): ground-truth depth F@0.5 % >= 0.97;
-ours F@1 % >= 0.90 and accuracy <= 1 % of the diagonal; temple and dino: >= 98 % of the mesh
-area inside the grown box.
+ours (from our own SfM) F@1 % >= 0.95 and accuracy <= 1 % of the diagonal; temple and dino:
+>= 98 % of the mesh area inside the grown box.
 
 Writes the section ``## Fusion and meshing`` of ``BENCHMARKS.md``.
 
@@ -246,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if "ours" in parts:
                 r = bench_ours(scene, work)
                 rows.append(r)
-                verdicts.append(("our depth: F@1 % >= 0.90", _f(r.f1), r.f1 >= 0.90))
+                verdicts.append(("our SfM and depth: F@1 % >= 0.95", _f(r.f1), r.f1 >= 0.95))
                 verdicts.append(
                     ("our depth: accuracy <= 1 % of the diagonal", f"{r.acc:.3f} %", r.acc <= 1)
                 )
