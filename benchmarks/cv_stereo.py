@@ -45,27 +45,23 @@ GRID = {
     "num_levels": (2, 3),
     "window": ((5, 2), (6, 3)),  # (window_radius_px, window_step_px)
     "sigma_color": (0.1, 0.2),
+    "fine_iterations": (1, 2),
 }
+KEYS = ("num_levels", "window_radius_px", "window_step_px", "sigma_color", "fine_iterations")
 
 
 def candidates() -> list[dict]:
     out = []
-    for levels, (radius, step), sigma in itertools.product(*GRID.values()):
-        out.append(
-            {
-                "num_levels": levels,
-                "window_radius_px": radius,
-                "window_step_px": step,
-                "sigma_color": sigma,
-            }
-        )
+    for levels, (radius, step), sigma, fine in itertools.product(*GRID.values()):
+        out.append(dict(zip(KEYS, (levels, radius, step, sigma, fine), strict=True)))
     return out
 
 
 def label(c: dict) -> str:
     return (
         f"levels {c['num_levels']}, window {2 * c['window_radius_px'] + 1} px step "
-        f"{c['window_step_px']}, sigma {c['sigma_color']:g}"
+        f"{c['window_step_px']}, sigma {c['sigma_color']:g}, fine iterations "
+        f"{c['fine_iterations']}"
     )
 
 
@@ -113,7 +109,13 @@ def main(argv: list[str] | None = None) -> int:
     held_names = [n for n in names for f in split if n in split[f]]
     tuned = np.array([bad[in_fold[f], col[n]] for n in names for f in split if n in split[f]])
     ref = np.array([sgbm[n] for n in held_names])
-    shipped = next(i for i, c in enumerate(cands) if c == _shipped())
+    shipped = chosen["B"]  # chosen on fold A: what two_view_config must hold
+    if cands[shipped] != _shipped():
+        log.warning(
+            "two_view_config (%s) is not the candidate chosen on fold A (%s): update it",
+            label(_shipped()),
+            label(cands[shipped]),
+        )
 
     header = ["candidate", "fold A mean", "fold B mean", "all 15 mean"]
     rows = [
@@ -143,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
          f"{held.mean() / ref.mean():.2f}"],
         ["in-fold (chosen on the scored fold)", f"{tuned.mean():.3f}",
          f"{tuned.mean() / ref.mean():.2f}"],
-        ["shipped two_view_config", f"{bad[shipped].mean():.3f}",
+        ["chosen on fold A (two_view_config), all pairs", f"{bad[shipped].mean():.3f}",
          f"{bad[shipped].mean() / ref.mean():.2f}"],
         ["SGBM", f"{ref.mean():.3f}", "1.00"],
     ]  # fmt: skip
@@ -182,8 +184,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _shipped() -> dict:
     d = stereo_eval.two_view_config(load_config().depth)
-    return {k: getattr(d, k) for k in ("num_levels", "window_radius_px", "window_step_px",
-                                       "sigma_color")}  # fmt: skip
+    return {k: getattr(d, k) for k in KEYS}
 
 
 if __name__ == "__main__":
