@@ -7,6 +7,5 @@ match:
 undistort:
   max_image_size_px: 1600
 depth:
-  num_sources: 8
   coarse_iterations: 4
   fine_iterations: 2
