@@ -56,11 +56,12 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
     One source, so the cost is that source's and the geometric filter is the left-right check
     with it, at 2 px and without the multi-view depth tolerance (a stereo pair's depth error
     grows with depth squared). With a single view to match, wide textureless areas decide the
-    score: one more pyramid level, an 11 px window sampled every 2 px, and sharper bilateral
-    weights. These were chosen by ``benchmarks/cv_stereo.py`` on fold A of the Middlebury 2014
-    Q pairs (Adirondack, Jadeplant, MotorcycleE, PianoL, Playroom, PlaytableP, Shelves,
-    Vintage); fold B (ArtL, Motorcycle, Piano, Pipes, Playtable, Recycle, Teddy) is held out,
-    and tests score only its pairs. The pixels the left-right check rejects are filled from
+    score: one more pyramid level, an 11 px window sampled every 2 px, sharper bilateral
+    weights, and two iterations at each finer level. These were chosen by
+    ``benchmarks/cv_stereo.py`` on fold A of the Middlebury 2014 Q pairs (Adirondack,
+    Jadeplant, MotorcycleE, PianoL, Playroom, PlaytableP, Shelves, Vintage); fold B (ArtL,
+    Motorcycle, Piano, Pipes, Playtable, Recycle, Teddy) is held out, and tests score only its
+    pairs. The pixels the left-right check rejects are filled from
     their farther row neighbour (mostly occlusions, which see the background), with
     confidence 0.
     """
@@ -73,6 +74,7 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
         geom_max_rel_depth=0.1,
         max_cost=2.0,
         num_levels=3,
+        fine_iterations=2,
         window_radius_px=5,
         window_step_px=2,
         sigma_color=0.1,
