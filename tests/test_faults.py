@@ -195,7 +195,11 @@ def test_a_damaged_manifest_is_set_aside(finished, scene, tmp_path, caplog):
     assert r.exit_code == 2 and "workspace.json is unreadable" in r.output
     ran, counts = _rerun(ws, scene)
     assert ran == list(STAGE_NAMES)  # nothing recorded any more...
-    assert counts["depth"]["computed"] == 0  # ...but the depth maps are still current
+    again = _outputs(ws)
+    if again.model == finished[1].model and again.images == finished[1].images:
+        assert counts["depth"]["computed"] == 0  # ...but the depth maps are still current
+    else:  # the rerun of sfm did not reproduce its model bit for bit: its maps are stale
+        assert counts["depth"]["computed"] == VIEWS
     assert (ws.root / "workspace.json.damaged").read_text() == text[: len(text) // 2]
     assert json.loads(ws.manifest_path.read_text())["stages"].keys() >= set(STAGE_NAMES)
     assert _outputs(ws) == finished[1]
