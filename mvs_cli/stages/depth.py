@@ -78,21 +78,27 @@ class RawTask:
 @dataclass(frozen=True)
 class FilterTask:
     ws: Workspace
-    ref: ViewCamera
+    plan: ViewPlan  # the view, and its sources for the costs of the planes filled from others
     sources: tuple[str, ...]  # the views it is checked against
     settings: FilterSettings
     fingerprint: str
-    plan: ViewPlan  # for the matching costs of the planes filled from other views
     params: PatchMatchParams
+
+
+def _images_and_poses(ws: Workspace, plan: ViewPlan):
+    """The grey undistorted images of a plan's view and sources, and the sources' poses
+    relative to the view: what the PatchMatch kernels take."""
+    ref = ws.load_undistorted_gray(plan.ref.name)
+    srcs = [ws.load_undistorted_gray(s.name) for s in plan.sources]
+    poses = relative_poses(plan.ref.cam_from_world, [s.cam_from_world for s in plan.sources])
+    return ref, srcs, poses
 
 
 def compute_raw(task: RawTask) -> tuple[str, float]:
     """PatchMatch of one view into its raw map; returns (name, seconds)."""
     t0 = time.perf_counter()
     plan, ws = task.plan, task.ws
-    ref = ws.load_undistorted_gray(plan.ref.name)
-    srcs = [ws.load_undistorted_gray(s.name) for s in plan.sources]
-    poses = relative_poses(plan.ref.cam_from_world, [s.cam_from_world for s in plan.sources])
+    ref, srcs, poses = _images_and_poses(ws, plan)
     result = patchmatch(
         ref,
         plan.ref.K,
@@ -140,31 +146,31 @@ def compute_filtered(task: FilterTask) -> tuple[str, float]:
     """Filter one raw map against its sources' raw maps; returns (name, valid fraction)."""
     from mvs_cli.dense.filtering import filter_depth
 
-    settings, ws = task.settings, task.ws
-    raw = ws.load_depth_map(task.ref.name, raw=True)
+    settings, ws, view = task.settings, task.ws, task.plan.ref
+    raw = ws.load_depth_map(view.name, raw=True)
     sources = []
     for name in task.sources:
         src = ws.load_depth_map(name, raw=True, maps=("cost", "normal"))
         d = np.where(src.cost <= settings.max_cost, src.depth, 0)
         sources.append(dataclasses.replace(src, depth=d))
-    ref = DepthMap(raw.name, raw.depth, task.ref.K, task.ref.cam_from_world, normal=raw.normal)
+    ref = DepthMap(raw.name, raw.depth, view.K, view.cam_from_world, normal=raw.normal)
     filtered, confidence, normal = filter_depth(
         ref, raw.cost, sources, settings, _cost_function(task)
     )
     ws.save_depth_map(
         DepthMap(
-            task.ref.name,
+            view.name,
             filtered,
-            task.ref.K,
-            task.ref.cam_from_world,
+            view.K,
+            view.cam_from_world,
             normal=normal,
             confidence=confidence,
             fingerprint=task.fingerprint,
         )
     )
-    ws.save_depth_preview(task.ref.name, preview_image(filtered))
-    ws.save_colmap_depth(task.ref.name, filtered, normal)
-    return task.ref.name, float((filtered > 0).mean())
+    ws.save_depth_preview(view.name, preview_image(filtered))
+    ws.save_colmap_depth(view.name, filtered, normal)
+    return view.name, float((filtered > 0).mean())
 
 
 def _cost_function(task: FilterTask):
@@ -175,9 +181,7 @@ def _cost_function(task: FilterTask):
     plan, ws = task.plan, task.ws
 
     def cost_at(rows, cols, depth, normal):
-        ref = ws.load_undistorted_gray(plan.ref.name)
-        srcs = [ws.load_undistorted_gray(s.name) for s in plan.sources]
-        poses = relative_poses(plan.ref.cam_from_world, [s.cam_from_world for s in plan.sources])
+        ref, srcs, poses = _images_and_poses(ws, plan)
         return plane_costs(
             ref,
             plan.ref.K,
@@ -369,7 +373,7 @@ def action(ctx: Context) -> Outcome:
             if ws.depth_preview_path(name).is_file():
                 relayout.append(name)  # only COLMAP's copy is gone (undistort rewrote WS/dense)
                 continue
-        filter_tasks.append(FilterTask(ws, plan.ref, tuple(srcs), settings, fp, plan, params))
+        filter_tasks.append(FilterTask(ws, plan, tuple(srcs), settings, fp, params))
     n = max(1, min(workers, len(filter_tasks)))
     _run_pool(compute_filtered, filter_tasks, n, max(1, cores // n), "filter")
     for name in relayout:  # the map is current: its file stays as it is
