@@ -101,3 +101,38 @@ def still_life_copy(still_life_ws, tmp_path: Path):
 
     shutil.copytree(still_life_ws.root, tmp_path / "ws")
     return Workspace(tmp_path / "ws")
+
+
+def small_config():
+    """The fast preset at 320 px with few sources: the whole pipeline in about 15 s."""
+    import dataclasses
+
+    from mvs_cli.config import load_config
+
+    cfg = load_config("fast")
+    return dataclasses.replace(
+        cfg,
+        features=dataclasses.replace(cfg.features, max_image_size_px=320),
+        sfm=dataclasses.replace(cfg.sfm, num_threads=1),
+        undistort=dataclasses.replace(cfg.undistort, max_image_size_px=320),
+        depth=dataclasses.replace(cfg.depth, num_sources=3, coarse_iterations=1),
+    )
+
+
+@pytest.fixture(scope="session")
+def small_finished_ws(still_life: Path, tmp_path_factory):
+    """Eight views of the sample scene through the whole pipeline with :func:`small_config`
+    (mesh included), shared by the session: read it, do not change it."""
+    import shutil
+
+    from mvs_cli.pipeline import run_pipeline
+    from mvs_cli.workspace import Workspace
+
+    base = tmp_path_factory.mktemp("small_finished")
+    images = base / "images"
+    images.mkdir()
+    for p in sorted((still_life / "images").iterdir())[:8]:
+        shutil.copy2(p, images / p.name)
+    ws = Workspace(base / "ws")
+    run_pipeline(ws, small_config(), images)
+    return ws
