@@ -812,3 +812,16 @@ class Workspace:
         path = self.mesh_export_path(fmt)
         export_mesh(mesh, path)
         return path
+
+    # ---- oriented fused points, and reading artifacts back for `mvs export` -------------------
+    # Added with mvs_cli/export.py (and used by the fuse stage for fused.ply); kept apart from
+    # the sections above.
+    def save_fused_cloud(self, xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray) -> Path:
+        """``fused.ply``: the surface points of the volume, (N, 3) positions, (N, 3) uint8
+        colours and (N, 3) unit normals (the TSDF's gradient: pointing to free space, towards
+        the cameras), as binary PLY (:mod:`mvs_cli.ply`)."""
+        from mvs_cli import ply
+
+        with atomic_path(self.fused_cloud_path, keep_suffix=True) as tmp:
+            ply.write_points(tmp, xyz, rgb, normals)
+        return self.fused_cloud_path

@@ -8,10 +8,11 @@ sparse points of ``WS/dense/sparse``), whose memory is checked against ``max_mem
 anything is allocated; then integration (:mod:`mvs_cli.fusion.volume`), weighted by each
 depth's confidence, with colours from the undistorted images.
 
-Writes the volume (reloaded by ``mvs mesh``) and the coloured surface points
-``WS/fused/fused.ply``. ``--engine colmap`` also fuses the same maps with
-``pycolmap.stereo_fusion`` into ``WS/fused/colmap_fused.ply`` and measures how far the two
-lie from each other (the ``fuse-colmap`` stage).
+Writes the volume (reloaded by ``mvs mesh``) and the coloured surface points with their
+normals (the TSDF's gradient, towards the cameras) ``WS/fused/fused.ply``. ``--engine
+colmap`` also fuses the same maps with ``pycolmap.stereo_fusion`` into
+``WS/fused/colmap_fused.ply`` and measures how far the two lie from each other (the
+``fuse-colmap`` stage).
 """
 
 from __future__ import annotations
@@ -97,8 +98,8 @@ def action(ctx: Context) -> Outcome:
     t_integrate = time.perf_counter() - t1
 
     outputs = ws.save_volume(volume)
-    xyz, rgb, _ = volume.extract_points(cfg.point_min_weight)
-    outputs.append(ws.save_point_cloud(xyz, rgb))
+    xyz, rgb, normals = volume.extract_points(cfg.point_min_weight)
+    outputs.append(ws.save_fused_cloud(xyz, rgb, normals))
     counts: dict[str, Any] = {
         "views": len(names),
         "voxel_size": round(grid.voxel_size, 6),
