@@ -169,3 +169,13 @@ class ModelMismatchError(UserInputError):
 
 class ToleranceError(UserInputError):
     """A --tau value is neither a positive number nor a positive percentage."""
+
+
+# ---- exports (mvs export) ----------------------------------------------------------------------
+class ExportFormatError(UserInputError):
+    """An export format mvs does not write; the message lists those it does."""
+
+
+class ExportTargetError(UserInputError):
+    """The export's folder cannot be used: not empty (without ``--force``), not a folder, or
+    overlapping the workspace."""

@@ -825,3 +825,39 @@ class Workspace:
         with atomic_path(self.fused_cloud_path, keep_suffix=True) as tmp:
             ply.write_points(tmp, xyz, rgb, normals)
         return self.fused_cloud_path
+
+    def fused_cloud_header(self, for_command: str) -> Any:
+        """The header of ``fused.ply`` (:class:`mvs_cli.ply.PlyHeader`: point count, properties);
+        MissingInputError when there is none, DamagedFileError when it is not a PLY."""
+        from mvs_cli import ply
+
+        path = self.fused_cloud_path
+        if not path.is_file():
+            raise MissingInputError(
+                f"no fused point cloud in {self.root} ({path} is missing): run "
+                f"`mvs fuse {self.root} --force` before `mvs {for_command}`"
+            )
+        try:
+            return ply.read_header(path)
+        except (OSError, ValueError) as e:
+            raise DamagedFileError(
+                path, f"is unreadable ({e})", f"mvs fuse {self.root} --force"
+            ) from None
+
+    def load_mesh(self, for_command: str) -> Any:
+        """``mesh.ply`` as a trimesh mesh with its vertex colours; MissingInputError when it
+        is missing, DamagedFileError when it cannot be read."""
+        from mvs_cli.errors import MeshReadError
+        from mvs_cli.fusion.meshing import load_mesh
+
+        if not self.mesh_path.is_file():
+            raise MissingInputError(
+                f"no mesh in {self.root} ({self.mesh_path} is missing): run "
+                f"`mvs mesh {self.root} --force` before `mvs {for_command}`"
+            )
+        try:
+            return load_mesh(self.mesh_path)
+        except MeshReadError as e:
+            raise DamagedFileError(
+                self.mesh_path, f"is unusable ({e})", f"mvs mesh {self.root} --force"
+            ) from None
