@@ -586,6 +586,34 @@ def sample(name: str | None, directory: Path | None, list_: bool, force: bool) -
     )
 
 
+def _export_formats() -> tuple[str, ...]:
+    from mvs_cli.export import FORMATS
+
+    return FORMATS
+
+
+@cli.command(short_help="Write the results for other tools: COLMAP, nerfstudio, PLY, OBJ, glTF.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@click.argument("fmt", metavar="FORMAT", type=click.Choice(_export_formats()))
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--force", is_flag=True, help="Replace OUT, and everything in it, if not empty.")
+def export(workspace: Path, fmt: str, out: Path, force: bool) -> None:
+    """Export WORKSPACE's results as FORMAT into the folder OUT: colmap-text / colmap-bin
+    (OUT/sparse: the SfM model; OUT/dense/{images,sparse}: the undistorted images and their
+    PINHOLE model), nerfstudio (OUT/transforms.json, images/, sparse_pc.ply), ply (the fused
+    points with normals and colours), obj / glb / mesh-ply (the mesh, vertex colours)."""
+    from mvs_cli.export import export as run_export
+
+    ws = _ws(workspace)
+    with ws.locked("export"):
+        res = run_export(ws, fmt, out, force=force)
+    counts = ", ".join(f"{k} {v}" for k, v in res.counts.items())
+    click.echo(
+        f"export: {res.format} in {res.out}: {counts} ({len(res.files)} files, "
+        f"{res.wall_time_s:.1f} s)"
+    )
+
+
 @cli.command("config", short_help="Show the resolved configuration and its docs.")
 @click.argument("workspace", required=False, type=click.Path(path_type=Path))
 @_config_options

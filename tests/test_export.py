@@ -1,5 +1,6 @@
 """mvs export: every format read back by the library that opens it (pycolmap, nerfstudio's
-conventions, open3d, trimesh) and compared with the finished workspace; the refusals."""
+conventions, open3d, trimesh) and compared with the finished workspace; the refusals; the
+command."""
 
 from __future__ import annotations
 
@@ -11,8 +12,10 @@ import numpy as np
 import pycolmap
 import pytest
 import trimesh
+from click.testing import CliRunner
 from PIL import Image
 
+from mvs_cli.cli import cli
 from mvs_cli.errors import ExportFormatError, ExportTargetError, MissingInputError
 from mvs_cli.export import FORMATS, ExportResult, export
 from mvs_cli.o3d import open3d
@@ -244,3 +247,20 @@ def test_bad_formats_and_folders_are_refused(ws_copy: Workspace, tmp_path: Path)
     with pytest.raises(ExportTargetError, match="not a folder"):
         export(ws, "ply", tmp_path / "file", force=True)
     assert not (ws.root / "exports").exists()
+
+
+# ---- the command ---------------------------------------------------------------------------------
+def test_export_command(ws_copy: Workspace, tmp_path: Path):
+    out = tmp_path / "out"
+    run = CliRunner().invoke(cli, ["export", str(ws_copy.root), "nerfstudio", str(out)])
+    assert run.exit_code == 0, run.output
+    lines = run.stdout.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"export: nerfstudio in {out}: frames 8, ")
+    assert (out / "transforms.json").is_file()
+    again = CliRunner().invoke(cli, ["export", str(ws_copy.root), "nerfstudio", str(out)])
+    assert again.exit_code == 2 and "mvs: error: export folder" in again.stderr
+    assert "Traceback" not in again.stderr
+    forced = CliRunner().invoke(cli, ["export", str(ws_copy.root), "ply", str(out), "--force"])
+    assert forced.exit_code == 0 and "export: ply in" in forced.stdout
+    bad = CliRunner().invoke(cli, ["export", str(ws_copy.root), "stl", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "colmap-text" in bad.stderr
