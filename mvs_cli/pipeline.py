@@ -15,7 +15,14 @@ from typing import Any
 from mvs_cli.config import PipelineConfig
 from mvs_cli.errors import DamagedFileError
 from mvs_cli.stages import depth, features, fuse, match, mesh, sfm, undistort
-from mvs_cli.stages.lifecycle import Stage, StageResult, downstream, run_stage
+from mvs_cli.stages.lifecycle import (
+    Stage,
+    StageResult,
+    StageStatus,
+    downstream,
+    run_stage,
+    stage_status,
+)
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -100,3 +107,32 @@ def _owner(ws: Workspace, path: Path, stages: tuple[Stage, ...]) -> str | None:
             if path == out_path or out_path in path.parents or path in out_path.parents:
                 return s.name
     return None
+
+
+def pipeline_status(ws: Workspace, cfg: PipelineConfig) -> list[StageStatus]:
+    """Where each stage of :data:`PIPELINE` stands with the settings ``cfg`` (``mvs info``):
+    done, stale (and why) or pending. A stage whose upstream is not done is stale too, since
+    the next run makes it again. The run parameters are those recorded (the image folder, the
+    known poses); depth maps of a subset of views (``names``) are not recorded, so a stage run
+    with them shows as stale. Writes nothing."""
+    out: list[StageStatus] = []
+    sfm_details = ws.details("sfm")
+    params: dict[str, dict[str, Any]] = {}
+    if sfm_details is not None and sfm_details.known_poses:
+        params["sfm"] = {"known_poses": Path(sfm_details.known_poses)}
+    not_done: list[str] = []
+    for s in PIPELINE:
+        st = stage_status(s, ws, getattr(cfg, s.section), **params.get(s.name, {}))
+        waiting = [u for u in not_done if u in upstream_of(s.name)]
+        if st.state == "done" and waiting:
+            reason = f"{waiting[0]}, before it, is not done: it runs again after {waiting[0]}"
+            st = StageStatus(st.stage, "stale", (reason,), st.record)
+        if st.state != "done":
+            not_done.append(s.name)
+        out.append(st)
+    return out
+
+
+def upstream_of(stage: str) -> list[str]:
+    """The stages before ``stage`` whose outputs it reads, directly or not."""
+    return [s.name for s in PIPELINE if stage in downstream(s.name, PIPELINE)]

@@ -102,6 +102,8 @@ COMMON = (
     "counts",
     "finished_at",
     "output_signature",
+    "peak_memory_mb",
+    "inputs",
 )
 
 
@@ -120,6 +122,10 @@ class StageRecord:
     status: str = "done"
     finished_at: str = ""
     output_signature: str = ""  # sizes and times of the outputs (Workspace.output_signature)
+    peak_memory_mb: float = 0.0  # resident, MiB (mvs_cli.memory)
+    # what input_hash was made of: upstream stage -> its run id, "files" -> the hash of what
+    # the stage's prepare returned (image files, volume, ...); `mvs info` names what changed
+    inputs: dict[str, str] = field(default_factory=dict)
 
     @property
     def run_id(self) -> str:
@@ -146,6 +152,8 @@ def record_to_json(rec: StageRecord) -> dict[str, Any]:
         "counts": rec.counts,
         "finished_at": rec.finished_at,
         "output_signature": rec.output_signature,
+        "peak_memory_mb": rec.peak_memory_mb,
+        "inputs": rec.inputs,
         "details": dataclasses.asdict(rec.details),
     }
 
@@ -170,6 +178,8 @@ def record_from_json(stage: str, entry: dict[str, Any]) -> StageRecord | None:
             status=str(entry.get("status", "done")),
             finished_at=str(entry.get("finished_at", "")),
             output_signature=str(entry.get("output_signature", "")),
+            peak_memory_mb=float(entry.get("peak_memory_mb", 0.0)),
+            inputs={str(k): str(v) for k, v in dict(entry.get("inputs", {})).items()},
         )
     except (KeyError, TypeError, ValueError):
         return None

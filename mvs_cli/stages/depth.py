@@ -34,7 +34,7 @@ from mvs_cli.dense.views import ViewCamera, ViewPlan, ViewSettings, plan_views
 from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import NoDepthViewsError, UserInputError
 from mvs_cli.records import DepthRecord, StageRecord
-from mvs_cli.stages.common import progress_enabled
+from mvs_cli.stages.common import progress_options
 from mvs_cli.stages.lifecycle import (
     Context,
     Needs,
@@ -229,7 +229,7 @@ def _warm_up() -> None:
 
 def _run_pool(fn, tasks: list, workers: int, threads: int, desc: str) -> list:
     results = []
-    bar = tqdm(total=len(tasks), desc=desc, unit="view", disable=progress_enabled())
+    bar = tqdm(total=len(tasks), desc=desc, unit="view", **progress_options())
     try:
         if workers <= 1 or len(tasks) <= 1:
             _init_worker(threads * max(workers, 1))
@@ -426,6 +426,7 @@ STAGE = Stage(
     after=("undistort",),
     requires=(Needs("undistort", "undistorted images", "mvs undistort {ws}"),),
     prepare=prepare,
+    files="the views asked for",
 )
 
 

@@ -20,7 +20,7 @@ from mvs_cli.images import scan_images
 from mvs_cli.intrinsics import group_cameras
 from mvs_cli.records import CameraRecord, FeaturesRecord
 from mvs_cli.sift import extraction
-from mvs_cli.stages.common import colmap_log, progress_enabled
+from mvs_cli.stages.common import colmap_log, progress_options
 from mvs_cli.stages.lifecycle import Context, Outcome, Stage, StageResult, run_stage
 from mvs_cli.workspace import Workspace
 
@@ -58,7 +58,7 @@ def action(ctx: Context) -> Outcome:
                 total=len(scan.images),
                 desc="features",
                 unit="img",
-                disable=progress_enabled(),
+                **progress_options(),
             )
             image_id = 0
             for res in bar:
@@ -127,7 +127,13 @@ def action(ctx: Context) -> Outcome:
     return Outcome(counts, [ws.database_path], details, tuple(warnings))
 
 
-STAGE = Stage("features", "features", action, prepare=prepare)
+STAGE = Stage(
+    "features",
+    "features",
+    action,
+    prepare=prepare,
+    files="the images in its folder (added, removed, or their sizes or times)",
+)
 
 
 def run(image_dir: Path, ws: Workspace, cfg: FeaturesConfig, force: bool = False) -> StageResult:

@@ -31,7 +31,7 @@ from mvs_cli.errors import MissingInputError
 from mvs_cli.fusion.compare import cloud_distances, distance_stats
 from mvs_cli.fusion.plan import plan_volume
 from mvs_cli.records import FuseRecord, NoDetails
-from mvs_cli.stages.common import colmap_log, progress_enabled
+from mvs_cli.stages.common import colmap_log, progress_options
 from mvs_cli.stages.lifecycle import (
     Context,
     Needs,
@@ -62,8 +62,8 @@ def prepare(ctx: Context) -> list[Any]:
 
 def _streamer(ws: Workspace, names: list[str], cfg: FuseConfig):
     def views(desc: str | None = None) -> Iterator[DepthMap]:
-        disable = True if desc is None else progress_enabled()
-        for name in tqdm(names, desc=desc, unit="view", disable=disable):
+        options = {"disable": True} if desc is None else progress_options()
+        for name in tqdm(names, desc=desc, unit="view", **options):
             yield ws.load_depth_map(name, maps=("confidence",)).for_fusion(cfg.min_confidence)
 
     return views
@@ -120,6 +120,7 @@ STAGE = Stage(
     after=("depth",),
     requires=(Needs("depth", "depth maps", "mvs depth {ws}"),),
     prepare=prepare,
+    files="the depth maps",
 )
 
 

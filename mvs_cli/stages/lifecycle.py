@@ -18,6 +18,7 @@ returns an :class:`Outcome`). :func:`run_stage` does the rest for every stage al
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import time
@@ -29,6 +30,7 @@ from typing import Any
 from mvs_cli.atomic import free_bytes, storage_error
 from mvs_cli.config import config_hash, to_plain
 from mvs_cli.errors import MissingInputError, StorageError
+from mvs_cli.memory import peak_memory
 from mvs_cli.records import NoDetails, StageRecord
 from mvs_cli.workspace import Workspace
 
@@ -64,6 +66,7 @@ class StageResult:
     wall_time_s: float
     counts: dict[str, Any] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    peak_memory_mb: float = 0.0  # resident, MiB; a skipped stage reports its recorded run's
 
 
 @dataclass
@@ -111,6 +114,8 @@ class Stage:
     after: tuple[str, ...] = ()  # stages whose outputs it uses: it is stale when they rerun
     requires: tuple[Needs, ...] = ()  # of those, the ones whose record must exist
     prepare: Callable[[Context], list[Any]] | None = None
+    # what ``prepare`` fingerprints, for `mvs info`: "... changed since it ran"
+    files: str = "its input files"
 
 
 def downstream(stage: str, stages: Iterable[Stage]) -> list[str]:
@@ -127,15 +132,26 @@ def downstream(stage: str, stages: Iterable[Stage]) -> list[str]:
     return out
 
 
-def run_stage(
-    stage: Stage, ws: Workspace, cfg: Any, force: bool = False, **params: Any
-) -> StageResult:
-    """Run ``stage`` on ``ws`` with the settings ``cfg`` (its section), or skip it when its
-    record says it is up to date (see the module docstring)."""
-    from mvs_cli.pipeline import ALL_STAGES
+@dataclass(frozen=True)
+class Fingerprint:
+    """What a stage's result would be made of now: the upstream records' run ids (by stage),
+    the hash of what ``prepare`` returned, and the input and config hashes recorded."""
 
-    t0 = time.perf_counter()
-    upstream = []
+    upstream: dict[str, str]
+    files_hash: str
+    input_hash: str
+    config_hash: str
+
+    @property
+    def inputs(self) -> dict[str, str]:
+        return {**self.upstream, "files": self.files_hash}
+
+
+def _fingerprint(stage: Stage, ws: Workspace, ctx: Context) -> Fingerprint:
+    """Check the upstream records (each must exist with its outputs intact, else a
+    MissingInputError naming the command), run ``prepare``, and hash (the module docstring's
+    steps 1 to 3, less the writability check)."""
+    upstream: dict[str, str] = {}
     for need in stage.requires:
         how = need.how.format(ws=ws.root)
         rec = ws.require(need.stage, stage.name, need.what, how)
@@ -149,20 +165,38 @@ def run_stage(
             raise MissingInputError(
                 f"the {need.what} in {ws.root} {why}: run `{how}` before `mvs {stage.name}`"
             )
-        upstream.append(rec.run_id)
-    ctx = Context(ws, cfg, params, stage.name, force)
+        upstream[need.stage] = rec.run_id
     extra = stage.prepare(ctx) if stage.prepare is not None else []
+    return Fingerprint(
+        upstream,
+        hash_items(extra),
+        hash_items([*upstream.values(), *extra]),
+        config_hash(ctx.cfg),
+    )
+
+
+def run_stage(
+    stage: Stage, ws: Workspace, cfg: Any, force: bool = False, **params: Any
+) -> StageResult:
+    """Run ``stage`` on ``ws`` with the settings ``cfg`` (its section), or skip it when its
+    record says it is up to date (see the module docstring)."""
+    from mvs_cli.pipeline import ALL_STAGES
+
+    t0 = time.perf_counter()
+    ctx = Context(ws, cfg, params, stage.name, force)
+    fp = _fingerprint(stage, ws, ctx)
     ws.ensure_writable()
-    h_in, h_cfg = hash_items([*upstream, *extra]), config_hash(cfg)
+    h_in, h_cfg = fp.input_hash, fp.config_hash
     old = ws.record(stage.name)
     if old is not None and not force:
         if not ws.outputs_intact(old):  # one walk over the outputs
             log.info("%s: its outputs changed since it ran: running it again", stage.name)
         elif (old.input_hash, old.config_hash) == (h_in, h_cfg):
             log.debug("%s: up to date in %s (use --force to redo)", stage.name, ws.root)
-            return StageResult(stage.name, True, 0.0, old.counts)
+            return StageResult(stage.name, True, 0.0, old.counts, peak_memory_mb=old.peak_memory_mb)
     try:
-        outcome = stage.action(ctx)
+        with peak_memory() as meter:
+            outcome = stage.action(ctx)
     except OSError as e:
         mapped = storage_error(e, ws.root, writing=False)  # names e.filename when it has one
         if mapped is None:
@@ -187,8 +221,67 @@ def run_stage(
             counts=outcome.counts,
             details=outcome.details,
             output_signature=ws.output_signature(outputs),
+            peak_memory_mb=meter.peak_mb,
+            inputs=fp.inputs,
         )
     )
     ws.refresh_shared_outputs(stage.name)
     ws.invalidate(*downstream(stage.name, ALL_STAGES))
-    return StageResult(stage.name, False, wall, outcome.counts, tuple(outcome.warnings))
+    return StageResult(
+        stage.name, False, wall, outcome.counts, tuple(outcome.warnings), meter.peak_mb
+    )
+
+
+@dataclass(frozen=True)
+class StageStatus:
+    """Where a stage stands, without running it: ``done`` (its record is current),
+    ``stale`` (it would run again; ``reasons`` say why) or ``pending`` (never run, or its
+    record was forgotten because a stage before it ran again)."""
+
+    stage: str
+    state: str
+    reasons: tuple[str, ...] = ()
+    record: StageRecord | None = None
+
+
+def _changed_settings(section: str, old: dict[str, Any], cfg: Any) -> list[str]:
+    """The settings that change outputs and differ between the record and ``cfg``."""
+    from mvs_cli.config import settings_of
+
+    new = to_plain(cfg)
+    keys = sorted(set(old) | set(new))
+    if dataclasses.is_dataclass(cfg):
+        hashed = {s.key for s in settings_of(type(cfg)) if s.hashed}
+        keys = [k for k in keys if k in hashed]
+    return [
+        f"{section}.{k} {old.get(k)!r} -> {new.get(k)!r}" for k in keys if old.get(k) != new.get(k)
+    ]
+
+
+def stage_status(stage: Stage, ws: Workspace, cfg: Any, **params: Any) -> StageStatus:
+    """The check :func:`run_stage` makes before it runs ``stage``, reported instead of acted
+    on. Reads the workspace; writes nothing."""
+    from mvs_cli.errors import UserInputError
+
+    old = ws.record(stage.name)
+    if old is None:
+        return StageStatus(stage.name, "pending")
+    try:
+        fp = _fingerprint(stage, ws, Context(ws, cfg, params, stage.name))
+    except UserInputError as e:  # an input gone, a record damaged, the image folder moved
+        return StageStatus(stage.name, "stale", (str(e),), old)
+    reasons: list[str] = []
+    if not ws.outputs_intact(old):
+        reasons.append("its outputs changed since it ran (a file deleted, truncated or replaced)")
+    if old.input_hash != fp.input_hash:
+        if not old.inputs:
+            reasons.append("its inputs changed")
+        for name, run_id in fp.upstream.items():
+            if old.inputs and old.inputs.get(name) != run_id:
+                reasons.append(f"`mvs {name}` ran again since")
+        if old.inputs and old.inputs.get("files") != fp.files_hash:
+            reasons.append(f"{stage.files} changed since it ran")
+    if old.config_hash != fp.config_hash:
+        changed = _changed_settings(stage.section, old.config, cfg)
+        reasons.append("settings changed: " + ("; ".join(changed) or "(hashed settings)"))
+    return StageStatus(stage.name, "stale" if reasons else "done", tuple(reasons), old)

@@ -59,6 +59,7 @@ STAGE = Stage(
     after=("fuse",),
     requires=(Needs("fuse", "fused volume", "mvs fuse {ws}"),),
     prepare=prepare,
+    files="the fused volume",
 )
 
 

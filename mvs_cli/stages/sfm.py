@@ -28,7 +28,7 @@ from mvs_cli.sfm.data import MatchGraph, load_match_graph
 from mvs_cli.sfm.export import keypoint_colors, mapper_reconstruction, track_colors
 from mvs_cli.sfm.geometry import from_rigid
 from mvs_cli.sfm.mapper import NativeMapper
-from mvs_cli.stages.common import colmap_log, image_infos, progress_enabled, threads
+from mvs_cli.stages.common import colmap_log, image_infos, progress_options, threads
 from mvs_cli.stages.lifecycle import (
     Context,
     Needs,
@@ -71,7 +71,7 @@ def _run_native(
     out: SparseFolder,
     infos: dict[str, ImageInfo],
 ) -> list[dict[str, Any]]:
-    bar = tqdm(total=len(graph.image_ids), desc="sfm", unit="img", disable=progress_enabled())
+    bar = tqdm(total=len(graph.image_ids), desc="sfm", unit="img", **progress_options())
 
     def progress(n: int, total: int) -> None:
         bar.n = n
@@ -277,6 +277,7 @@ STAGE = Stage(
         Needs("match", "verified matches", "mvs match {ws}"),
     ),
     prepare=prepare,
+    files="the known poses given",
 )
 
 

@@ -20,7 +20,7 @@ from mvs_cli.config import UndistortConfig
 from mvs_cli.dense.undistort import undistort_image, undistort_points, undistorted_camera
 from mvs_cli.errors import UndistortError, UnreadableImageError
 from mvs_cli.records import UndistortRecord
-from mvs_cli.stages.common import image_infos, progress_enabled
+from mvs_cli.stages.common import image_infos, progress_options
 from mvs_cli.stages.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
 from mvs_cli.workspace import Workspace
 
@@ -48,7 +48,7 @@ def action(ctx: Context) -> Outcome:
 
     sizes: list[tuple[int, int]] = []
     with ws.replacing_dense() as dense:
-        bar = tqdm(image_ids, desc="undistort", unit="img", disable=progress_enabled())
+        bar = tqdm(image_ids, desc="undistort", unit="img", **progress_options())
         for image_id in bar:
             image = rec.images[image_id]
             camera, pinhole = rec.cameras[image.camera_id], pinholes[image.camera_id]
@@ -84,6 +84,7 @@ STAGE = Stage(
     after=("sfm",),
     requires=(Needs("sfm", "oriented model", "mvs sfm {ws}"),),
     prepare=prepare,
+    files="the sparse model's files",
 )
 
 
