@@ -138,9 +138,45 @@ def _stage_command(
 
     cfg = _resolve(preset, config_file, sections or (name,), flags, workspace)
     ws = _ws(workspace)
-    with ws.locked(name, create=create):
+    with ws.locked(name, create=create), _workspace_log(ws, name):
         yield ws, cfg
         ws.save_settings(to_plain(cfg))
+
+
+@contextlib.contextmanager
+def _workspace_log(ws, command: str) -> Iterator[None]:
+    """mvs's log lines (info and up) also go to ``WS/logs/mvs.log`` while ``command`` runs;
+    a workspace where the log cannot be written runs without it."""
+    if not ws.root.is_dir():
+        yield
+        return
+    try:
+        ws.logs_dir.mkdir(exist_ok=True)
+        handler = logging.FileHandler(ws.mvs_log_path, encoding="utf-8")
+    except OSError:
+        log.debug("cannot write %s: running without it", ws.mvs_log_path)
+        yield
+        return
+    handler.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logger = logging.getLogger("mvs_cli")
+
+    def to_file(level: int, msg: str, *args: Any) -> None:  # this file only, not stderr
+        handler.handle(logger.makeRecord(logger.name, level, __file__, 0, msg, args, None))
+
+    to_file(logging.INFO, "mvs %s: %s in %s", __version__, command, ws.root)
+    logger.addHandler(handler)
+    try:
+        yield
+    except UserInputError as e:
+        to_file(logging.ERROR, "%s", e)
+        raise
+    except KeyboardInterrupt:
+        to_file(logging.ERROR, "interrupted; finished artifacts are kept")
+        raise
+    finally:
+        logger.removeHandler(handler)
+        handler.close()
 
 
 def _report(result) -> None:
@@ -539,28 +575,120 @@ a test checks that the two agree)."""
     show_default=True,
     help="Last stage to run.",
 )
+@click.option(
+    "--report/--no-report",
+    "make_report",
+    default=True,
+    show_default=True,
+    help="End with the report, WS/report/index.html (see `mvs report`).",
+)
+@click.option(
+    "--json", "as_json", is_flag=True, help="Print the summary as JSON (stage lines to stderr)."
+)
 @_stage_options(*RUN_STAGES)
 @_force_option
 def run(
     images: Path,
     workspace: Path,
     until: str,
+    make_report: bool,
+    as_json: bool,
     preset: str,
     config_file: Path | None,
     force: bool,
     **flags: Any,
 ) -> None:
     """The whole pipeline on an image folder: features, matching, orientation,
-    undistortion, depth maps, fusion and mesh, each stage skipped when up to date. Every
-    setting of every stage is an option; a key that two stages share is spelled with its
-    stage (--sfm-seed, --depth-seed)."""
-    from mvs_cli.pipeline import run_pipeline
+    undistortion, depth maps, fusion and mesh, each stage skipped when up to date; then the
+    report. Ends with a summary table (or JSON). Every setting of every stage is an option; a
+    key that two stages share is spelled with its stage (--sfm-seed, --depth-seed)."""
+    import json
+    import time
 
+    from mvs_cli.pipeline import run_pipeline
+    from mvs_cli.summary import RunSummary, WarningCollector
+
+    t0 = time.perf_counter()
     args = (workspace, preset, config_file, flags, RUN_STAGES)
-    with _stage_command("run", *args, create=True) as (ws, cfg):
-        run_pipeline(ws, cfg, images, until=until, force=force, on_result=_report_fuse)
+    collector = WarningCollector()
+    logger = logging.getLogger("mvs_cli")
+    summary = RunSummary(str(workspace))
+
+    def on_result(res) -> None:
+        if as_json:
+            with _stdout_to_stderr():
+                _report_fuse(res)
+        else:
+            _report_fuse(res)
+        collector.assign(res.stage)
+        summary.add(res, collector.by_stage.get(res.stage, ()))
+
+    logger.addHandler(collector)
+    try:
+        with _stage_command("run", *args, create=True) as (ws, cfg):
+            run_pipeline(ws, cfg, images, until=until, force=force, on_result=on_result)
+            if make_report:
+                from mvs_cli.report import write_report
+
+                summary.report = str(write_report(ws).index_path)
+    finally:
+        logger.removeHandler(collector)
+    summary.warnings = collector.unassigned()
     if until == RUN_STAGES[-1]:
-        click.echo(f"run: mesh in {ws.mesh_path}")
+        summary.mesh = str(ws.mesh_path)
+    summary.total_s = time.perf_counter() - t0
+    if as_json:
+        click.echo(json.dumps(summary.to_dict(), indent=2))
+    else:
+        click.echo(summary.format())
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    with contextlib.redirect_stdout(sys.stderr):
+        yield
+
+
+@cli.command(short_help="Where each stage stands: done, stale (and why) or pending.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+def info(workspace: Path, as_json: bool) -> None:
+    """Each stage of WORKSPACE: done (when, how long, key counts), stale (which input or
+    setting changed since it ran) or pending, against the settings its next run uses
+    (WS/config.yaml). Reads the workspace; changes nothing."""
+    import json
+
+    from mvs_cli.pipeline import pipeline_status
+    from mvs_cli.summary import format_info, status_to_dict
+
+    ws = _ws(workspace)
+    if not ws.manifest_path.is_file():
+        raise UserInputError(f"{workspace} is not an mvs workspace (no {ws.manifest_path.name})")
+    cfg = load_config(None, workspace_config=ws.config_path)
+    statuses = pipeline_status(ws, cfg)
+    if as_json:
+        payload = {"workspace": str(workspace), "stages": [status_to_dict(s) for s in statuses]}
+        click.echo(json.dumps(payload, indent=2))
+    else:
+        click.echo(format_info(str(workspace), statuses))
+
+
+@cli.command(short_help="The report: WS/report/index.html and report.json.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@_force_option
+def report(workspace: Path, force: bool) -> None:
+    """Write WS/report/index.html (one page that opens from disk, no network: counts,
+    images, cameras, plots, the mesh) and WS/report/report.json (the same numbers); skipped
+    when the workspace has not changed since."""
+    from mvs_cli.report import write_report
+
+    ws = _ws(workspace)
+    if not ws.manifest_path.is_file():
+        raise UserInputError(f"{workspace} is not an mvs workspace (no {ws.manifest_path.name})")
+    with ws.locked("report"), _workspace_log(ws, "report"):
+        res = write_report(ws, force=force)
+    how = "up to date" if res.skipped else f"{res.wall_time_s:.1f} s, {res.size_mb:.1f} MB"
+    click.echo(f"report: {res.index_path} ({how})")
 
 
 @cli.command(short_help="Write a synthetic sample scene with ground truth.")

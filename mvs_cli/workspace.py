@@ -171,6 +171,11 @@ class Workspace:
         return self.logs_dir / f"{stage}.log"
 
     @property
+    def mvs_log_path(self) -> Path:
+        """mvs's own log lines (info and up, with times), appended by every stage command."""
+        return self.logs_dir / "mvs.log"
+
+    @property
     def database_path(self) -> Path:
         """The COLMAP database; pycolmap's matchers and mapper take its path."""
         return self.root / "database.db"
@@ -255,6 +260,19 @@ class Workspace:
     def mesh_export_path(self, fmt: str) -> Path:
         """``WS/mesh/mesh.<fmt>`` (ply, obj, glb)."""
         return self.mesh_dir / f"mesh.{fmt}"
+
+    @property
+    def report_dir(self) -> Path:
+        """``mvs report``: index.html (the page) and report.json (its numbers)."""
+        return self.root / "report"
+
+    @property
+    def report_index_path(self) -> Path:
+        return self.report_dir / "index.html"
+
+    @property
+    def report_json_path(self) -> Path:
+        return self.report_dir / "report.json"
 
     def relative(self, path: Path) -> str:
         """``path`` relative to the workspace (as recorded in the manifest)."""

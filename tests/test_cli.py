@@ -242,7 +242,8 @@ def test_run_has_every_setting_of_every_stage():
         want.add("--" + name)
         if s.base is bool:
             want.add("--no-" + name)
-    got = _option_names(cli.commands["run"]) - COMMON_OPTIONS - {"-h", "--until"}
+    own = {"-h", "--until", "--report", "--no-report", "--json"}
+    got = _option_names(cli.commands["run"]) - COMMON_OPTIONS - own
     assert got == want
 
 

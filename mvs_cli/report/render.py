@@ -1,0 +1,156 @@
+"""Pictures for the report: thumbnails, colour-mapped depth, still renders of the mesh, and the
+decimated mesh the page's 3D view draws. numpy and OpenCV only (no display, no GPU).
+
+A still render splats points sampled evenly over the mesh's surface into a z-buffer (the
+nearest sample wins each pixel) and shades them by their face's normal against a light at the
+viewer (headlight): enough samples per pixel leave no holes, and no per-pixel loop is needed.
+"""
+
+from __future__ import annotations
+
+import base64
+
+import cv2
+import numpy as np
+
+
+def data_uri(rgb: np.ndarray, quality: int = 85) -> str:
+    """A JPEG ``data:`` URI of an RGB uint8 image (the page embeds its pictures)."""
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
+    if not ok:
+        raise ValueError(f"cannot encode an image of shape {rgb.shape} as JPEG")
+    return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+def fit(rgb: np.ndarray, max_size_px: int) -> np.ndarray:
+    """``rgb`` scaled down so its longer side is at most ``max_size_px``."""
+    h, w = rgb.shape[:2]
+    s = max_size_px / max(h, w)
+    if s >= 1:
+        return rgb
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+
+
+def colour_depth(depth_m: np.ndarray) -> np.ndarray:
+    """Depth colour-mapped (turbo, near = red, far = blue) between its 2nd and 98th
+    percentiles; pixels without depth are black. RGB uint8."""
+    valid = depth_m > 0
+    out = np.zeros((*depth_m.shape, 3), np.uint8)
+    if not valid.any():
+        return out
+    lo, hi = np.percentile(depth_m[valid], [2, 98])
+    t = np.clip((depth_m - lo) / max(hi - lo, 1e-12), 0, 1)
+    grey = ((1 - t) * 255).astype(np.uint8)
+    rgb = cv2.cvtColor(cv2.applyColorMap(grey, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    out[valid] = rgb[valid]
+    return out
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, max_faces: int):
+    """The mesh with at most ``max_faces`` faces (open3d's quadric decimation), colours kept.
+    Returns (vertices, faces, colours uint8)."""
+    if len(faces) <= max_faces:
+        return vertices, faces, colors
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(faces, np.int32)),
+    )
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.asarray(colors[:, :3], np.float64) / 255.0)
+    small = mesh.simplify_quadric_decimation(int(max_faces))
+    small.remove_unreferenced_vertices()
+    rgb = np.clip(np.asarray(small.vertex_colors) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return np.asarray(small.vertices), np.asarray(small.triangles), rgb
+
+
+def look_at(centre: np.ndarray, eye: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """cam_from_world (3x4, OpenCV axes: x right, y down, z forward) of a camera at ``eye``
+    looking at ``centre`` with ``up`` upwards."""
+    z = centre - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:  # looking along up: any side will do
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return np.hstack([R, (-R @ eye)[:, None]])
+
+
+def render_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    colors: np.ndarray,
+    cam_from_world: np.ndarray,
+    size_px: tuple[int, int] = (480, 360),
+    fov_deg: float = 40.0,
+    seed: int = 0,
+) -> np.ndarray:
+    """A still render (RGB uint8, ``size_px`` = (width, height)) of the coloured mesh seen by
+    a pinhole camera with horizontal field of view ``fov_deg`` (see the module docstring);
+    background white."""
+    w, h = size_px
+    f = 0.5 * w / np.tan(np.radians(fov_deg) / 2)
+    v = np.asarray(vertices, np.float64)
+    tri = v[np.asarray(faces)]  # (F, 3, 3)
+    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(normal, axis=1)
+    normal = normal / np.maximum(2 * area, 1e-30)[:, None]
+    # samples: enough that each covered pixel gets several
+    cam_tri = tri @ R.T + t
+    z_mean = np.maximum(cam_tri[..., 2].mean(axis=1), 1e-9)
+    px_area = area * (f / z_mean) ** 2  # projected area (upper bound), px²
+    n_samples = int(min(4_000_000, max(50_000, 3.0 * min(px_area.sum(), 2.0 * w * h))))
+    rng = np.random.default_rng(seed)
+    p = px_area / px_area.sum() if px_area.sum() > 0 else None
+    face = rng.choice(len(faces), n_samples, p=p)
+    a, b = rng.random((2, n_samples))
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    pts = cam_tri[face, 0] + a[:, None] * (cam_tri[face, 1] - cam_tri[face, 0])
+    pts += b[:, None] * (cam_tri[face, 2] - cam_tri[face, 0])
+    z = pts[:, 2]
+    front = z > 1e-6
+    u = np.round(f * pts[:, 0] / np.where(front, z, 1) + w / 2).astype(np.int64)
+    vv = np.round(f * pts[:, 1] / np.where(front, z, 1) + h / 2).astype(np.int64)
+    inside = front & (u >= 0) & (u < w) & (vv >= 0) & (vv < h)
+    face, z, u, vv, pts = face[inside], z[inside], u[inside], vv[inside], pts[inside]
+    pix = vv * w + u
+    order = np.lexsort((z, pix))  # by pixel, nearest first
+    first = np.ones(len(order), bool)
+    first[1:] = pix[order][1:] != pix[order][:-1]
+    win = order[first]
+    n_cam = normal[face[win]] @ R.T
+    view = pts[win] / np.linalg.norm(pts[win], axis=1, keepdims=True)
+    shade = 0.35 + 0.65 * np.abs(np.sum(n_cam * view, axis=1))
+    col = np.asarray(colors)[np.asarray(faces)[face[win]], :3].astype(np.float64).mean(axis=1)
+    img = np.full((h * w, 3), 255, np.uint8)
+    img[pix[win]] = np.clip(col * shade[:, None], 0, 255).astype(np.uint8)
+    return img.reshape(h, w, 3)
+
+
+def orbit_views(vertices: np.ndarray, up: np.ndarray, count: int = 4, elevation_deg: float = 25.0):
+    """``count`` cameras (cam_from_world) around the mesh's centre, evenly in azimuth, at
+    ``elevation_deg`` above the plane normal to ``up``, far enough to see it all."""
+    v = np.asarray(vertices, np.float64)
+    centre = np.median(v, axis=0)
+    radius = float(np.percentile(np.linalg.norm(v - centre, axis=1), 98))
+    up = up / np.linalg.norm(up)
+    side = np.cross(up, [1.0, 0.0, 0.0])
+    if np.linalg.norm(side) < 1e-6:
+        side = np.cross(up, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    front = np.cross(side, up)
+    dist = radius / np.sin(np.radians(20.0)) * 1.1
+    out = []
+    el = np.radians(elevation_deg)
+    for k in range(count):
+        az = 2 * np.pi * k / count
+        d = np.cos(el) * (np.cos(az) * front + np.sin(az) * side) + np.sin(el) * up
+        out.append(look_at(centre, centre + dist * d, up))
+    return out
