@@ -25,7 +25,7 @@ KEY_COUNTS: dict[str, tuple[tuple[str, str], ...]] = {
         ("mean_reprojection_error_px", "reproj px"),
     ),
     "undistort": (("images", "images"), ("max_width_px", "width px")),
-    "depth": (("views", "views"), ("mean_valid_fraction", "valid")),
+    "depth": (("views", "views"), ("computed", "computed"), ("mean_valid_fraction", "valid")),
     "fuse": (("views", "views"), ("blocks", "blocks"), ("points", "points")),
     "fuse-colmap": (("points", "points"),),
     "mesh": (("vertices", "vertices"), ("faces", "faces")),

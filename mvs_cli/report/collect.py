@@ -201,11 +201,12 @@ def _images(ws: Workspace, cfg: PipelineConfig, models: list[Any]) -> list[dict[
                 "height_px": h,
             }
         )
-    for message in feats.skipped_files:  # "skipping PATH: reason"
-        path, _, why = message.removeprefix("skipping ").partition(": ")
+    for path, why in _skipped(feats):
+        if why.startswith("unsupported format"):
+            continue  # not an image (notes, ground truth): listed apart, see _other_files
         out.append(
             {
-                "name": Path(path).name,
+                "name": path,
                 "registered": False,
                 "model": None,
                 "reason": f"not read: {why}",
@@ -215,6 +216,27 @@ def _images(ws: Workspace, cfg: PipelineConfig, models: list[Any]) -> list[dict[
             }
         )
     return out
+
+
+def _skipped(feats: Any) -> list[tuple[str, str]]:
+    """(path in the image folder, reason) of the files `mvs features` skipped."""
+    out = []
+    for message in feats.skipped_files:  # "skipping PATH: reason"
+        path, _, why = message.removeprefix("skipping ").partition(": ")
+        try:
+            path = Path(path).relative_to(feats.image_dir).as_posix()
+        except ValueError:
+            path = Path(path).name
+        out.append((path, why))
+    return out
+
+
+def _other_files(ws: Workspace) -> list[str]:
+    """Files of the image folder that are not images (an unsupported format), by path."""
+    feats = ws.details("features")
+    if feats is None:
+        return []
+    return [p for p, why in _skipped(feats) if why.startswith("unsupported format")]
 
 
 def _cameras(ws: Workspace, models: list[Any]) -> list[dict[str, Any]]:
@@ -321,6 +343,7 @@ def collect(ws: Workspace) -> ReportData:
         "workspace": str(ws.root.resolve()),
         "stages": _stages(ws, cfg),
         "images": images,
+        "other_files": _other_files(ws),
         "cameras": _cameras(ws, models),
         "depth": _depth(ws),
     }

@@ -1,9 +1,10 @@
 """Pictures for the report: thumbnails, colour-mapped depth, still renders of the mesh, and the
 decimated mesh the page's 3D view draws. numpy and OpenCV only (no display, no GPU).
 
-A still render splats points sampled evenly over the mesh's surface into a z-buffer (the
-nearest sample wins each pixel) and shades them by their face's normal against a light at the
-viewer (headlight): enough samples per pixel leave no holes, and no per-pixel loop is needed.
+A still render splats points of a triangular lattice on each face, under a pixel apart on the
+screen, into a z-buffer (the nearest point wins each pixel), and shades them by their face's
+normal against a light at the viewer (headlight): no holes, and no per-pixel loop (a loop over
+the few distinct lattice sizes only).
 """
 
 from __future__ import annotations
@@ -88,7 +89,6 @@ def render_mesh(
     cam_from_world: np.ndarray,
     size_px: tuple[int, int] = (480, 360),
     fov_deg: float = 40.0,
-    seed: int = 0,
 ) -> np.ndarray:
     """A still render (RGB uint8, ``size_px`` = (width, height)) of the coloured mesh seen by
     a pinhole camera with horizontal field of view ``fov_deg`` (see the module docstring);
@@ -99,21 +99,32 @@ def render_mesh(
     tri = v[np.asarray(faces)]  # (F, 3, 3)
     R, t = cam_from_world[:, :3], cam_from_world[:, 3]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = 0.5 * np.linalg.norm(normal, axis=1)
-    normal = normal / np.maximum(2 * area, 1e-30)[:, None]
-    # samples: enough that each covered pixel gets several
+    normal = normal / np.maximum(np.linalg.norm(normal, axis=1), 1e-30)[:, None]
     cam_tri = tri @ R.T + t
-    z_mean = np.maximum(cam_tri[..., 2].mean(axis=1), 1e-9)
-    px_area = area * (f / z_mean) ** 2  # projected area (upper bound), px²
-    n_samples = int(min(4_000_000, max(50_000, 3.0 * min(px_area.sum(), 2.0 * w * h))))
-    rng = np.random.default_rng(seed)
-    p = px_area / px_area.sum() if px_area.sum() > 0 else None
-    face = rng.choice(len(faces), n_samples, p=p)
-    a, b = rng.random((2, n_samples))
-    flip = a + b > 1
-    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
-    pts = cam_tri[face, 0] + a[:, None] * (cam_tri[face, 1] - cam_tri[face, 0])
-    pts += b[:, None] * (cam_tri[face, 2] - cam_tri[face, 0])
+    ahead = (cam_tri[..., 2] > 1e-6).all(axis=1)  # faces crossing the camera plane: dropped
+    uv = f * cam_tri[..., :2] / np.where(ahead[:, None, None], cam_tri[..., 2:], 1.0)
+    edge_px = np.linalg.norm(uv - uv[:, [1, 2, 0]], axis=2).max(axis=1)
+    on_screen = ahead & (uv[..., 0].max(1) > -w / 2) & (uv[..., 0].min(1) < w / 2)
+    on_screen &= (uv[..., 1].max(1) > -h / 2) & (uv[..., 1].min(1) < h / 2)
+    keep = np.flatnonzero(on_screen)
+    # each face: a triangular lattice of k steps per edge, under 0.7 px apart on the screen
+    k = np.clip(np.ceil(edge_px[keep] / 0.7), 1, 4096).astype(np.int64)
+    budget = 6_000_000
+    total = int(((k + 1) * (k + 2) // 2).sum())
+    if total > budget:  # a huge face fills the view: thinner, still dense enough to show it
+        k = np.maximum(1, (k * np.sqrt(budget / total)).astype(np.int64))
+    face_parts, pts_parts = [], []
+    for kk in np.unique(k):
+        faces_k = keep[k == kk]
+        i, j = np.meshgrid(np.arange(kk + 1), np.arange(kk + 1), indexing="ij")
+        ok = (i + j) <= kk
+        a, b = (i[ok] / kk)[None, :, None], (j[ok] / kk)[None, :, None]
+        c0, c1, c2 = (cam_tri[faces_k, n][:, None, :] for n in range(3))
+        pts_parts.append((c0 + a * (c1 - c0) + b * (c2 - c0)).reshape(-1, 3))
+        face_parts.append(np.repeat(faces_k, int(ok.sum())))
+    if not pts_parts:
+        return np.full((h, w, 3), 255, np.uint8)
+    face, pts = np.concatenate(face_parts), np.concatenate(pts_parts)
     z = pts[:, 2]
     front = z > 1e-6
     u = np.round(f * pts[:, 0] / np.where(front, z, 1) + w / 2).astype(np.int64)

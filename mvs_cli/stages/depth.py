@@ -397,6 +397,7 @@ def action(ctx: Context) -> Outcome:
         "views": len(plans),
         "skipped": len(skipped),
         "computed": len(computed),
+        "filtered": len(filter_tasks),
         "mean_valid_fraction": round(float(np.mean(valid)), 4),
     }
     if any(p.narrow for p in plans):

@@ -37,7 +37,7 @@ def prepare(ctx: Context) -> list:
     image_dir = Path(image_dir)
     scan = scan_images(image_dir, ctx.cfg.max_image_pixels)
     warnings = [f"skipping {image_dir / name}: {reason}" for name, reason in scan.skipped]
-    for w in warnings:
+    for w in warnings if not ctx.checking else ():
         log.warning(w)
     groups = group_cameras(scan.images, ctx.cfg)
     ctx.state = (image_dir, scan, groups, warnings)

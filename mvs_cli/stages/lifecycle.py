@@ -81,6 +81,7 @@ class Context:
     stage: str
     force: bool = False  # per-view stages redo every view too
     state: Any = None
+    checking: bool = False  # `mvs info`: prepare only fingerprints, and logs nothing
 
 
 @dataclass(frozen=True)
@@ -267,7 +268,7 @@ def stage_status(stage: Stage, ws: Workspace, cfg: Any, **params: Any) -> StageS
     if old is None:
         return StageStatus(stage.name, "pending")
     try:
-        fp = _fingerprint(stage, ws, Context(ws, cfg, params, stage.name))
+        fp = _fingerprint(stage, ws, Context(ws, cfg, params, stage.name, checking=True))
     except UserInputError as e:  # an input gone, a record damaged, the image folder moved
         return StageStatus(stage.name, "stale", (str(e),), old)
     reasons: list[str] = []
