@@ -208,10 +208,12 @@ def _images(ws: Workspace, numbers: dict[str, Any]) -> str:
             f"{page.esc(status)}<br><span class='muted'>{im['keypoints']} keypoints</span></div>"
         )
     t = numbers["totals"]
-    head = (
-        f"<p>{t['registered_images']} of {t['images']} images registered in the largest model.</p>"
-    )
-    return head + "<div class='grid'>" + "".join(tiles) + "</div>"
+    head = f"<p>{t['registered_images']} of {t['images']} images registered in the largest model."
+    others = numbers.get("other_files", [])
+    if others:
+        more = f" and {len(others) - 10} more" if len(others) > 10 else ""
+        head += f" Not images, ignored: {page.esc(', '.join(others[:10]))}{more}."
+    return head + "</p>" + "<div class='grid'>" + "".join(tiles) + "</div>"
 
 
 def _camera_params(cam: dict[str, Any] | None) -> str:
