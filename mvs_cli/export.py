@@ -107,7 +107,7 @@ def export(ws: Workspace, fmt: str, out: Path, force: bool = False) -> ExportRes
         counts = write(tmp)
         files = tuple(sorted(out / p.relative_to(tmp) for p in tmp.rglob("*") if p.is_file()))
     wall = time.perf_counter() - t0
-    log.info("export: %s of %s in %s (%d files, %.1f s)", kind, ws.root, out, len(files), wall)
+    log.debug("export: %s of %s in %s (%d files, %.1f s)", kind, ws.root, out, len(files), wall)
     return ExportResult(kind, out, files, counts, wall)
 
 

@@ -29,7 +29,7 @@ from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
 
-FORMAT = 1
+FORMAT = 2  # raise it when the page changes: reports made before are then remade
 PAGE_MESH_FACES = 60_000
 """The mesh of the page's 3D view has at most this many faces (quadric decimation)."""
 THUMB_PX = 200
@@ -327,7 +327,7 @@ def _mesh(ws: Workspace, data: Any) -> str:
     )
     renders = "".join(
         f"<img src='{data_uri(render_mesh(v, f, colors, T, RENDER_SIZE_PX))}'>"
-        for T in orbit_views(v, up)
+        for T in orbit_views(v, up, size_px=RENDER_SIZE_PX)
     )
     sv, sf, sc = decimate(v, f, colors, PAGE_MESH_FACES)
     head = (

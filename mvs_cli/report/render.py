@@ -145,19 +145,31 @@ def render_mesh(
     return img.reshape(h, w, 3)
 
 
-def orbit_views(vertices: np.ndarray, up: np.ndarray, count: int = 4, elevation_deg: float = 25.0):
-    """``count`` cameras (cam_from_world) around the mesh's centre, evenly in azimuth, at
-    ``elevation_deg`` above the plane normal to ``up``, far enough to see it all."""
+def orbit_views(
+    vertices: np.ndarray,
+    up: np.ndarray,
+    count: int = 4,
+    elevation_deg: float = 25.0,
+    size_px: tuple[int, int] = (480, 360),
+    fov_deg: float = 40.0,
+) -> list[np.ndarray]:
+    """``count`` cameras (cam_from_world) around the mesh, evenly in azimuth, at
+    ``elevation_deg`` above the plane normal to ``up``, each far enough that the box of the
+    2nd to 98th percentiles of the vertices fits its view (``size_px``, ``fov_deg`` as
+    :func:`render_mesh` takes them)."""
     v = np.asarray(vertices, np.float64)
-    centre = np.median(v, axis=0)
-    radius = float(np.percentile(np.linalg.norm(v - centre, axis=1), 98))
+    lo, hi = np.percentile(v, [2, 98], axis=0)
+    centre = 0.5 * (lo + hi)
+    radius = 0.5 * float(np.linalg.norm(hi - lo))
     up = up / np.linalg.norm(up)
     side = np.cross(up, [1.0, 0.0, 0.0])
     if np.linalg.norm(side) < 1e-6:
         side = np.cross(up, [0.0, 1.0, 0.0])
     side /= np.linalg.norm(side)
     front = np.cross(side, up)
-    dist = radius / np.sin(np.radians(20.0)) * 1.1
+    w, h = size_px
+    half = np.arctan(np.tan(np.radians(fov_deg) / 2) * min(w, h) / w)  # the narrower half-angle
+    dist = 1.05 * radius / np.sin(half)
     out = []
     el = np.radians(elevation_deg)
     for k in range(count):
