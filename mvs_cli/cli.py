@@ -141,6 +141,8 @@ def _stage_command(
     with ws.locked(name, create=create), _workspace_log(ws, name):
         yield ws, cfg
         ws.save_settings(to_plain(cfg))
+        if preset is not None or (ws.manifest_path.is_file() and ws.preset() is None):
+            ws.save_preset(preset or "default")  # what the report compares the settings with
 
 
 @contextlib.contextmanager

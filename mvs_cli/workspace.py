@@ -512,6 +512,17 @@ class Workspace:
         if changed:
             self.write_manifest(data)
 
+    def preset(self) -> str | None:
+        """The preset the workspace's settings started from (None: not recorded)."""
+        value = self.load_manifest().get("preset")
+        return value if isinstance(value, str) else None
+
+    def save_preset(self, name: str) -> None:
+        data = self.load_manifest()
+        if data.get("preset") != name:
+            data["preset"] = name
+            self.write_manifest(data)
+
     def save_settings(self, plain: dict[str, Any]) -> None:
         """The whole resolved configuration (``config.to_plain``) as ``WS/config.yaml``: what a
         rerun without options uses."""

@@ -312,6 +312,10 @@ def test_run_ends_with_the_summary_json_the_report_and_the_log(small_finished_ws
     assert lines[-1] == f"report: {root / 'report' / 'index.html'}"
     log = (root / "logs" / "mvs.log").read_text()
     assert log.count(": run in ") == 2
+    assert Workspace(root).preset() == "default"  # none given: the settings' origin unknown
+    res = runner.invoke(cli, ["run", images, str(root), "--preset", "fast", "--until", "match"])
+    assert res.exit_code == 0, res.output
+    assert Workspace(root).preset() == "fast"
 
 
 @pytestmark_slow

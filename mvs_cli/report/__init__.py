@@ -121,6 +121,7 @@ def _summary(numbers: dict[str, Any]) -> str:
     facts = [
         ["workspace", numbers["workspace"]],
         ["mvs", numbers["mvs_version"]],
+        ["preset", numbers["preset"]],
         ["images registered", f"{t['registered_images']} of {t['images']}"],
         ["time of the stages' last runs", f"{t['wall_time_s']:.1f} s"],
         ["peak memory of a stage", f"{t['peak_memory_mb']:.0f} MB"],
@@ -141,7 +142,7 @@ def _stages(numbers: dict[str, Any]) -> str:
         if s["reasons"]:
             state += "<br><span class='muted'>" + page.esc("; ".join(s["reasons"])) + "</span>"
         changed = ", ".join(
-            f"{c['key']} = {c['value']!r} (preset {c['preset']!r})"
+            f"{c['key']} = {c['value']!r} ({numbers['preset']}: {c['preset']!r})"
             for c in s.get("settings_changed", [])
         )
         rows.append(
@@ -152,7 +153,7 @@ def _stages(numbers: dict[str, Any]) -> str:
                 page.esc(f"{s['wall_time_s']:.1f} s" if "wall_time_s" in s else ""),
                 page.esc(f"{s['peak_memory_mb']:.0f} MB" if s.get("peak_memory_mb") else ""),
                 page.esc(format_counts(s["stage"], s.get("counts", {}))),
-                page.esc(changed or "as the preset"),
+                page.esc(changed or f"as the preset ({numbers['preset']})"),
             ]
         )
     header = ["stage", "state", "finished", "time", "peak memory", "key counts", "settings"]

@@ -70,7 +70,7 @@ def _settings_changed(section: str, recorded: dict[str, Any], preset: Any) -> li
 def _stages(ws: Workspace, cfg: PipelineConfig) -> list[dict[str, Any]]:
     from mvs_cli.pipeline import ALL_STAGES, pipeline_status
 
-    preset = load_config("default")
+    preset = load_config(ws.preset() or "default")
     statuses = {st.stage: st for st in pipeline_status(ws, cfg)}
     out = []
     for stage in ALL_STAGES:
@@ -341,6 +341,7 @@ def collect(ws: Workspace) -> ReportData:
         "format": 1,
         "mvs_version": __version__,
         "workspace": str(ws.root.resolve()),
+        "preset": ws.preset() or "default",
         "stages": _stages(ws, cfg),
         "images": images,
         "other_files": _other_files(ws),
