@@ -629,9 +629,10 @@ def run(
     try:
         with _stage_command("run", *args, create=True) as (ws, cfg):
             run_pipeline(ws, cfg, images, until=until, force=force, on_result=on_result)
-            if make_report:
-                from mvs_cli.report import write_report
+        if make_report:  # once the settings are saved: the report is made from them too
+            from mvs_cli.report import write_report
 
+            with ws.locked("run"), _workspace_log(ws, "report"):
                 summary.report = str(write_report(ws).index_path)
     finally:
         logger.removeHandler(collector)

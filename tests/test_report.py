@@ -310,6 +310,8 @@ def test_run_ends_with_the_summary_json_the_report_and_the_log(small_finished_ws
     lines = res.stdout.splitlines()
     assert any(line.startswith("stage") and "key counts" in line for line in lines)
     assert lines[-1] == f"report: {root / 'report' / 'index.html'}"
+    res = runner.invoke(cli, ["report", str(root)])
+    assert res.exit_code == 0 and res.stdout.strip().endswith("(up to date)"), res.output
     log = (root / "logs" / "mvs.log").read_text()
     assert log.count(": run in ") == 2
     assert Workspace(root).preset() == "default"  # none given: the settings' origin unknown
