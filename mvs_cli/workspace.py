@@ -241,7 +241,7 @@ class Workspace:
 
     @property
     def fused_cloud_path(self) -> Path:
-        """Surface points of our TSDF volume, coloured (PLY)."""
+        """Surface points of our TSDF volume with colours and unit normals (binary PLY)."""
         return self.fused_dir / "fused.ply"
 
     @property
@@ -811,15 +811,6 @@ class Workspace:
             raise DamagedFileError(
                 self.fused_dir, f"holds no usable volume ({e})", f"mvs fuse {self.root} --force"
             ) from None
-
-    def save_point_cloud(self, xyz: np.ndarray, rgb: np.ndarray) -> Path:
-        """The coloured surface points of the volume (binary PLY)."""
-        import trimesh
-
-        cloud = trimesh.PointCloud(xyz, colors=rgb)
-        with atomic_path(self.fused_cloud_path, keep_suffix=True) as tmp:
-            cloud.export(tmp, file_type="ply")
-        return self.fused_cloud_path
 
     @contextlib.contextmanager
     def new_colmap_fused(self) -> Iterator[Path]:
