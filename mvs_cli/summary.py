@@ -26,7 +26,7 @@ KEY_COUNTS: dict[str, tuple[tuple[str, str], ...]] = {
     ),
     "undistort": (("images", "images"), ("max_width_px", "width px")),
     "depth": (("views", "views"), ("computed", "computed"), ("mean_valid_fraction", "valid")),
-    "fuse": (("views", "views"), ("blocks", "blocks"), ("points", "points")),
+    "fuse": (("views", "views"), ("voxels", "voxels"), ("points", "points")),
     "fuse-colmap": (("points", "points"),),
     "mesh": (("vertices", "vertices"), ("faces", "faces")),
 }

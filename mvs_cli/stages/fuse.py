@@ -104,6 +104,7 @@ def action(ctx: Context) -> Outcome:
         "views": len(names),
         "voxel_size": round(grid.voxel_size, 6),
         "blocks": len(plan.codes),
+        "voxels": len(plan.codes) * grid.block_resolution**3,
         "volume_mb": round(volume.nbytes / 1e6, 1),
         "points": len(xyz),
         "integrate_s": round(t_integrate, 2),
