@@ -56,6 +56,23 @@ def test_render_mesh_draws_the_nearest_surface_and_leaves_no_holes():
     assert red.sum() == pytest.approx(red_side**2, rel=0.1)
 
 
+def test_coarsen_and_decimate_keep_the_surface_and_the_colours():
+    import trimesh
+
+    from mvs_cli.report.render import coarsen, decimate
+
+    sphere = trimesh.creation.icosphere(subdivisions=6)  # 81920 faces, radius 1
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    colours = np.tile(np.array([200, 30, 30], np.uint8), (len(v), 1))
+    for reduce, target in ((coarsen, 20_000), (decimate, 5_000)):
+        rv, rf, rc = reduce(v, f, colours, target)
+        assert 0.4 * target <= len(rf) <= 1.25 * target, (reduce.__name__, len(rf))
+        assert np.abs(np.linalg.norm(rv, axis=1) - 1).max() < 0.05
+        assert rf.max() < len(rv) and len(rc) == len(rv)
+        assert (np.abs(rc.astype(int) - [200, 30, 30]) <= 1).all()
+    assert coarsen(v, f, colours, 10**6)[1] is f  # small enough: the mesh itself
+
+
 def test_colour_depth_is_black_where_there_is_no_depth_and_near_is_warm():
     from mvs_cli.report.render import colour_depth
 

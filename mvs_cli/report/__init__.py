@@ -29,9 +29,12 @@ from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
 
-FORMAT = 2  # raise it when the page changes: reports made before are then remade
+FORMAT = 3  # raise it when the page changes: reports made before are then remade
 PAGE_MESH_FACES = 60_000
 """The mesh of the page's 3D view has at most this many faces (quadric decimation)."""
+RENDER_MESH_FACES = 250_000
+"""Larger meshes are coarsened to about this many faces (vertex clustering, linear time)
+before the still renders and the decimation: plenty for 480 x 360 pictures."""
 THUMB_PX = 200
 DEPTH_THUMB_PX = 240
 RENDER_SIZE_PX = (480, 360)
@@ -307,7 +310,7 @@ def _depth(ws: Workspace, numbers: dict[str, Any]) -> str:
 
 def _mesh(ws: Workspace, data: Any) -> str:
     from mvs_cli.report import figures, page
-    from mvs_cli.report.render import data_uri, decimate, orbit_views, render_mesh
+    from mvs_cli.report.render import coarsen, data_uri, decimate, orbit_views, render_mesh
 
     rec = ws.record("mesh")
     if rec is None or not ws.mesh_path.is_file():
@@ -326,11 +329,12 @@ def _mesh(ws: Workspace, data: Any) -> str:
         if data.sparse is not None
         else np.array([0.0, 0.0, 1.0])
     )
+    cv_, cf, cc = coarsen(v, f, colors, RENDER_MESH_FACES)
     renders = "".join(
-        f"<img src='{data_uri(render_mesh(v, f, colors, T, RENDER_SIZE_PX))}'>"
-        for T in orbit_views(v, up, size_px=RENDER_SIZE_PX)
+        f"<img src='{data_uri(render_mesh(cv_, cf, cc, T, RENDER_SIZE_PX))}'>"
+        for T in orbit_views(cv_, up, size_px=RENDER_SIZE_PX)
     )
-    sv, sf, sc = decimate(v, f, colors, PAGE_MESH_FACES)
+    sv, sf, sc = decimate(cv_, cf, cc, PAGE_MESH_FACES)
     head = (
         f"<p>{len(f)} faces, {len(v)} vertices in {page.esc(ws.relative(ws.mesh_path))}; "
         f"the view below has {len(sf)}. Still renders from four sides below it.</p>"

@@ -50,11 +50,7 @@ def colour_depth(depth_m: np.ndarray) -> np.ndarray:
     return out
 
 
-def decimate(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, max_faces: int):
-    """The mesh with at most ``max_faces`` faces (open3d's quadric decimation), colours kept.
-    Returns (vertices, faces, colours uint8)."""
-    if len(faces) <= max_faces:
-        return vertices, faces, colors
+def _o3d_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray):
     import open3d as o3d
 
     mesh = o3d.geometry.TriangleMesh(
@@ -62,10 +58,39 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, max_fa
         o3d.utility.Vector3iVector(np.asarray(faces, np.int32)),
     )
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.asarray(colors[:, :3], np.float64) / 255.0)
-    small = mesh.simplify_quadric_decimation(int(max_faces))
-    small.remove_unreferenced_vertices()
-    rgb = np.clip(np.asarray(small.vertex_colors) * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    return np.asarray(small.vertices), np.asarray(small.triangles), rgb
+    return mesh
+
+
+def _arrays(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    mesh.remove_unreferenced_vertices()
+    rgb = np.clip(np.asarray(mesh.vertex_colors) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles), rgb
+
+
+def coarsen(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, max_faces: int):
+    """The mesh with about ``max_faces`` faces or fewer by vertex clustering (open3d; linear
+    time, for meshes of millions of faces), colours averaged. Returns (vertices, faces,
+    colours uint8); the mesh itself when it is small enough."""
+    if len(faces) <= max_faces:
+        return vertices, faces, colors
+    v = np.asarray(vertices, np.float64)
+    area = (
+        0.5
+        * np.linalg.norm(
+            np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]), axis=1
+        ).sum()
+    )
+    # a cell of side s leaves about 2 area / s^2 faces on the surface
+    cell = float(np.sqrt(2.0 * area / max_faces))
+    return _arrays(_o3d_mesh(v, faces, colors).simplify_vertex_clustering(cell))
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, max_faces: int):
+    """The mesh with at most ``max_faces`` faces (open3d's quadric decimation), colours kept.
+    Returns (vertices, faces, colours uint8)."""
+    if len(faces) <= max_faces:
+        return vertices, faces, colors
+    return _arrays(_o3d_mesh(vertices, faces, colors).simplify_quadric_decimation(int(max_faces)))
 
 
 def look_at(centre: np.ndarray, eye: np.ndarray, up: np.ndarray) -> np.ndarray:
