@@ -94,6 +94,32 @@ def _config_options(f):
     return f
 
 
+def _executor_options(f):
+    f = click.option(
+        "--dask-workers",
+        type=click.IntRange(min=1),
+        default=None,
+        help="Per-view work on a Dask LocalCluster of N worker processes started here "
+        "(needs the dask extra).",
+    )(f)
+    return click.option(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="Per-view work on the running Dask cluster at ADDRESS (tcp://HOST:8786); the "
+        "workspace must be on storage every worker sees.",
+    )(f)
+
+
+@contextlib.contextmanager
+def _executor(ws, scheduler: str | None, dask_workers: int | None) -> Iterator[None]:
+    from mvs_cli import executors
+
+    with executors.from_options(scheduler, dask_workers) as ex:
+        ex.check_workspace(ws.root)
+        yield
+
+
 def _force_option(f):
     return click.option("--force", is_flag=True, help="Redo the stage even if up to date.")(f)
 
@@ -375,10 +401,13 @@ def undistort(
     help="Only this view (repeatable); its sources are computed too.",
 )
 @_stage_options("depth")
+@_executor_options
 @_force_option
 def depth(
     workspace: Path,
     images: tuple[str, ...],
+    scheduler: str | None,
+    dask_workers: int | None,
     preset: str,
     config_file: Path | None,
     force: bool,
@@ -387,7 +416,10 @@ def depth(
     """Per-view depth maps into WS/depth/<image>.npz (+ preview PNG, COLMAP layout)."""
     from mvs_cli.stages import depth as stage
 
-    with _stage_command("depth", workspace, preset, config_file, flags) as (ws, cfg):
+    with (
+        _stage_command("depth", workspace, preset, config_file, flags) as (ws, cfg),
+        _executor(ws, scheduler, dask_workers),
+    ):
         _report(stage.run(ws, cfg.depth, force=force, names=list(images) or None))
 
 
@@ -588,6 +620,7 @@ a test checks that the two agree)."""
     "--json", "as_json", is_flag=True, help="Print the summary as JSON (stage lines to stderr)."
 )
 @_stage_options(*RUN_STAGES)
+@_executor_options
 @_force_option
 def run(
     images: Path,
@@ -595,6 +628,8 @@ def run(
     until: str,
     make_report: bool,
     as_json: bool,
+    scheduler: str | None,
+    dask_workers: int | None,
     preset: str,
     config_file: Path | None,
     force: bool,
@@ -627,7 +662,10 @@ def run(
 
     logger.addHandler(collector)
     try:
-        with _stage_command("run", *args, create=True) as (ws, cfg):
+        with (
+            _stage_command("run", *args, create=True) as (ws, cfg),
+            _executor(ws, scheduler, dask_workers),
+        ):
             run_pipeline(ws, cfg, images, until=until, force=force, on_result=on_result)
         if make_report:  # once the settings are saved: the report is made from them too
             from mvs_cli.report import write_report
@@ -650,6 +688,100 @@ def run(
 def _stdout_to_stderr() -> Iterator[None]:
     with contextlib.redirect_stdout(sys.stderr):
         yield
+
+
+@cli.command(short_help="The pipeline over every scene of a folder, scored and gated.")
+@click.argument("scenes_dir", type=click.Path(path_type=Path))
+@click.argument("out_dir", type=click.Path(path_type=Path))
+@click.option(
+    "--min",
+    "mins",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="A scene fails when its KEY is below VALUE (repeatable; keys: see below).",
+)
+@click.option(
+    "--max",
+    "maxs",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="A scene fails when its KEY is above VALUE (repeatable).",
+)
+@click.option(
+    "--jobs",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Scenes run at once (they share the cores)  [default: 1 per 4 cores]",
+)
+@click.option("--junit", type=click.Path(path_type=Path, dir_okay=False), help="JUnit XML here.")
+@click.option("--json", "as_json", is_flag=True, help="Print summary.json instead of the table.")
+@_stage_options(*RUN_STAGES)
+def batch(
+    scenes_dir: Path,
+    out_dir: Path,
+    mins: tuple[str, ...],
+    maxs: tuple[str, ...],
+    jobs: int | None,
+    junit: Path | None,
+    as_json: bool,
+    preset: str | None,
+    config_file: Path | None,
+    **flags: Any,
+) -> None:
+    """`mvs run` for every scene of SCENES_DIR (a sub-folder with images/, or a folder of
+    images) into OUT_DIR/<scene>, with the same settings and options as `mvs run`; a scene
+    with ground truth (gt/sparse, gt/depth, gt/mesh.ply) is scored. Ends with a table,
+    OUT_DIR/summary.json and --junit FILE; exit status 1 when a scene failed or missed a
+    threshold. A rerun skips what is done."""
+    import json
+
+    import yaml
+
+    from mvs_cli import batch as b
+    from mvs_cli.atomic import atomic_write_text
+    from mvs_cli.config import to_plain
+    from mvs_cli.procs import available_cores
+
+    thresholds = b.parse_thresholds(mins, maxs)
+    cfg = _resolve(preset, config_file, RUN_STAGES, flags)  # checked once, here
+    scenes = b.find_scenes(scenes_dir)  # before anything is written
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserInputError(f"cannot create OUT_DIR {out_dir}: {e.strerror or e}") from None
+    settings = out_dir / "batch-config.yaml"
+    atomic_write_text(settings, yaml.safe_dump(to_plain(cfg), sort_keys=False))
+    run_args = ["--config", str(settings)] + (["--preset", preset] if preset else [])
+    jobs = jobs or max(1, available_cores() // 4)
+    log.info("batch: %d scene(s) of %s, %d at a time", len(scenes), scenes_dir, jobs)
+
+    def progress(res) -> None:
+        log.info("batch: %s %s (%.1f s)", res.scene, res.status, res.wall_time_s)
+
+    results = b.run_batch(scenes_dir, out_dir, run_args, thresholds, jobs, on_result=progress)
+    summary = b.summary_dict(results, thresholds)
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
+    if junit is not None:
+        atomic_write_text(junit, b.junit_xml(results))
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+    else:
+        click.echo(b.format_table(results))
+        click.echo(f"summary: {out_dir / 'summary.json'}" + (f", JUnit: {junit}" if junit else ""))
+    if any(r.status != "passed" for r in results):
+        click.get_current_context().exit(1)
+
+
+def _batch_help() -> None:
+    import inspect
+
+    from mvs_cli.batch import METRICS
+
+    keys = "\n".join(f"  {k}: {doc}" for k, doc in METRICS.items())
+    batch.help = inspect.cleandoc(batch.help or "") + "\n\n\b\nKeys of --min / --max:\n" + keys
+
+
+_batch_help()
 
 
 @cli.command(short_help="Where each stage stands: done, stale (and why) or pending.")

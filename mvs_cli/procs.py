@@ -18,6 +18,23 @@ from collections.abc import Iterator
 
 _PR_SET_PDEATHSIG = 1
 
+CORES_ENV = "MVS_MAX_CORES"
+"""Environment variable: the cores a command may use at most (`mvs batch` gives each of its
+parallel scenes a share); unset, all the cores the process may run on."""
+
+
+def available_cores() -> int:
+    """The cores this process may use: those it may run on (its CPU affinity), at most
+    ``$MVS_MAX_CORES`` when that is a positive integer."""
+    n = os.cpu_count() or 1
+    with_affinity = getattr(os, "sched_getaffinity", None)
+    if with_affinity is not None:
+        n = len(with_affinity(0))
+    limit = os.environ.get(CORES_ENV, "")
+    if limit.isdigit() and int(limit) > 0:
+        n = min(n, int(limit))
+    return max(1, n)
+
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM, handled as Ctrl-C: the command stops, finished artifacts are kept."""

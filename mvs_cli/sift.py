@@ -24,7 +24,9 @@ from mvs_cli.images import ImageInfo, load_image
 
 
 def _threads(n: int | None) -> int:
-    return max(1, os.cpu_count() or 1) if n is None else n
+    from mvs_cli.procs import available_cores
+
+    return available_cores() if n is None else n
 
 
 def descriptors_to_u8(desc: np.ndarray) -> np.ndarray:

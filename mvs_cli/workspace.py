@@ -152,7 +152,7 @@ class Workspace:
         return f"Workspace({str(self.root)!r})"
 
     def __reduce__(self):  # sent to worker processes
-        return (type(self), (str(self.root),))
+        return (type(self), (str(self.root.absolute()),))  # workers may have another cwd
 
     # ---- paths -------------------------------------------------------------------------
     @property
@@ -260,6 +260,11 @@ class Workspace:
     def mesh_export_path(self, fmt: str) -> Path:
         """``WS/mesh/mesh.<fmt>`` (ply, obj, glb)."""
         return self.mesh_dir / f"mesh.{fmt}"
+
+    @property
+    def batch_scores_path(self) -> Path:
+        """`mvs batch`: the scene's metrics, with what they were computed from."""
+        return self.root / "scores.json"
 
     @property
     def report_dir(self) -> Path:

@@ -244,7 +244,7 @@ def test_run_has_every_setting_of_every_stage():
         want.add("--" + name)
         if s.base is bool:
             want.add("--no-" + name)
-    own = {"-h", "--until", "--report", "--no-report", "--json"}
+    own = {"-h", "--until", "--report", "--no-report", "--json", "--scheduler", "--dask-workers"}
     got = _option_names(cli.commands["run"]) - COMMON_OPTIONS - own
     assert got == want
 

@@ -15,11 +15,8 @@ whose fingerprint changed, and views finished before an interruption are kept.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import logging
-import multiprocessing
-import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -197,14 +194,11 @@ def _cost_function(task: FilterTask):
     return cost_at
 
 
-def _init_worker(threads: int, parent_pid: int | None = None) -> None:
+def _init_worker(threads: int) -> None:
     import numba
 
     from mvs_cli.dense.patchmatch import use_threading_layer
-    from mvs_cli.procs import die_with_parent
 
-    if parent_pid is not None:  # a pool worker: it must not outlive the command
-        die_with_parent(parent_pid)
     use_threading_layer()
     numba.set_num_threads(max(1, threads))
 
@@ -228,39 +222,34 @@ def _warm_up() -> None:
 
 
 def _run_pool(fn, tasks: list, workers: int, threads: int, desc: str) -> list:
+    """``fn`` on every task through the command's executor (the local process pool, or Dask:
+    :mod:`mvs_cli.executors`), ``workers`` at a time locally, with ``threads`` kernel threads
+    each; the results in the order they finished."""
+    from mvs_cli.executors import current
+
     results = []
+    serial = workers <= 1 or len(tasks) <= 1
     bar = tqdm(total=len(tasks), desc=desc, unit="view", **progress_options())
     try:
-        if workers <= 1 or len(tasks) <= 1:
-            _init_worker(threads * max(workers, 1))
-            for t in tasks:
-                results.append(fn(t))
-                bar.update()
-            return results
-        ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_init_worker, initargs=(threads, os.getpid())
-        ) as pool:
-            futures = [pool.submit(fn, t) for t in tasks]
-            try:
-                for fut in cf.as_completed(futures):
-                    results.append(fut.result())
-                    bar.update()
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
+        for res in current().map(
+            fn,
+            tasks,
+            init=_init_worker,
+            init_args=(threads * max(workers, 1) if serial else threads,),
+            workers=1 if serial else workers,
+            name=lambda t: t.plan.ref.name,
+        ):
+            results.append(res)
+            bar.update()
     finally:
         bar.close()
     return results
 
 
 def _cores() -> int:
-    n = os.cpu_count() or 1
-    with_affinity = getattr(os, "sched_getaffinity", None)
-    if with_affinity is not None:
-        n = len(with_affinity(0))
-    return n
+    from mvs_cli.procs import available_cores
+
+    return available_cores()
 
 
 def _raw_fingerprint(
