@@ -206,7 +206,7 @@ EXTRA_OPTIONS = {
     "match": set(),
     "sfm": {"--known-poses", "--check"},
     "undistort": set(),
-    "depth": {"--image"},
+    "depth": {"--image", "--scheduler", "--dask-workers"},
     "fuse": set(),
     "mesh": set(),
 }
