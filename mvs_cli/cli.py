@@ -227,16 +227,27 @@ def _ws(workspace: Path):
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("workspace", type=click.Path(path_type=Path))
 @_stage_options("features")
+@_executor_options
 @_force_option
 def features(
-    images: Path, workspace: Path, preset: str, config_file: Path | None, force: bool, **flags: Any
+    images: Path,
+    workspace: Path,
+    scheduler: str | None,
+    dask_workers: int | None,
+    preset: str,
+    config_file: Path | None,
+    force: bool,
+    **flags: Any,
 ) -> None:
     """Tie points: SIFT keypoints and camera priors of the images in IMAGES into
     WS/database.db."""
     from mvs_cli.stages import features as stage
 
     args = (workspace, preset, config_file, flags)
-    with _stage_command("features", *args, create=True) as (ws, cfg):
+    with (
+        _stage_command("features", *args, create=True) as (ws, cfg),
+        _executor(ws, scheduler, dask_workers),
+    ):
         _report(stage.run(images, ws, cfg.features, force=force))
 
 

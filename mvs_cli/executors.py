@@ -1,8 +1,9 @@
 """Where the per-view work runs: this machine's process pool (the default) or a Dask cluster.
 
 One small interface, :class:`Executor`: ``map(fn, tasks, ...)`` runs ``fn`` on every task and
-yields the results as they finish. The depth stage's PatchMatch and filter passes go through
-it. The executor of a command is set with :func:`using` (``mvs run --scheduler ADDRESS`` or
+yields the results as they finish (or in order). Feature extraction and the depth stage's
+PatchMatch and filter passes go through it (locally, feature extraction keeps its own forked
+pool). The executor of a command is set with :func:`using` (``mvs run --scheduler ADDRESS`` or
 ``--dask-workers N``) and found by the stages with :func:`current`.
 
 With Dask (``dask.distributed``, the optional extra ``mvs-cli[dask]``) the tasks carry only
@@ -56,9 +57,11 @@ class Executor(Protocol):
         init_args: tuple = (),
         workers: int | None = None,
         name: Callable[[Any], str] = str,
+        ordered: bool = False,
     ) -> Iterator[Any]:
         """Run ``fn`` on each task (``init(*init_args)`` first in each process), yielding the
-        results as they finish; ``workers``: at most that many at once (local pool)."""
+        results as they finish (``ordered``: in the tasks' order); ``workers``: at most that
+        many at once (local pool); ``name``: a task's name in messages (its view)."""
         ...
 
     def check_workspace(self, root: Path) -> None:
@@ -77,6 +80,7 @@ class LocalExecutor:
         init_args: tuple = (),
         workers: int | None = None,
         name: Callable[[Any], str] = str,
+        ordered: bool = False,
     ) -> Iterator[Any]:
         n = max(1, min(workers or 1, len(tasks)))
         if n <= 1:
@@ -91,7 +95,7 @@ class LocalExecutor:
         ) as pool:
             futures = [pool.submit(fn, t) for t in tasks]
             try:
-                for fut in cf.as_completed(futures):
+                for fut in futures if ordered else cf.as_completed(futures):
                     yield fut.result()
             except BaseException:
                 for fut in futures:
@@ -129,12 +133,12 @@ def _read_probe(path: str, token: str) -> str | None:
     return None if text == token else f"{path} holds something else (another storage?)"
 
 
-_INITIALISED: set[tuple[str, str, tuple]] = set()  # on a Dask worker: the inits it ran
+_INITIALISED: set[tuple[str, str, str]] = set()  # on a Dask worker: the inits it ran
 
 
 def _run_with_init(fn: Callable[[Any], Any], init: Any, init_args: tuple, task: Any) -> Any:
     """On a worker: ``init`` once per worker process (threads and caches), then the task."""
-    key = (getattr(init, "__module__", ""), getattr(init, "__qualname__", ""), init_args)
+    key = (getattr(init, "__module__", ""), getattr(init, "__qualname__", ""), repr(init_args))
     if init is not None and key not in _INITIALISED:
         init(*init_args)
         _INITIALISED.add(key)
@@ -193,6 +197,7 @@ class DaskExecutor:
         init_args: tuple = (),
         workers: int | None = None,
         name: Callable[[Any], str] = str,
+        ordered: bool = False,
     ) -> Iterator[Any]:
         distributed = _dask()
         if not tasks:
@@ -206,8 +211,11 @@ class DaskExecutor:
             )
             futures[fut] = t
         try:
-            with self.client.as_current():
-                done = distributed.as_completed(list(futures), loop=self.client.loop)
+            if ordered:
+                done: Iterable[Any] = list(futures)
+            else:
+                with self.client.as_current():
+                    done = distributed.as_completed(list(futures), loop=self.client.loop)
             for fut in done:
                 try:
                     yield fut.result()

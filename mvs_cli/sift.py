@@ -9,6 +9,7 @@ descriptors are COLMAP's uint8 (N x 128).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import multiprocessing
 import os
 from collections.abc import Callable, Iterator
@@ -126,6 +127,24 @@ def extraction(
 ) -> Iterator[Callable[[list[ImageInfo]], Iterator[ExtractResult]]]:
     """A function mapping images to extraction results in order: in this process for one
     worker, else in a process pool (pycolmap's SIFT holds the GIL, so threads do not help)."""
+    from mvs_cli.executors import LocalExecutor, current
+
+    executor = current()
+    if not isinstance(executor, LocalExecutor):  # Dask: the workers decode and extract
+
+        def on_cluster(images: list[ImageInfo]) -> Iterator[ExtractResult]:
+            tasks = [dataclasses.replace(i, path=i.path.absolute()) for i in images]
+            return executor.map(
+                _extract_one,
+                tasks,
+                init=_init_worker,
+                init_args=(cfg,),
+                name=lambda i: i.name,
+                ordered=True,
+            )
+
+        yield on_cluster
+        return
     workers = min(_threads(cfg.num_threads), num_images)
     if workers <= 1:
         _init_worker(cfg)

@@ -202,7 +202,7 @@ def _option_names(command) -> set[str]:
 
 COMMON_OPTIONS = {"--preset", "--config", "--force", "--help"}
 EXTRA_OPTIONS = {
-    "features": set(),
+    "features": {"--scheduler", "--dask-workers"},
     "match": set(),
     "sfm": {"--known-poses", "--check"},
     "undistort": set(),

@@ -62,6 +62,30 @@ def test_dask_depth_maps_equal_the_local_ones(cluster, small_finished_ws, tmp_pa
     assert _maps(ws) == _maps(small_finished_ws)
 
 
+def _keypoints(db_path: Path) -> dict[str, bytes]:
+    from mvs_cli.database import open_database
+
+    with open_database(db_path) as db:
+        return {
+            im.name: np.ascontiguousarray(db.read_keypoints(im.image_id)).tobytes()
+            + np.ascontiguousarray(db.read_descriptors(im.image_id).data).tobytes()
+            for im in db.read_all_images()
+        }
+
+
+def test_dask_features_equal_the_local_ones(cluster, small_finished_ws, tmp_path):
+    from mvs_cli.stages import features
+
+    from conftest import small_config
+
+    images = Path(small_finished_ws.details("features").image_dir)
+    ws = Workspace(tmp_path / "ws")
+    with executors.using(cluster):
+        res = features.run(images, ws, small_config().features)
+    assert res.counts["images"] == 8
+    assert _keypoints(ws.database_path) == _keypoints(small_finished_ws.database_path)
+
+
 def test_a_worker_killed_mid_run_does_not_fail_it(cluster, small_finished_ws, tmp_path):
     ws = _copy(small_finished_ws, tmp_path)
     for p in (ws.root / "depth_raw").rglob("*.npz"):
