@@ -350,7 +350,14 @@ class SfmConfig(_Section):
     refine_given_intrinsics: bool = _f(False, "refine intrinsics given to `mvs features` too")
     min_model_size: int = _f(3, "smaller models are dropped", "images", ge=2)
     multiple_models: bool = _f(True, "reconstruct disconnected image groups as more models")
-    num_threads: int | None = _f(None, f"solver threads, {_THREADS}", "count", ge=1, hashed=False)
+    num_threads: int | None = _f(
+        1,
+        "solver threads: 1 gives the same model on every run; more is faster on large models "
+        f"but the last digits differ from run to run; {_THREADS}",
+        "count",
+        ge=1,
+        hashed=False,
+    )
 
 
 @dataclass(frozen=True, kw_only=True)

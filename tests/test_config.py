@@ -71,7 +71,8 @@ def test_none_means_not_set():
     cfg = load_config()
     assert cfg.fuse.voxel_size is None and cfg.fuse.bbox is None
     assert cfg.mesh.target_faces is None and cfg.depth.num_workers is None
-    assert cfg.features.num_threads is None and cfg.sfm.num_threads is None
+    assert cfg.features.num_threads is None
+    assert cfg.sfm.num_threads == 1  # one solver thread: the same model on every run
     # and a YAML null sets it back
     assert load_config(overrides={"fuse": {"voxel_size": 0.01}}).fuse.voxel_size == 0.01
 

@@ -295,3 +295,22 @@ def test_images_without_matches(tmp_path: Path):
     res = CliRunner().invoke(cli, ["sfm", str(ws.root)])
     assert res.exit_code == 2
     assert "verified matches: nothing to orient" in res.stderr
+
+
+@pytest.mark.slow
+def test_the_default_settings_give_the_same_model_on_every_run(still_life_ws, tmp_path):
+    """Bit for bit: a rerun, a batch or a Dask run must not depend on thread timing."""
+    import shutil
+
+    from mvs_cli.config import load_config
+    from mvs_cli.stages import sfm
+    from mvs_cli.workspace import Workspace
+
+    files = []
+    for k in range(2):
+        shutil.copytree(still_life_ws.root, tmp_path / f"ws{k}")
+        ws = Workspace(tmp_path / f"ws{k}")
+        sfm.run(ws, load_config().sfm)
+        folder = ws.sparse_dir("native")
+        files.append({p.name: p.read_bytes() for p in sorted(folder.glob("*.bin"))})
+    assert files[0] == files[1] and "images.bin" in files[0]

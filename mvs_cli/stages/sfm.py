@@ -74,8 +74,7 @@ def _run_native(
     bar = tqdm(total=len(graph.image_ids), desc="sfm", unit="img", **progress_options())
 
     def progress(n: int, total: int) -> None:
-        bar.n = n
-        bar.refresh()
+        bar.update(n - bar.n)  # not refresh(): off a terminal that would log every image
 
     mapper = NativeMapper(graph, cfg, _fixed_cameras(ws, cfg), progress)
     # point colours: the images are read while the mapper runs
