@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mvs_cli.errors import UserInputError
+from mvs_cli.errors import ThresholdError, UserInputError
 from mvs_cli.procs import CORES_ENV
 
 log = logging.getLogger(__name__)
@@ -74,10 +74,6 @@ METRICS: dict[str, str] = {
 """Every metric a scene can have, with what it means (``mvs batch --help`` lists them)."""
 
 SCORES_VERSION = 1
-
-
-class ThresholdError(UserInputError):
-    """A ``--min`` / ``--max`` that is not KEY=VALUE with a known key and a number."""
 
 
 @dataclass(frozen=True)

@@ -179,3 +179,19 @@ class ExportFormatError(UserInputError):
 class ExportTargetError(UserInputError):
     """The export's folder cannot be used: not empty (without ``--force``), not a folder, or
     overlapping the workspace."""
+
+
+class ThresholdError(UserInputError):
+    """`mvs batch --min/--max`: not KEY=VALUE with a known key and a number."""
+
+
+class DaskMissingError(UserInputError):
+    """``--scheduler`` / ``--dask-workers`` without dask.distributed installed."""
+
+
+class WorkerCannotSeeWorkspaceError(UserInputError):
+    """A Dask worker cannot read the workspace (it is not on storage the workers share)."""
+
+
+class TaskFailedError(MvsError):
+    """A per-view task that failed on every try; names the task (the view) and the error."""

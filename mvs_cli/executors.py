@@ -29,23 +29,16 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, Protocol
 
-from mvs_cli.errors import MvsError, UserInputError
+from mvs_cli.errors import (
+    DaskMissingError,
+    TaskFailedError,
+    UserInputError,
+    WorkerCannotSeeWorkspaceError,
+)
 
 log = logging.getLogger(__name__)
 
 DASK_INSTALL = "pip install 'mvs-cli[dask]' (or `pip install dask distributed`)"
-
-
-class DaskMissingError(UserInputError):
-    """``--scheduler`` / ``--dask-workers`` without dask.distributed installed."""
-
-
-class WorkerCannotSeeWorkspaceError(UserInputError):
-    """A Dask worker cannot read the workspace (it is not on storage the workers share)."""
-
-
-class TaskFailedError(MvsError):
-    """A task that failed on every try; names the task (the view) and the error."""
 
 
 class Executor(Protocol):
