@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-cv-stereo bench-cv-multi
+.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi
 
 setup: $(STAMP)
 
@@ -31,7 +31,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) work *.egg-info
 
-bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-cv-stereo bench-cv-multi
+bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi
 
 bench-features: setup
 	$(BIN)/python benchmarks/bench_features.py
@@ -53,6 +53,9 @@ bench-decode: setup
 
 bench-report: setup
 	$(BIN)/python benchmarks/bench_report.py
+
+bench-scaling: setup
+	$(BIN)/python benchmarks/bench_scaling.py
 
 bench-cv-stereo: setup
 	$(BIN)/python benchmarks/cv_stereo.py
