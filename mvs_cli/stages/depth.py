@@ -200,7 +200,8 @@ def _init_worker(threads: int) -> None:
     from mvs_cli.dense.patchmatch import use_threading_layer
 
     use_threading_layer()
-    numba.set_num_threads(max(1, threads))
+    # a Dask worker elsewhere may have fewer cores than the client counted
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
 
 
 def _warm_up() -> None:
