@@ -112,11 +112,23 @@ def _executor_options(f):
 
 
 @contextlib.contextmanager
-def _executor(ws, scheduler: str | None, dask_workers: int | None) -> Iterator[None]:
+def _executor(
+    ws, scheduler: str | None, dask_workers: int | None, images: Path | None = None
+) -> Iterator[None]:
+    """The per-view work on the executor the options ask for; on Dask, every worker must see
+    the workspace and (``images``) the image folder, checked with one of its files."""
     from mvs_cli import executors
+    from mvs_cli.images import SUPPORTED_SUFFIXES
 
     with executors.from_options(scheduler, dask_workers) as ex:
         ex.check_workspace(ws.root)
+        if isinstance(ex, executors.DaskExecutor) and images is not None and images.is_dir():
+            sample = next(
+                (p for p in sorted(images.rglob("*")) if p.suffix.lower() in SUPPORTED_SUFFIXES),
+                None,
+            )
+            if sample is not None:
+                ex.check_file(sample, "the image folder")
         yield
 
 
@@ -246,7 +258,7 @@ def features(
     args = (workspace, preset, config_file, flags)
     with (
         _stage_command("features", *args, create=True) as (ws, cfg),
-        _executor(ws, scheduler, dask_workers),
+        _executor(ws, scheduler, dask_workers, images),
     ):
         _report(stage.run(images, ws, cfg.features, force=force))
 
@@ -675,7 +687,7 @@ def run(
     try:
         with (
             _stage_command("run", *args, create=True) as (ws, cfg),
-            _executor(ws, scheduler, dask_workers),
+            _executor(ws, scheduler, dask_workers, images),
         ):
             run_pipeline(ws, cfg, images, until=until, force=force, on_result=on_result)
         if make_report:  # once the settings are saved: the report is made from them too

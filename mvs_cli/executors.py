@@ -129,6 +129,14 @@ def _read_probe(path: str, token: str) -> str | None:
 _INITIALISED: set[tuple[str, str, str]] = set()  # on a Dask worker: the inits it ran
 
 
+def _file_size(path: str) -> int | None:
+    """On a worker: the size of ``path``, None when it cannot be seen."""
+    try:
+        return os.stat(path).st_size
+    except OSError:
+        return None
+
+
 def _run_with_init(fn: Callable[[Any], Any], init: Any, init_args: tuple, task: Any) -> Any:
     """On a worker: ``init`` once per worker process (threads and caches), then the task."""
     key = (getattr(init, "__module__", ""), getattr(init, "__qualname__", ""), repr(init_args))
@@ -180,6 +188,19 @@ class DaskExecutor:
                 raise WorkerCannotSeeWorkspaceError(
                     f"Dask worker {worker} cannot see the workspace {root}: {problem}; the "
                     "workspace must be on storage every worker mounts at the same path"
+                )
+
+    def check_file(self, path: Path, what: str) -> None:
+        """Raise WorkerCannotSeeWorkspaceError when a worker does not see ``path`` (a file
+        of ``what``, e.g. the image folder) as this process does."""
+        path = Path(path).absolute()
+        size = path.stat().st_size
+        for worker, seen in sorted(self.client.run(_file_size, str(path)).items()):
+            if seen != size:
+                how = "cannot see it" if seen is None else f"sees {seen} bytes, not {size}"
+                raise WorkerCannotSeeWorkspaceError(
+                    f"Dask worker {worker} {how}: {path} ({what}); it must be on storage "
+                    "every worker mounts at the same path"
                 )
 
     def map(

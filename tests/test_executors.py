@@ -120,6 +120,15 @@ def test_a_worker_that_cannot_see_the_workspace_is_named(cluster, tmp_path, monk
     assert not list(tmp_path.glob(".worker-probe-*"))  # the probe is removed
 
 
+def test_a_worker_that_cannot_see_the_images_is_named(cluster, tmp_path, monkeypatch):
+    image = tmp_path / "view.png"
+    image.write_bytes(b"x" * 10)
+    cluster.check_file(image, "the image folder")  # the LocalCluster's workers see it
+    monkeypatch.setattr(executors, "_file_size", lambda path: None)
+    with pytest.raises(executors.WorkerCannotSeeWorkspaceError, match="cannot see it: .*view.png"):
+        cluster.check_file(image, "the image folder")
+
+
 def _fails(task: str) -> str:
     raise ValueError(f"no good: {task}")
 
