@@ -47,8 +47,6 @@ from mvs_cli.procs import CORES_ENV
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".pgm", ".ppm")
-
 METRICS: dict[str, str] = {
     "registered_images": "images in the largest model",
     "registered_fraction": "registered images / images read",
@@ -134,7 +132,9 @@ def parse_thresholds(mins: Sequence[str], maxs: Sequence[str]) -> list[Threshold
 
 
 def _has_images(folder: Path) -> bool:
-    return any(p.suffix.lower() in IMAGE_SUFFIXES for p in folder.rglob("*") if p.is_file())
+    from mvs_cli.images import SUPPORTED_SUFFIXES
+
+    return any(p.suffix.lower() in SUPPORTED_SUFFIXES for p in folder.rglob("*") if p.is_file())
 
 
 def find_scenes(scenes_dir: Path) -> list[Scene]:

@@ -28,27 +28,17 @@ import pytest
 from click.testing import CliRunner
 
 from mvs_cli.cli import cli
-from mvs_cli.config import load_config
 from mvs_cli.database import database_digest
 from mvs_cli.pipeline import STAGE_NAMES, run_pipeline
 from mvs_cli.workspace import Workspace
+
+from conftest import small_config
 
 pytestmark = pytest.mark.slow
 
 VIEWS = 8
 REF = "view_003.png"  # the view whose files are damaged
 UPSTREAM = {s: STAGE_NAMES[i:] for i, s in enumerate(STAGE_NAMES)}  # a stage and all after it
-
-
-def _config():
-    cfg = load_config("fast")
-    return dataclasses.replace(
-        cfg,
-        features=dataclasses.replace(cfg.features, max_image_size_px=320),
-        sfm=dataclasses.replace(cfg.sfm, num_threads=1),
-        undistort=dataclasses.replace(cfg.undistort, max_image_size_px=320),
-        depth=dataclasses.replace(cfg.depth, num_sources=3, coarse_iterations=1),
-    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +89,7 @@ def scene(still_life: Path, tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def finished(scene: Path, tmp_path_factory) -> tuple[Workspace, Outputs]:
     ws = Workspace(tmp_path_factory.mktemp("faults_ws") / "ws")
-    run_pipeline(ws, _config(), scene)
+    run_pipeline(ws, small_config(), scene)
     return ws, _outputs(ws)
 
 
@@ -109,7 +99,7 @@ def _copy(finished, tmp_path: Path) -> Workspace:
 
 
 def _rerun(ws: Workspace, scene: Path) -> tuple[list[str], dict[str, dict]]:
-    results = run_pipeline(ws, _config(), scene)
+    results = run_pipeline(ws, small_config(), scene)
     return [r.stage for r in results if not r.skipped], {r.stage: r.counts for r in results}
 
 
