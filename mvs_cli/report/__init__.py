@@ -174,13 +174,12 @@ def _stages(numbers: dict[str, Any]) -> str:
     )
 
 
-def _thumb(ws: Workspace, name: str, max_px: int) -> np.ndarray | None:
+def _thumb(ws: Workspace, infos: dict[str, Any], name: str, max_px: int) -> np.ndarray | None:
     """A thumbnail of an original image (the undistorted one when the original is gone)."""
     from mvs_cli.errors import MvsError
     from mvs_cli.images import load_image
-    from mvs_cli.stages.common import image_infos
 
-    info = image_infos(ws).get(name)
+    info = infos.get(name)
     try:
         if info is not None and info.path.is_file():
             return load_image(info, max_px, gray=False)
@@ -200,10 +199,12 @@ def _thumb(ws: Workspace, name: str, max_px: int) -> np.ndarray | None:
 def _images(ws: Workspace, numbers: dict[str, Any]) -> str:
     from mvs_cli.report import page
     from mvs_cli.report.render import data_uri
+    from mvs_cli.stages.common import image_infos
 
+    infos = image_infos(ws)  # once: where each original image is
     tiles = []
     for im in numbers["images"]:
-        rgb = _thumb(ws, im["name"], THUMB_PX) if im["keypoints"] else None
+        rgb = _thumb(ws, infos, im["name"], THUMB_PX) if im["keypoints"] else None
         pic = f"<img src='{data_uri(rgb)}' alt='{page.esc(im['name'])}'>" if rgb is not None else ""
         status = "registered" if im["registered"] else f"not registered: {im['reason']}"
         cls = "ok" if im["registered"] else "bad"
