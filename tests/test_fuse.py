@@ -17,7 +17,7 @@ from mvs_cli.config import load_config
 from mvs_cli.errors import MissingInputError
 from mvs_cli.eval.mesh import evaluate_mesh, parse_tau
 from mvs_cli.fusion.plan import BlockGrid, Region, VolumeTooLargeError
-from mvs_cli.fusion.volume import TsdfVolume, _local_voxels
+from mvs_cli.fusion.volume import TsdfVolume, _local_voxels, canonical_mesh
 from mvs_cli.stages import fuse, mesh
 from mvs_cli.stages.depth import record_given_maps
 from mvs_cli.workspace import Workspace
@@ -166,6 +166,26 @@ def test_too_big_a_volume_is_refused_with_a_voxel_size_that_fits(tmp_path: Path)
     assert not (ws.fused_dir / "volume.npz").exists()
     ok = fuse.run(ws, dataclasses.replace(cfg, voxel_size=suggested))
     assert ok.counts["volume_mb"] * 2 < 300
+
+
+def test_canonical_mesh_does_not_depend_on_the_order_it_came_in():
+    rng = np.random.default_rng(3)
+    v = rng.integers(0, 4, (40, 3)).astype(np.float64)  # ties in position: colour decides
+    c = rng.integers(0, 255, (40, 3)).astype(np.uint8)
+    f = np.array([rng.choice(40, 3, replace=False) for _ in range(60)])
+    perm = rng.permutation(40)
+    rank = np.argsort(perm)  # vertex i of the original is vertex rank[i] of the shuffled
+    shuffled = (v[perm], np.roll(rank[f], 1, axis=1)[rng.permutation(60)], c[perm])
+    a, b = canonical_mesh(v, f, c), canonical_mesh(*shuffled)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+    # the same triangles, winding kept: each face's normal direction is unchanged
+    def normals(v, f):
+        return np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+
+    key = lambda v, f: sorted(map(tuple, np.round(normals(v, f), 9)))  # noqa: E731
+    assert key(a[0], a[1]) == key(v, f)
 
 
 def test_block_grid_codes_round_trip():

@@ -200,7 +200,8 @@ class TsdfVolume:
         xyz = pcd.point.positions.numpy().astype(np.float64)
         rgb = _colours(pcd.point.colors.numpy() if "colors" in pcd.point else None, len(xyz))
         nrm = pcd.point.normals.numpy() if "normals" in pcd.point else np.zeros_like(xyz)
-        return xyz, rgb, nrm.astype(np.float64)
+        order = np.lexsort((*rgb.T[::-1], *xyz.T[::-1]))  # open3d's order follows its hash map
+        return xyz[order], rgb[order], nrm.astype(np.float64)[order]
 
     def extract_mesh(self, min_weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Marching cubes: (V, 3) vertices, (F, 3) int64 faces, (V, 3) uint8 colours."""
@@ -210,7 +211,7 @@ class TsdfVolume:
         v = mesh.vertex.positions.numpy().astype(np.float64)
         f = mesh.triangle.indices.numpy().astype(np.int64)
         c = _colours(mesh.vertex.colors.numpy() if "colors" in mesh.vertex else None, len(v))
-        return v, f, c
+        return canonical_mesh(v, f, c)
 
     # ---- files ------------------------------------------------------------------------------
     def save(self, folder: Path) -> None:
@@ -240,6 +241,25 @@ class TsdfVolume:
             why = " ".join(str(e).split()) or type(e).__name__  # open3d's are multi-line
             raise VolumeFileError(f"cannot read {folder / VOLUME_FILE}: {why}") from None
         return cls(grid, spec)
+
+
+def canonical_mesh(
+    v: np.ndarray, f: np.ndarray, c: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The same mesh in an order that depends on its geometry only: vertices sorted by
+    position (then colour), each face turned to start at its lowest index (its winding kept),
+    faces sorted. open3d's extraction lists blocks in its hash map's order, which changes from
+    run to run; the clean-up after it (merges, small components, decimation) depends on the
+    order, so without this the same volume could give meshes a few faces apart."""
+    order = np.lexsort((*c.T[::-1], *v.T[::-1]))
+    rank = np.empty(len(v), np.int64)
+    rank[order] = np.arange(len(v))
+    f = rank[f]
+    if len(f):
+        turn = np.argmin(f, axis=1)
+        f = np.take_along_axis(f, (turn[:, None] + np.arange(3)[None]) % 3, axis=1)
+        f = f[np.lexsort(f.T[::-1])]
+    return v[order], f, c[order]
 
 
 def _colours(values: np.ndarray | None, n: int) -> np.ndarray:
