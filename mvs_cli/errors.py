@@ -171,6 +171,17 @@ class ToleranceError(UserInputError):
     """A --tau value is neither a positive number nor a positive percentage."""
 
 
+# ---- calibration (mvs calibrate, mvs calibrate-stereo) ---------------------------------------
+class CalibrationError(UserInputError):
+    """A calibration cannot be made: a bad --board or --square, no images, or the pattern found
+    in too few of them (the message says how many and where it was not found)."""
+
+
+class CameraFileError(UserInputError):
+    """A camera or rig file (``mvs calibrate --output``) is unreadable, of another format, or
+    does not fit the images it is used for; the message names the file."""
+
+
 # ---- exports (mvs export) ----------------------------------------------------------------------
 class ExportFormatError(UserInputError):
     """An export format mvs does not write; the message lists those it does."""
@@ -195,3 +206,30 @@ class WorkerCannotSeeWorkspaceError(UserInputError):
 
 class TaskFailedError(MvsError):
     """A per-view task that failed on every try; names the task (the view) and the error."""
+
+
+# ---- resection (mvs_cli.rig.resection) ---------------------------------------------------------
+class ResectionError(UserInputError):
+    """A camera cannot be resected from the 3D-2D correspondences: fewer than 6, badly shaped
+    or not finite, a degenerate configuration (coplanar 3D points: use ``mvs calibrate``), or
+    points behind the solved camera. The message gives the offending value."""
+
+
+class CorrespondenceFileError(ResectionError):
+    """A correspondence file (lines ``X Y Z u v``) cannot be read; the message names the file
+    and, for a bad line, its number."""
+
+    def __init__(self, path: Path | str, line: int | None, problem: str):
+        self.path, self.line, self.problem = Path(path), line, problem
+        where = f"{path}, line {line}" if line is not None else f"{path}"
+        super().__init__(f"{where}: {problem}")
+
+    def __reduce__(self):  # picklable across process pools
+        return (type(self), (self.path, self.line, self.problem))
+
+
+# ---- two-view stereo (mvs_cli.rig.block) ---------------------------------------------------------
+class StereoInputError(UserInputError):
+    """Two-view stereo cannot run on these inputs: images of different sizes or not grey or
+    colour, a bad disparity range, window or cost name, or a bad depth conversion; the message
+    names the bad value."""

@@ -1,0 +1,4 @@
+"""Calibrated cameras and rigs: calibration from a planar target (``calibrate``), the stereo
+rig and its rectification (``stereo_rig``), resection of one camera from known 3D-2D
+correspondences (``resection``), and two-view stereo of a rectified pair (``block``,
+``twoview``). Independent of the workspace stages; same config, error and file conventions."""
