@@ -182,6 +182,15 @@ class FeaturesConfig(_Section):
     camera_params: tuple[float, ...] | None = _f(
         None, "known intrinsics in the model's order, of the original images (kept fixed)", "px"
     )
+    camera: str | None = _f(
+        None,
+        "camera file of `mvs calibrate` (JSON): its model and parameters for every image (scaled "
+        "for images resized with the same aspect ratio)",
+        "path",
+    )
+    camera_fixed: bool = _f(
+        True, "keep --camera / --camera-params fixed; off: a prior that orientation refines"
+    )
     camera_mode: CameraMode = _f(CameraMode.AUTO, "auto (share by size+EXIF), single, per_image")
     default_focal_factor: float = _f(
         1.2, "focal length without EXIF, in units of the largest side", "ratio", gt=0

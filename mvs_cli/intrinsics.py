@@ -15,12 +15,14 @@ The principal point starts at the image centre and distortion at zero.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import pycolmap
 
 from mvs_cli.config import CameraMode, FeaturesConfig
-from mvs_cli.errors import ConfigError
+from mvs_cli.errors import CameraFileError, ConfigError
 from mvs_cli.images import ExifCamera, ImageInfo
+from mvs_cli.rig.cameras import CalibratedCamera, read_camera_file
 
 # Sensor widths (mm) of a few common cameras whose EXIF lacks the 35 mm equivalent.
 # Keys are lower-case "make model" as EXIF writes them.
@@ -81,12 +83,37 @@ def _check_params(model: str, params: tuple[float, ...]) -> None:
         )
 
 
-def group_cameras(images: list[ImageInfo], cfg: FeaturesConfig) -> list[CameraGroup]:
+def given_camera(cfg: FeaturesConfig) -> CalibratedCamera | None:
+    """The camera of ``features.camera`` (a camera file), read; None without one."""
+    if cfg.camera is None:
+        return None
+    if cfg.camera_params is not None:
+        raise ConfigError("--camera and --camera-params: give one of them")
+    return read_camera_file(Path(cfg.camera))
+
+
+def _camera_for(given: CalibratedCamera, width_px: int, height_px: int, where: str) -> list[float]:
+    if (width_px, height_px) == given.size_px:
+        return list(given.params)
+    try:
+        return list(given.scaled_to(width_px, height_px).params)
+    except ValueError:
+        raise CameraFileError(
+            f"{where}: calibrated for {given.width_px}x{given.height_px} images, not for "
+            f"{width_px}x{height_px} ones (another aspect ratio)"
+        ) from None
+
+
+def group_cameras(
+    images: list[ImageInfo], cfg: FeaturesConfig, given: CalibratedCamera | None = None
+) -> list[CameraGroup]:
     """Assign cameras: ``auto`` shares one camera among images of one size and one EXIF
     camera and focal length; ``single`` uses one camera for all; ``per_image`` one each.
 
-    Given ``camera_params`` apply to every camera and are kept fixed by later stages; images
-    of different sizes cannot share them.
+    Given ``camera_params`` apply to every camera; images of different sizes cannot share
+    them. A ``given`` camera (a camera file, :func:`given_camera`) applies to every camera,
+    scaled to images of another size with the same aspect ratio. Either is kept fixed by later
+    stages with ``camera_fixed``, else it is a prior that orientation refines.
     """
     sizes = sorted({(im.width_px, im.height_px) for im in images})
     if cfg.camera_params is not None:
@@ -97,6 +124,9 @@ def group_cameras(images: list[ImageInfo], cfg: FeaturesConfig) -> list[CameraGr
                 f"--camera-params: the images have different sizes ({listed}); one set of "
                 "parameters cannot describe them all"
             )
+    if given is not None:
+        for w, h in sizes:
+            _camera_for(given, w, h, str(cfg.camera))
     if cfg.camera_mode is CameraMode.SINGLE and len(sizes) > 1:
         listed = ", ".join(f"{w}x{h}" for w, h in sizes)
         raise ConfigError(f"--camera-mode single: the images have different sizes ({listed})")
@@ -113,20 +143,23 @@ def group_cameras(images: list[ImageInfo], cfg: FeaturesConfig) -> list[CameraGr
     for im in images:
         groups.setdefault(key(im), []).append(im)
 
+    known = cfg.camera_params is not None or given is not None
+    model = given.model if given is not None else cfg.camera_model
     result = []
     for camera_id, members in enumerate(groups.values(), start=1):
         first = members[0]
         w, h = first.width_px, first.height_px
         prior = focal_prior(w, h, first.exif, cfg)
-        cam = pycolmap.Camera.create_from_model_name(
-            camera_id, cfg.camera_model, prior.focal_px, w, h
-        )
+        cam = pycolmap.Camera.create_from_model_name(camera_id, model, prior.focal_px, w, h)
         source = prior.source
         if cfg.camera_params is not None:
             cam.params = list(cfg.camera_params)
             source = "given"
+        elif given is not None:
+            cam.params = _camera_for(given, w, h, str(cfg.camera))
+            source = "calibrated"
         cam.has_prior_focal_length = source != "default"
         result.append(
-            CameraGroup(cam, tuple(m.name for m in members), source, cfg.camera_params is not None)
+            CameraGroup(cam, tuple(m.name for m in members), source, known and cfg.camera_fixed)
         )
     return result

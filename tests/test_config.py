@@ -34,8 +34,8 @@ def test_every_setting_declares_doc_unit_and_allowed_values():
             if base in (int, float):
                 assert s.unit or s.key == "seed", f"{where} has no unit"
                 assert s.bounds is not None, f"{where} has no bounds"
-            elif base is str:
-                assert s.choices, f"{where} has no set of values"
+            elif base is str:  # a set of values, or a file
+                assert s.choices or s.unit == "path", f"{where} has no set of values"
             else:
                 assert (
                     base is bool

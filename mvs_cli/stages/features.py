@@ -17,7 +17,7 @@ from mvs_cli.config import FeaturesConfig
 from mvs_cli.database import open_database, write_camera, write_image
 from mvs_cli.errors import ImageFolderError, MissingInputError, UnreadableImageError
 from mvs_cli.images import scan_images
-from mvs_cli.intrinsics import group_cameras
+from mvs_cli.intrinsics import given_camera, group_cameras
 from mvs_cli.records import CameraRecord, FeaturesRecord
 from mvs_cli.sift import extraction
 from mvs_cli.stages.common import colmap_log, progress_options
@@ -39,9 +39,12 @@ def prepare(ctx: Context) -> list:
     warnings = [f"skipping {image_dir / name}: {reason}" for name, reason in scan.skipped]
     for w in warnings if not ctx.checking else ():
         log.warning(w)
-    groups = group_cameras(scan.images, ctx.cfg)
+    given = given_camera(ctx.cfg)
+    groups = group_cameras(scan.images, ctx.cfg, given)
     ctx.state = (image_dir, scan, groups, warnings)
-    return [str(image_dir.resolve())] + [(im.name, im.file_size, im.mtime_ns) for im in scan.images]
+    camera = [] if given is None else [given.to_dict()]  # the camera file's content
+    files = [(im.name, im.file_size, im.mtime_ns) for im in scan.images]
+    return [str(image_dir.resolve())] + files + camera
 
 
 def action(ctx: Context) -> Outcome:
@@ -108,7 +111,7 @@ def action(ctx: Context) -> Outcome:
     ]
     details = FeaturesRecord(
         image_dir=str(image_dir.resolve()),
-        intrinsics_fixed=cfg.camera_params is not None,
+        intrinsics_fixed=any(g.params_fixed for g in groups),
         cameras=cameras,
         skipped_files=list(warnings),
         keypoints_per_image=per_image,
