@@ -148,9 +148,27 @@ def test_middlebury_pair_beats_a_bound(tmp_path: Path):
     # a pair of fold B: the two-view settings were not chosen on it (stereo.TUNED_ON)
     assert "Motorcycle" not in stereo.TUNED_ON
     (result,) = stereo.evaluate(data, tmp_path, load_config(), scenes=["Motorcycle"])
-    # OpenCV's StereoSGBM gives 0.215 / 0.128 here (missing counted bad); we gave 0.110.
+    # OpenCV's StereoSGBM gives 0.215 / 0.128 here (missing counted bad); we gave 0.112.
     assert result.bad2_all < 0.15, result
     assert result.bad2_nonocc < 0.10, result
+
+    # `mvs stereo` on the same pair, with its calib.txt alone (no orientation): as good
+    from mvs_cli.rig.twoview import StereoOptions, run
+
+    scene = data / "Motorcycle"
+    out = tmp_path / "stereo"
+    run(
+        scene / "im0.png",
+        scene / "im1.png",
+        out,
+        StereoOptions(),
+        load_config().depth,
+        calib_path=scene / "calib.txt",
+    )
+    disp = stereo.read_pfm(out / "disparity.pfm")
+    disp[~np.isfinite(disp)] = np.nan
+    ours = stereo.bad_pixels(disp, stereo.read_pfm(scene / "disp0GT.pfm"), None)
+    assert ours <= result.bad2_all, (ours, result.bad2_all)
 
 
 def test_fuse_engine_colmap_agrees_with_our_fusion(dense_copy: Workspace):

@@ -10,8 +10,8 @@ For each scene folder (``im0.png``, ``im1.png``, ``calib.txt``, ``disp0GT.pfm``,
 ``sfm --known-poses gt_colmap`` (so the cameras are the ground truth's), undistortion, and
 depth maps for both views (im1's map is what the left-right check of im0 compares against).
 
-Two views have their own settings (:func:`two_view_config`): the cost is the single source's,
-and the consistency filter is the left-right check with that source.
+Two views have their own settings (:func:`mvs_cli.rig.twoview.two_view_config`): the cost is
+the single source's, and the consistency filter is the left-right check with that source.
 """
 
 from __future__ import annotations
@@ -27,10 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from mvs_cli.config import CameraMode, DepthConfig, PipelineConfig
+from mvs_cli.config import CameraMode, PipelineConfig
 from mvs_cli.errors import GroundTruthError
 from mvs_cli.eval.tables import align_columns
 from mvs_cli.pipeline import run_pipeline
+from mvs_cli.rig.twoview import two_view_config
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -48,38 +49,6 @@ TUNED_ON = (
     "Shelves",
     "Vintage",
 )
-
-
-def two_view_config(cfg: DepthConfig) -> DepthConfig:
-    """The depth settings for a stereo pair.
-
-    One source, so the cost is that source's and the geometric filter is the left-right check
-    with it, at 2 px and without the multi-view depth tolerance (a stereo pair's depth error
-    grows with depth squared). With a single view to match, wide textureless areas decide the
-    score: one more pyramid level, an 11 px window sampled every 2 px, sharper bilateral
-    weights, and two iterations at each finer level. These were chosen by
-    ``benchmarks/cv_stereo.py`` on fold A of the Middlebury 2014 Q pairs (Adirondack,
-    Jadeplant, MotorcycleE, PianoL, Playroom, PlaytableP, Shelves, Vintage); fold B (ArtL,
-    Motorcycle, Piano, Pipes, Playtable, Recycle, Teddy) is held out, and tests score only its
-    pairs. The pixels the left-right check rejects are filled from
-    their farther row neighbour (mostly occlusions, which see the background), with
-    confidence 0.
-    """
-    return dataclasses.replace(
-        cfg,
-        num_sources=1,
-        top_k=1,
-        min_consistent_views=1,
-        geom_max_error_px=2.0,
-        geom_max_rel_depth=0.1,
-        max_cost=2.0,
-        num_levels=3,
-        fine_iterations=2,
-        window_radius_px=5,
-        window_step_px=2,
-        sigma_color=0.1,
-        fill_holes=True,
-    )
 
 
 @dataclass(frozen=True)
