@@ -260,3 +260,26 @@ def test_read_correspondences_missing_or_empty_file(tmp_path):
     (tmp_path / "empty.txt").write_text("# nothing\nX Y Z u v\n")
     with pytest.raises(CorrespondenceFileError, match="no correspondences"):
         read_correspondences(tmp_path / "empty.txt")
+
+
+def test_the_command_prints_the_camera_and_refuses_bad_files(tmp_path):
+    from click.testing import CliRunner
+
+    from mvs_cli.cli import cli
+
+    world, px = scene(12, seed=7)
+    path = tmp_path / "points.txt"
+    path.write_text(
+        "# X Y Z u v\n"
+        + "\n".join(" ".join(f"{v:.12f}" for v in (*w, *p)) for w, p in zip(world, px, strict=True))
+    )
+    r = CliRunner().invoke(cli, ["resection", str(path), "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert rel(np.asarray(out["K"]), K_TRUE) < 1e-6 and out["num_points"] == 12
+    r = CliRunner().invoke(cli, ["resection", str(path)])
+    assert r.exit_code == 0 and "resection: 12 points" in r.output
+    path.write_text("1 2 3 4 5\n1 2 3 4\n")
+    r = CliRunner().invoke(cli, ["resection", str(path)])
+    assert r.exit_code == 2 and "points.txt, line 2" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
