@@ -273,6 +273,14 @@ def test_calibrate_json_and_the_camera_file_for_features(rendered, tmp_path: Pat
         np.testing.assert_allclose(rec.params, cam.scaled_to(480, 360).params)
         assert rec.focal_source == "calibrated"
 
+    # a changed camera file makes the stage out of date: it runs again with the new camera
+    changed = CalibratedCamera("OPENCV", (420, 421, 240, 180, -0.05, 0.01, 0, 0), 960, 720)
+    write_camera_file(tmp_path / "planar.json", changed, {})
+    res = features.run(planar_dir, ws, cfg.features)
+    assert not res.skipped
+    assert ws.details("features").cameras[0].params[0] == pytest.approx(210)
+    assert features.run(planar_dir, ws, cfg.features).skipped
+
     # a camera of another aspect ratio is refused, naming the file
     write_camera_file(tmp_path / "square.json", CalibratedCamera("PINHOLE", (1, 1, 1, 1), 9, 9), {})
     r = CliRunner().invoke(

@@ -135,7 +135,7 @@ STAGE = Stage(
     "features",
     action,
     prepare=prepare,
-    files="the images in its folder (added, removed, or their sizes or times)",
+    files="the images in its folder (added, removed, or their sizes or times) or the camera file",
 )
 
 
