@@ -285,7 +285,11 @@ def match(
     help="COLMAP model (text or binary) whose cameras and poses are kept fixed; "
     "only points are triangulated.",
 )
-@click.option("--check", is_flag=True, help="Run both engines and compare their largest models.")
+@click.option(
+    "--check",
+    is_flag=True,
+    help="Run every engine and compare the others' largest models with this engine's.",
+)
 @_stage_options("sfm")
 @_force_option
 def sfm(
@@ -313,13 +317,18 @@ def _sfm(ws, cfg: PipelineConfig, known_poses: Path | None, check: bool, force: 
     from mvs_cli.eval.sfm import format_comparison
     from mvs_cli.eval.sfm.check import run_check
 
-    main_res, other_res, comparison = run_check(ws, cfg.sfm, force=force)
+    main_res, checked = run_check(ws, cfg.sfm, force=force)
     main = cfg.sfm.engine.value
-    other = "pycolmap" if main == "native" else "native"
-    for label, res in ((other, other_res), (main, main_res)):
-        click.echo(f"[{label}] ", nl=False)
-        _report(res)
-    click.echo(format_comparison(comparison, main, other, per_image=False))
+    for c in checked:
+        click.echo(f"[{c.engine}] ", nl=False)
+        _report(c.result)
+    click.echo(f"[{main}] ", nl=False)
+    _report(main_res)
+    for c in checked:
+        if c.comparison is None:
+            click.echo(f"{main} against {c.engine}: not comparable: {c.error}")
+        else:
+            click.echo(format_comparison(c.comparison, main, c.engine, per_image=False))
 
 
 def _comparison_command(
@@ -361,20 +370,43 @@ def _threshold_options(f):
     return click.option("--json", "as_json", is_flag=True, help="Print JSON.")(f)
 
 
-@cli.command("sfm-compare", short_help="Compare two models (images matched by name).")
+@cli.command("sfm-compare", short_help="Compare models (images matched by name).")
 @click.argument("model_a", type=click.Path(path_type=Path))
-@click.argument("model_b", type=click.Path(path_type=Path))
+@click.argument("models", nargs=-1, required=True, type=click.Path(path_type=Path))
 @_threshold_options
 def sfm_compare(
     model_a: Path,
-    model_b: Path,
+    models: tuple[Path, ...],
     as_json: bool,
     max_rotation_deg: float | None,
     max_position: float | None,
 ) -> None:
-    """Align MODEL_B to MODEL_A (robust similarity) and report per-image and relative pose
+    """Align MODEL_B (and each further model, e.g. WS/sparse/pycolmap/0 and
+    WS/sparse/global/0) to MODEL_A (robust similarity) and report per-image and relative pose
     errors; exit 1 when the thresholds are exceeded."""
-    _comparison_command(model_a, model_b, as_json, max_rotation_deg, max_position, ("A", "B"))
+    if len(models) == 1:
+        _comparison_command(model_a, models[0], as_json, max_rotation_deg, max_position, ("A", "B"))
+        return
+    import json
+
+    from mvs_cli.colmap_model import load_model
+    from mvs_cli.eval.sfm import compare_models, exceeds, format_comparison
+
+    reference = load_model(model_a)
+    rows, failed = [], False
+    for k, path in enumerate(models):
+        comparison = compare_models(reference, load_model(path))
+        reasons = exceeds(comparison, max_rotation_deg, max_position)
+        failed |= bool(reasons)
+        rows.append({"model": str(path), **comparison.to_dict(), "exceeded": reasons})
+        if not as_json:
+            click.echo(format_comparison(comparison, "A", chr(ord("B") + k)))
+            for r in reasons:
+                click.echo(f"exceeded: {r}")
+    if as_json:
+        click.echo(json.dumps(rows, indent=2))
+    if failed:
+        click.get_current_context().exit(1)
 
 
 @cli.command("sfm-eval", short_help="Score a model against ground-truth cameras.")

@@ -130,8 +130,9 @@ class MatchStrategy(enum.StrEnum):
 
 
 class SfmEngine(enum.StrEnum):
-    NATIVE = "native"
-    PYCOLMAP = "pycolmap"
+    NATIVE = "native"  # ours
+    PYCOLMAP = "pycolmap"  # COLMAP's incremental mapper (reference)
+    GLOBAL = "global"  # COLMAP's global mapper, GLOMAP's method (reference)
 
 
 class FuseEngine(enum.StrEnum):
@@ -249,7 +250,11 @@ class SfmConfig(_Section):
 
     SECTION: ClassVar[str] = "sfm"
 
-    engine: SfmEngine = _f(SfmEngine.NATIVE, "native (ours) or pycolmap (the reference)")
+    engine: SfmEngine = _f(
+        SfmEngine.NATIVE,
+        "native (ours); pycolmap (COLMAP's incremental mapper) or global (its global mapper): "
+        "the references",
+    )
     seed: int = _f(0, "random seed of every RANSAC (deterministic runs)", ge=0)
     min_num_matches: int = _f(15, "pairs with fewer verified inliers are ignored", "count", ge=5)
     init_min_num_inliers: int = _f(100, "initial pair: least verified inliers", "count", ge=10)

@@ -54,7 +54,7 @@ class SfmRecord:
     models: list[dict[str, Any]]  # per model (largest first): registered images, points, ...
     known_poses: str | None = None
     known_poses_missing: list[str] = field(default_factory=list)
-    check: dict[str, Any] | None = None  # `mvs sfm --check`: both engines compared
+    check: dict[str, Any] | None = None  # `mvs sfm --check`: the other engines compared
 
 
 @dataclass(frozen=True)

@@ -187,14 +187,15 @@ def test_sample_scene_both_engines(still_life: Path, still_life_copy: Workspace)
     ws = still_life_copy
     gt = load_model(still_life / "gt" / "sparse")
     errors = {}
-    for engine in (SfmEngine.PYCOLMAP, SfmEngine.NATIVE):
+    for engine in (SfmEngine.PYCOLMAP, SfmEngine.GLOBAL, SfmEngine.NATIVE):
         res = sfm.run(ws, dataclasses.replace(CFG, engine=engine))
         assert res.counts["registered_images"] == 20 and res.counts["models"] == 1
         c = compare_models(gt, load_model(ws.sparse_dir(engine.value, 0)))
         errors[engine] = c.pairs.rotation_median_deg
         assert c.pairs.rotation_max_deg < 0.2
         assert c.position_max_rel < 0.01
-    assert errors[SfmEngine.NATIVE] <= errors[SfmEngine.PYCOLMAP] + 0.05
+    best_reference = min(errors[SfmEngine.PYCOLMAP], errors[SfmEngine.GLOBAL])
+    assert errors[SfmEngine.NATIVE] <= best_reference + 0.05, errors
     assert errors[SfmEngine.NATIVE] < 0.05
     rec = ws.record("sfm")
     assert rec.details.engine == "native" and rec.counts["mean_reprojection_error_px"] < 1.0
@@ -225,6 +226,25 @@ def test_sample_scene_both_engines(still_life: Path, still_life_copy: Workspace)
         ],
     )
     assert res.exit_code == 1 and "exceeded" in res.stdout
+    # against both references at once, and `mvs sfm --check` (every engine is up to date)
+    res = runner.invoke(
+        cli,
+        [
+            "sfm-compare",
+            *(str(ws.sparse_dir(e, 0)) for e in ("native", "pycolmap", "global")),
+            "--json",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    rows = json.loads(res.stdout)
+    assert [Path(r["model"]).parent.name for r in rows] == ["pycolmap", "global"]
+    assert all(r["num_common"] == 20 for r in rows)
+    res = runner.invoke(cli, ["sfm", str(ws.root), "--check"])
+    assert res.exit_code == 0, res.output
+    assert "native against" not in res.output
+    assert "pycolmap vs native" in res.output and "global vs native" in res.output
+    check = ws.details("sfm").check
+    assert check["compared"] == ["pycolmap", "global"]
 
 
 @pytest.mark.slow

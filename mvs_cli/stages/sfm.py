@@ -1,9 +1,11 @@
 """``mvs sfm WS``: camera poses, intrinsics and sparse points from the verified matches.
 
-Engines: ``native`` (ours, :mod:`mvs_cli.sfm.mapper`) and ``pycolmap`` (COLMAP's incremental
-mapper, the reference). Models go to ``WS/sparse/<engine>/<k>/`` as COLMAP binary models,
-k = 0 the largest. ``known_poses`` keeps the cameras and poses of a given COLMAP model fixed
-and only triangulates (native engine, ``WS/sparse/native/0``).
+Engines: ``native`` (ours, :mod:`mvs_cli.sfm.mapper`), and two references: ``pycolmap``
+(COLMAP's incremental mapper) and ``global`` (COLMAP's global mapper, GLOMAP's method: rotation
+averaging, then global positioning of cameras and points, then bundle adjustment). Models go
+to ``WS/sparse/<engine>/<k>/`` as COLMAP binary models, k = 0 the largest. ``known_poses``
+keeps the cameras and poses of a given COLMAP model fixed and only triangulates (native
+engine, ``WS/sparse/native/0``).
 """
 
 from __future__ import annotations
@@ -139,10 +141,17 @@ def _run_pycolmap(ws: Workspace, cfg: SfmConfig, out: SparseFolder) -> list[dict
             _pycolmap_options(cfg, _fixed_cameras(ws, cfg)),
         )
     shutil.rmtree(raw)
+    return _save_models(ws, models, "pycolmap's incremental mapper", out)
+
+
+def _save_models(
+    ws: Workspace, models: dict[int, pycolmap.Reconstruction], what: str, out: SparseFolder
+) -> list[dict[str, Any]]:
     ordered = sorted(models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
+    ordered = [r for r in ordered if r.num_reg_images() > 0]
     if not ordered:
         raise UserInputError(
-            f"pycolmap found no model in {ws.root}: no good initial image pair; try more "
+            f"{what} found no model in {ws.root}: no good initial image pair; try more "
             "overlapping photos, `mvs match --guided`, or `--engine native`"
         )
     stats = []
@@ -150,6 +159,40 @@ def _run_pycolmap(ws: Workspace, cfg: SfmConfig, out: SparseFolder) -> list[dict
         out.save_model(k, rec)
         stats.append(model_stats(rec))
     return stats
+
+
+def _global_options(cfg: SfmConfig, fixed: set[int]) -> pycolmap.GlobalPipelineOptions:
+    """COLMAP's global mapper with the settings it shares with ours; the rest are its own
+    defaults. With fixed cameras (given intrinsics) its bundle adjustment refines none."""
+    o = pycolmap.GlobalPipelineOptions()
+    o.min_num_matches = cfg.min_num_matches
+    o.multiple_models = cfg.multiple_models
+    o.min_model_size = cfg.min_model_size
+    o.random_seed = cfg.seed
+    o.num_threads = threads(cfg.num_threads)
+    m = o.mapper
+    m.random_seed = cfg.seed
+    m.num_threads = o.num_threads
+    ba = m.bundle_adjustment
+    ba.refine_focal_length = cfg.refine_focal_length and not fixed
+    ba.refine_principal_point = cfg.refine_principal_point and not fixed
+    ba.refine_extra_params = cfg.refine_extra_params and not fixed
+    return o
+
+
+def _run_global(ws: Workspace, cfg: SfmConfig, out: SparseFolder) -> list[dict[str, Any]]:
+    image_dir = ws.details("features").image_dir
+    raw = out.scratch("raw")
+    pycolmap.set_random_seed(cfg.seed)
+    with colmap_log(ws, "sfm"):
+        models = pycolmap.global_mapping(
+            str(ws.database_path),
+            image_dir,
+            str(raw),
+            _global_options(cfg, _fixed_cameras(ws, cfg)),
+        )
+    shutil.rmtree(raw)
+    return _save_models(ws, models, "pycolmap's global mapper", out)
 
 
 def load_known_model(path: Path) -> pycolmap.Reconstruction:
@@ -257,6 +300,8 @@ def action(ctx: Context) -> Outcome:
             stats, more = _run_known(ws, graph, cfg, Path(known_poses), out, infos)
         elif cfg.engine is SfmEngine.NATIVE:
             stats = _run_native(ws, graph, cfg, out, infos)
+        elif cfg.engine is SfmEngine.GLOBAL:
+            stats = _run_global(ws, cfg, out)
         else:
             stats = _run_pycolmap(ws, cfg, out)
     features = ws.record("features")
