@@ -364,6 +364,28 @@ class SfmConfig(_Section):
     refine_given_intrinsics: bool = _f(False, "refine intrinsics given to `mvs features` too")
     min_model_size: int = _f(3, "smaller models are dropped", "images", ge=2)
     multiple_models: bool = _f(True, "reconstruct disconnected image groups as more models")
+    merge_models: bool = _f(
+        True,
+        "a later model may register an earlier one's images and is merged into it when they "
+        "agree (a similarity from shared images and points, then a joint adjustment)",
+    )
+    merge_min_common: int = _f(
+        10, "merge: least inlier shared points and image centres (one an image)", "count", ge=3
+    )
+    merge_max_rel_error: float = _f(
+        0.05,
+        "merge: a shared point's largest error after the similarity, as a fraction of its "
+        "distance to the nearest camera",
+        "fraction",
+        gt=0,
+        lt=1,
+    )
+    merge_max_rotation_deg: float = _f(
+        2.0, "merge: largest disagreement of a shared image's orientation", "deg", gt=0
+    )
+    merge_max_shared_images: int = _f(
+        3, "merge: a later model stops growing once it shares this many images", "count", ge=1
+    )
     num_threads: int | None = _f(
         1,
         "solver threads: 1 gives the same model on every run; more is faster on large models "

@@ -91,6 +91,64 @@ def test_native_registers_all_with_small_errors(synth):
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)
 
 
+def _split_in_two(path: Path, num_shared_points: int = 20) -> pycolmap.Reconstruction:
+    """A synthetic scene in two overlapping groups: images 1-6 match each other on one half of
+    the points, images 8-12 on the other half, image 7 sees and matches both halves, and
+    ``num_shared_points`` points are matched in every image (too few for an image of one group
+    to register into the other group's model)."""
+    gt = synthetic_db(path, num_images=12, seed=3, outlier_ratio=0.0, focal_error=1.0)
+    ids = sorted(gt.images)
+    group_a, shared, group_b = set(ids[:6]), {ids[6]}, set(ids[7:])
+    rng = np.random.default_rng(0)
+    points = np.array(sorted(gt.points3D))
+    side = dict(zip(points.tolist(), rng.choice(["A", "B"], len(points)), strict=True))
+    for p in rng.choice(points, num_shared_points, replace=False).tolist():
+        side[p] = "both"
+    point_of = {
+        i: np.array([p.point3D_id if p.has_point3D() else -1 for p in gt.images[i].points2D])
+        for i in ids
+    }
+    with open_database(path) as db:
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, geom in zip(pair_ids, geoms, strict=True):
+            i, j = pycolmap.pair_id_to_image_pair(pid)
+            m = np.asarray(geom.inlier_matches)
+            sides = np.array([side.get(int(p), "") for p in point_of[i][m[:, 0]]])
+            in_a = {i, j} <= group_a | shared
+            in_b = {i, j} <= group_b | shared
+            keep = (sides == "both") | ((sides == "A") & in_a) | ((sides == "B") & in_b)
+            geom.inlier_matches = m[keep].astype(np.uint32)
+            db.update_two_view_geometry(i, j, geom)
+    return gt
+
+
+def test_two_overlapping_groups_end_in_one_model(tmp_path: Path):
+    path = tmp_path / "database.db"
+    gt = _split_in_two(path)
+    graph = load_match_graph(path)
+    # without merging: two models (each image of one group sees too few of the other's points)
+    split = NativeMapper(graph, dataclasses.replace(CFG, merge_models=False)).run()
+    assert sorted(m.num_images for m in split) == [6, 6]
+    mapper = NativeMapper(graph, CFG)
+    (model,) = mapper.run()
+    rec = mapper_reconstruction(mapper, model)
+    assert rec.num_reg_images() == 12
+    c = compare_models(gt, rec)
+    assert c.pairs.rotation_median_deg < 0.1 and c.pairs.rotation_max_deg < 0.3, c.pairs
+    assert c.position_max_rel < 0.01
+    rec.update_point_3d_errors()
+    assert rec.compute_mean_reprojection_error() < 1.0
+
+
+def test_models_that_disagree_are_not_merged(tmp_path: Path):
+    """The same split, with the orientation check made impossible to pass: two models."""
+    path = tmp_path / "database.db"
+    _split_in_two(path)
+    graph = load_match_graph(path)
+    strict = dataclasses.replace(CFG, merge_max_rotation_deg=1e-9)
+    assert sorted(m.num_images for m in NativeMapper(graph, strict).run()) == [6, 6]
+
+
 def test_native_is_deterministic(synth):
     path, _ = synth
     graph = load_match_graph(path)

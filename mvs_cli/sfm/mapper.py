@@ -90,6 +90,7 @@ class NativeMapper:
             graph, self.obs, self.tri, cfg, self.fixed_intrinsics, self.timings
         )
         self.reg = Registrar(graph, self.obs, cfg, self.fixed_intrinsics, self.timings)
+        self.merge_rng = np.random.default_rng(cfg.seed)
 
     # ------------------------------------------------------------------ initialisation
     def _pair_candidates(self, used: set[int]) -> list[tuple[float, PairData]]:
@@ -181,9 +182,12 @@ class NativeMapper:
         n = model.num_images
         return n >= self.cfg.global_ba_ratio * last_global or n <= self.cfg.global_ba_first_images
 
-    def grow(self, model: Model, used: set[int]) -> None:
+    def grow(
+        self, model: Model, used: set[int], stop: Callable[[Model], bool] | None = None
+    ) -> None:
         """Register images into ``model`` until none can be added, even after a global
-        adjustment with retriangulation."""
+        adjustment with retriangulation (or until ``stop(model)`` holds after a
+        registration)."""
         trials: dict[int, int] = {}
         last_global = model.num_images
         total = len(self.g.image_ids)
@@ -207,6 +211,9 @@ class NativeMapper:
                 if self.progress:
                     self.progress(model.num_images, total)
                 trials.clear()
+                if stop is not None and stop(model):
+                    self.ba.global_ba(model, final=True)
+                    return
                 break
             if not added:
                 left = set(self.g.image_ids.tolist()) - used - set(model.poses)
@@ -244,7 +251,9 @@ class NativeMapper:
 
     # ------------------------------------------------------------------ driver
     def run(self) -> list[Model]:
-        """Reconstruct every model that can be made; largest first."""
+        """Reconstruct every model that can be made; largest first. With ``merge_models`` a
+        later model may register the images of earlier ones, and is merged into the first one
+        it agrees with (:mod:`mvs_cli.sfm.merge`), which then grows on."""
         models: list[Model] = []
         used: set[int] = set()
         while True:
@@ -254,10 +263,17 @@ class NativeMapper:
                 if models:
                     break
                 raise
-            self.grow(model, used)
-            if model.num_images >= self.cfg.min_model_size:
+            if models and self.cfg.merge_models:
+                target = self._grow_and_merge(model, models, used)
+                if target is None:  # not merged: the model of the unused images alone
+                    model = self.initialise(used)
+                    self.grow(model, used)
+            else:
+                self.grow(model, used)
+                target = None
+            if target is None and model.num_images >= self.cfg.min_model_size:
                 models.append(model)
-            used |= set(model.poses)
+            used = set().union(*(set(m.poses) for m in models)) | set(model.poses)
             log.debug(
                 "model %d: %d images, %d points", len(models), model.num_images, model.num_points
             )
@@ -271,3 +287,35 @@ class NativeMapper:
             )
         models.sort(key=lambda m: (-m.num_images, -m.num_points))
         return models
+
+    def _grow_and_merge(self, model: Model, models: list[Model], used: set[int]) -> Model | None:
+        """Grow ``model`` over any image until it shares ``merge_max_shared_images`` with an
+        earlier model, then merge it into the first of ``models`` it agrees with and grow that
+        one on; returns the model merged into, or None."""
+        from mvs_cli.sfm.merge import align, merge_into
+
+        most = self.cfg.merge_max_shared_images
+
+        def shares_enough(m: Model) -> bool:
+            return any(len(set(m.poses) & set(a.poses)) >= most for a in models)
+
+        self.grow(model, set(), stop=shares_enough)
+        for target in models:
+            sim = align(target, model, self.cfg, self.merge_rng)
+            if sim is None:
+                continue
+            new = merge_into(target, model, sim, self.obs)
+            self.tri.complete_tracks(target, new)
+            mine = np.unique(self.obs.track[np.isin(self.obs.image, new)])
+            self.tri.triangulate(target, mine)
+            self.ba.global_ba(target)
+            log.debug(
+                "merged a model of %d images into one of %d: %d new images",
+                model.num_images,
+                target.num_images - len(new),
+                len(new),
+            )
+            others = set().union(*(set(m.poses) for m in models if m is not target))
+            self.grow(target, others)
+            return target
+        return None
