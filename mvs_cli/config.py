@@ -357,6 +357,23 @@ class SfmConfig(_Section):
         ge=0,
         hashed=False,
     )
+    reg_relaxed_min_num_inliers: int = _f(
+        15,
+        "registration retry of the images left out: least 2D-3D inliers (0: no retry); the "
+        "pose must then agree with the image's verified pairs",
+        "count",
+        ge=0,
+    )
+    reg_relaxed_min_inlier_ratio: float = _f(
+        0.5, "registration retry: least inlier fraction", "fraction", gt=0, le=1
+    )
+    reg_relaxed_max_rotation_deg: float = _f(
+        2.0,
+        "registration retry: largest difference between the pose's rotation to a registered "
+        "neighbour and the pair's two-view rotation (its three best pairs)",
+        "deg",
+        gt=0,
+    )
     ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale", "px", gt=0)
     refine_focal_length: bool = _f(True, "refine focal lengths (unless intrinsics were given)")
     refine_principal_point: bool = _f(False, "refine principal points")

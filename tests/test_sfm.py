@@ -126,10 +126,13 @@ def test_two_overlapping_groups_end_in_one_model(tmp_path: Path):
     path = tmp_path / "database.db"
     gt = _split_in_two(path)
     graph = load_match_graph(path)
-    # without merging: two models (each image of one group sees too few of the other's points)
-    split = NativeMapper(graph, dataclasses.replace(CFG, merge_models=False)).run()
+    # without merging (and without the relaxed retry, which can join these too): two models,
+    # each image of one group seeing too few of the other's points
+    alone = dataclasses.replace(CFG, reg_relaxed_min_num_inliers=0)
+    split = NativeMapper(graph, dataclasses.replace(alone, merge_models=False)).run()
     assert sorted(m.num_images for m in split) == [6, 6]
-    mapper = NativeMapper(graph, CFG)
+    assert NativeMapper(graph, CFG).run()[0].num_images == 12  # the defaults
+    mapper = NativeMapper(graph, alone)  # merged
     (model,) = mapper.run()
     rec = mapper_reconstruction(mapper, model)
     assert rec.num_reg_images() == 12
@@ -145,8 +148,44 @@ def test_models_that_disagree_are_not_merged(tmp_path: Path):
     path = tmp_path / "database.db"
     _split_in_two(path)
     graph = load_match_graph(path)
-    strict = dataclasses.replace(CFG, merge_max_rotation_deg=1e-9)
+    strict = dataclasses.replace(CFG, merge_max_rotation_deg=1e-9, reg_relaxed_min_num_inliers=0)
     assert sorted(m.num_images for m in NativeMapper(graph, strict).run()) == [6, 6]
+
+
+def test_an_image_seeing_few_points_is_registered_when_its_pairs_agree(tmp_path: Path):
+    """The last image keeps the matches of 22 points only: fewer than the registration's 30
+    inliers, enough for the relaxed retry, whose pose is then checked against its pairs."""
+    path = tmp_path / "database.db"
+    gt = synthetic_db(path, num_images=12, seed=5, outlier_ratio=0.0, focal_error=1.0)
+    last = max(gt.images)
+    rng = np.random.default_rng(1)
+    few = set(rng.choice(sorted(gt.points3D), 22, replace=False).tolist())
+    point_of = np.array([p.point3D_id if p.has_point3D() else -1 for p in gt.images[last].points2D])
+    with open_database(path) as db:
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, geom in zip(pair_ids, geoms, strict=True):
+            i, j = pycolmap.pair_id_to_image_pair(pid)
+            if last not in (i, j):
+                continue
+            m = np.asarray(geom.inlier_matches)
+            col = 0 if i == last else 1
+            geom.inlier_matches = m[np.isin(point_of[m[:, col]], list(few))].astype(np.uint32)
+            db.update_two_view_geometry(i, j, geom)
+    graph = load_match_graph(path)
+    strict = dataclasses.replace(CFG, reg_relaxed_min_num_inliers=0)
+    assert max(m.num_images for m in NativeMapper(graph, strict).run()) == 11
+    mapper = NativeMapper(graph, CFG)
+    (model,) = mapper.run()
+    assert model.num_images == 12
+    c = compare_models(gt, mapper_reconstruction(mapper, model))
+    (err,) = [e.rotation_error_deg for e in c.per_image if e.name == gt.images[last].name]
+    assert err < 0.2 and c.pairs.rotation_median_deg < 0.1
+    # a pose turned by 5 degrees does not agree with the image's pairs
+    R5 = pycolmap.Rotation3d(np.deg2rad([0.0, 5.0, 0.0])).matrix()
+    good = model.poses[last].copy()
+    assert mapper.reg.agrees_with_pairs(model, last, CFG.reg_relaxed_max_rotation_deg)
+    model.poses[last] = np.c_[R5 @ good[:, :3], good[:, 3]]
+    assert not mapper.reg.agrees_with_pairs(model, last, CFG.reg_relaxed_max_rotation_deg)
 
 
 def test_native_is_deterministic(synth):

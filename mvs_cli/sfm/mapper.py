@@ -217,6 +217,11 @@ class NativeMapper:
                 break
             if not added:
                 left = set(self.g.image_ids.tolist()) - used - set(model.poses)
+                if left and last_global == model.num_images and self._register_relaxed(model, used):
+                    self.ba.global_ba(model)
+                    last_global = model.num_images
+                    trials.clear()
+                    continue
                 if not left or last_global == model.num_images:
                     break
                 # stalled since the last global adjustment: adjust and retriangulate, which
@@ -225,6 +230,33 @@ class NativeMapper:
                 last_global = model.num_images
                 trials.clear()
         self.ba.global_ba(model, final=True)
+
+    def _register_relaxed(self, model: Model, used: set[int]) -> bool:
+        """Once growth has stalled after a global adjustment: the images left out, with the
+        relaxed thresholds ``reg_relaxed_*``, each kept only when its pose agrees with its
+        verified pairs (:meth:`Registrar.agrees_with_pairs`). Returns whether one was added."""
+        cfg = self.cfg
+        if cfg.reg_relaxed_min_num_inliers <= 0:
+            return False
+        added = False
+        for _, image_id in self.reg.next_images(model, used, cfg.reg_relaxed_min_num_inliers):
+            if not self.reg.register(
+                model,
+                image_id,
+                cfg.reg_relaxed_min_num_inliers,
+                cfg.reg_relaxed_min_inlier_ratio,
+            ):
+                continue
+            if not self.reg.agrees_with_pairs(model, image_id, cfg.reg_relaxed_max_rotation_deg):
+                log.debug("relaxed registration of %s refused: its pairs disagree", image_id)
+                self.reg.unregister(model, image_id)
+                continue
+            log.debug("image %s registered with the relaxed thresholds", self.g.names[image_id])
+            self.tri.complete_tracks(model, [image_id])
+            mine = np.unique(self.obs.track[self.obs.image == image_id])
+            self.tri.triangulate(model, mine)
+            added = True
+        return added
 
     # ------------------------------------------------------------------ known poses
     def reconstruction(self, model: Model) -> pycolmap.Reconstruction:

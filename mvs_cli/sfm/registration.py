@@ -46,9 +46,12 @@ class Registrar:
         self.timings = timings
         self.rng = np.random.default_rng(cfg.seed)
 
-    def next_images(self, model: Model, used: set[int]) -> list[tuple[float, int]]:
+    def next_images(
+        self, model: Model, used: set[int], min_count: int | None = None
+    ) -> list[tuple[float, int]]:
         """(score, image id) of the images neither in ``model`` nor in ``used`` that see at
-        least ``abs_pose_min_num_inliers`` triangulated tracks, best first."""
+        least ``min_count`` (``abs_pose_min_num_inliers``) triangulated tracks, best first."""
+        least = self.cfg.abs_pose_min_num_inliers if min_count is None else min_count
         g, obs = self.graph, self.obs
         tri = model.triangulated[obs.track]
         scores = []
@@ -58,16 +61,24 @@ class Registrar:
                 continue
             sel = tri & (obs.image == i)
             n = int(sel.sum())
-            if n < self.cfg.abs_pose_min_num_inliers:
+            if n < least:
                 continue
             cam = g.cameras[g.camera_of[i]]
             scores.append((pyramid_score(obs.xy[sel], cam.width, cam.height), i))
         scores.sort(key=lambda x: -x[0])
         return scores
 
-    def register(self, model: Model, image_id: int) -> bool:
-        """Estimate the pose of ``image_id`` from its 2D-3D correspondences; on success store
-        it in ``model`` with its inlier observations."""
+    def register(
+        self,
+        model: Model,
+        image_id: int,
+        min_inliers: int | None = None,
+        min_inlier_ratio: float | None = None,
+    ) -> bool:
+        """Estimate the pose of ``image_id`` from its 2D-3D correspondences; on success (at
+        least ``min_inliers`` inliers, ``abs_pose_min_num_inliers`` by default, and a fraction
+        ``min_inlier_ratio``, ``abs_pose_min_inlier_ratio``) store it in ``model`` with its
+        inlier observations."""
         t0 = time.perf_counter()
         g, obs, cfg = self.graph, self.obs, self.cfg
         sel = np.flatnonzero(model.triangulated[obs.track] & (obs.image == image_id))
@@ -92,8 +103,48 @@ class Registrar:
             return False
         mask = np.asarray(res["inlier_mask"]).reshape(-1)
         n = int(mask.sum())
-        if n < cfg.abs_pose_min_num_inliers or n < cfg.abs_pose_min_inlier_ratio * len(sel):
+        least = cfg.abs_pose_min_num_inliers if min_inliers is None else min_inliers
+        ratio = cfg.abs_pose_min_inlier_ratio if min_inlier_ratio is None else min_inlier_ratio
+        if n < least or n < ratio * len(sel):
             return False
         model.poses[image_id] = from_rigid(res["cam_from_world"])
         model.inlier[obs.order[sel[mask]]] = True
+        return True
+
+    def unregister(self, model: Model, image_id: int) -> None:
+        """Undo :meth:`register` of an image nothing else has used yet (no track completion,
+        triangulation or adjustment since)."""
+        del model.poses[image_id]
+        mine = self.obs.image == image_id
+        model.inlier[self.obs.order[mine]] = False
+
+    def agrees_with_pairs(self, model: Model, image_id: int, max_rotation_deg: float) -> bool:
+        """Whether the registered pose of ``image_id`` gives, to each of its three
+        best-verified registered neighbours (pairs that allow a relative pose), the rotation
+        their two-view geometry gives, within ``max_rotation_deg``; False without such a
+        neighbour."""
+        g = self.graph
+        pairs = [
+            p
+            for p in g.pairs
+            if image_id in (p.image_id1, p.image_id2)
+            and p.allows_pose
+            and (p.image_id2 if p.image_id1 == image_id else p.image_id1) in model.poses
+        ]
+        pairs.sort(key=lambda p: -p.num_inliers)
+        if not pairs:
+            return False
+        for p in pairs[:3]:
+            i, j = p.image_id1, p.image_id2
+            c1, c2 = model.cameras[g.camera_of[i]], model.cameras[g.camera_of[j]]
+            geom = p.geometry
+            if not pycolmap.estimate_two_view_geometry_pose(
+                c1, g.keypoints[i], c2, g.keypoints[j], geom
+            ):
+                return False
+            R_pair = geom.cam2_from_cam1.rotation.matrix()
+            R_model = model.poses[j][:, :3] @ model.poses[i][:, :3].T
+            c = (np.trace(R_pair @ R_model.T) - 1) / 2
+            if np.degrees(np.arccos(np.clip(c, -1, 1))) > max_rotation_deg:
+                return False
         return True
