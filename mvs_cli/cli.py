@@ -321,10 +321,15 @@ def _sfm(ws, cfg: PipelineConfig, known_poses: Path | None, check: bool, force: 
     main = cfg.sfm.engine.value
     for c in checked:
         click.echo(f"[{c.engine}] ", nl=False)
-        _report(c.result)
+        if c.result is None:
+            click.echo(f"no model: {c.error}")
+        else:
+            _report(c.result)
     click.echo(f"[{main}] ", nl=False)
     _report(main_res)
     for c in checked:
+        if c.result is None:
+            continue
         if c.comparison is None:
             click.echo(f"{main} against {c.engine}: not comparable: {c.error}")
         else:

@@ -151,8 +151,8 @@ def _save_models(
     ordered = [r for r in ordered if r.num_reg_images() > 0]
     if not ordered:
         raise UserInputError(
-            f"{what} found no model in {ws.root}: no good initial image pair; try more "
-            "overlapping photos, `mvs match --guided`, or `--engine native`"
+            f"{what} found no model in {ws.root}; try more overlapping photos, "
+            "`mvs match --guided`, or `--engine native`"
         )
     stats = []
     for k, rec in enumerate(ordered):

@@ -8,7 +8,7 @@ import dataclasses
 import logging
 
 from mvs_cli.config import SfmConfig, SfmEngine
-from mvs_cli.errors import ModelMismatchError
+from mvs_cli.errors import ModelMismatchError, UserInputError
 from mvs_cli.eval.sfm.metrics import ModelComparison, compare_models
 from mvs_cli.stages import sfm
 from mvs_cli.stages.lifecycle import StageResult
@@ -23,7 +23,7 @@ class CheckedEngine:
     (None when the two have fewer than 2 registered images in common: ``error`` says so)."""
 
     engine: str
-    result: StageResult
+    result: StageResult | None  # None: the engine found no model (``error`` says why)
     comparison: ModelComparison | None
     error: str | None = None
 
@@ -34,11 +34,16 @@ def run_check(
     """Run every engine and compare their largest models with the configured engine's (the
     others first, so that the workspace's ``sfm`` record is the configured engine's). The
     comparisons are kept in the sfm record's details (``check``)."""
-    others = [e for e in SfmEngine if e is not cfg.engine]
-    runs = [(e, sfm.run(ws, dataclasses.replace(cfg, engine=e), force=force)) for e in others]
+    checked: list[CheckedEngine] = []
+    runs = []
+    for engine in (e for e in SfmEngine if e is not cfg.engine):
+        try:
+            runs.append((engine, sfm.run(ws, dataclasses.replace(cfg, engine=engine), force=force)))
+        except UserInputError as e:  # a reference that finds no model is reported, not fatal
+            log.warning("sfm --check: %s: %s", engine.value, e)
+            checked.append(CheckedEngine(engine.value, None, None, str(e)))
     res_main = sfm.run(ws, cfg, force=force)
     main_model = ws.load_sparse_model(cfg.engine.value)
-    checked = []
     for engine, res in runs:
         try:
             comparison = compare_models(main_model, ws.load_sparse_model(engine.value))
@@ -52,7 +57,7 @@ def run_check(
             "reference": cfg.engine.value,
             "compared": [c.engine for c in checked],
             "counts": {cfg.engine.value: res_main.counts}
-            | {c.engine: c.result.counts for c in checked},
+            | {c.engine: c.result.counts for c in checked if c.result is not None},
             "comparisons": {
                 c.engine: (c.comparison.to_dict() if c.comparison else {"error": c.error})
                 for c in checked
