@@ -361,11 +361,18 @@ def _comparison_command(
         click.get_current_context().exit(1)
 
 
-def _threshold_options(f):
+def _threshold_options(units: str):
+    def decorate(f):
+        return _thresholds(f, units)
+
+    return decorate
+
+
+def _thresholds(f, units: str):
     f = click.option(
         "--max-position",
         type=float,
-        help="Exit 1 when an image's position error exceeds this (A's units).",
+        help=f"Exit 1 when an image's position error exceeds this ({units}).",
     )(f)
     f = click.option(
         "--max-rotation-deg",
@@ -378,7 +385,7 @@ def _threshold_options(f):
 @cli.command("sfm-compare", short_help="Compare models (images matched by name).")
 @click.argument("model_a", type=click.Path(path_type=Path))
 @click.argument("models", nargs=-1, required=True, type=click.Path(path_type=Path))
-@_threshold_options
+@_threshold_options("MODEL_A's units")
 def sfm_compare(
     model_a: Path,
     models: tuple[Path, ...],
@@ -423,7 +430,7 @@ def sfm_compare(
     type=click.Path(path_type=Path),
     help="Ground-truth COLMAP model (e.g. a dataset's gt_colmap).",
 )
-@_threshold_options
+@_threshold_options("the ground truth's units")
 def sfm_eval(
     model: Path,
     gt_model: Path,

@@ -840,7 +840,7 @@ def _apply(
         changes = {}
         for key, value in values.items():
             if key not in hints or key == "SECTION":
-                raise ConfigError(f"{source}: unknown key {section}.{key}")
+                raise ConfigError(f"{source}: unknown key {section}.{key}{_suggest(section, key)}")
             changes[key] = _coerce(value, hints[key], where(section, key))
         try:
             sections[section] = dataclasses.replace(getattr(cfg, section), **changes)
@@ -930,6 +930,19 @@ def to_plain(obj: Any) -> Any:
     if isinstance(obj, tuple):
         return [to_plain(v) for v in obj]
     return obj
+
+
+def _suggest(section: str, key: str) -> str:
+    """`` (did you mean SECTION.KEY?)`` for the nearest known key: in the section, or the
+    same key in another section; empty when nothing is near."""
+    import difflib
+
+    own = [s.key for s in settings_of(SECTIONS[section])]
+    near = difflib.get_close_matches(str(key), own, n=1, cutoff=0.6)
+    if near:
+        return f" (did you mean {section}.{near[0]}?)"
+    elsewhere = [name for name, cls in SECTIONS.items() if key in {s.key for s in settings_of(cls)}]
+    return f" (did you mean {elsewhere[0]}.{key}?)" if elsewhere else ""
 
 
 def config_hash(section: Any) -> str:

@@ -153,6 +153,23 @@ def test_unknown_key_names_key_and_file(tmp_path: Path):
         load_config(None, f)
 
 
+@pytest.mark.parametrize(
+    "text, hint",
+    [
+        ("depth:\n  num_source: 3\n", "(did you mean depth.num_sources?)"),
+        ("depth:\n  voxel_size: 0.1\n", "(did you mean fuse.voxel_size?)"),
+        ("depth:\n  zzz: 1\n", ""),
+    ],
+)
+def test_an_unknown_key_suggests_the_nearest(tmp_path: Path, text: str, hint: str):
+    f = tmp_path / "typo.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(None, f)
+    key = text.split("\n")[1].split(":")[0].strip()
+    assert str(e.value) == f"{f}: unknown key depth.{key}" + (f" {hint}" if hint else "")
+
+
 def test_unknown_section(tmp_path: Path):
     f = tmp_path / "c.yaml"
     f.write_text("featurez: {}\n")
