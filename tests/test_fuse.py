@@ -285,3 +285,17 @@ def test_cli_mesh_eval_of_a_mesh_against_itself(sphere_ws: Workspace, tmp_path: 
     s = json.loads(r.output)
     assert s["accuracy_mean"] < 1e-5 and s["tolerances"][0]["fscore"] == 1.0
     assert (tmp_path / "e.ply").is_file()
+
+
+def test_decimation_leaves_no_debris(small_finished_ws: Workspace):
+    """Quadric decimation splits off lone triangles and slivers; the cleanup after it drops
+    them, so a decimated mesh has no more components than the full one."""
+    from mvs_cli.fusion.meshing import clean_mesh, decimate, load_mesh, mesh_stats
+
+    full = load_mesh(small_finished_ws.mesh_path)
+    before = mesh_stats(full).components
+    raw = decimate(full.copy(), len(full.faces) // 8)
+    assert mesh_stats(raw).components > before  # what the cleanup is for
+    cleaned, dropped = clean_mesh(full.copy(), 0.01, 0, len(full.faces) // 8)
+    assert mesh_stats(cleaned).components <= before and dropped > 0
+    assert 0.8 * len(full.faces) // 8 <= len(cleaned.faces) <= len(full.faces) // 8

@@ -3,7 +3,8 @@
 Cleanup, in order: duplicate vertices merged, holes of three or four edges (marching-cubes
 slivers at block seams) filled, connected components with fewer faces than
 ``min_component_fraction`` of the largest's dropped, optional Taubin smoothing (volume
-preserving), optional quadric decimation (open3d) to a target face count.
+preserving), optional quadric decimation (open3d) to a target face count, after which
+degenerate and repeated faces and small components are dropped again.
 """
 
 from __future__ import annotations
@@ -96,7 +97,14 @@ def clean_mesh(
     dropped = drop_small_components(mesh, min_component_fraction)
     if smooth_iterations > 0 and len(mesh.faces):
         trimesh.smoothing.filter_taubin(mesh, iterations=int(smooth_iterations))
-    mesh = decimate(mesh, target_faces)
+    if target_faces is not None and len(mesh.faces) > target_faces:
+        # decimation collapses edges into slivers, lone triangles and faces touching the mesh
+        # at a vertex only: the same cleanup again
+        mesh = decimate(mesh, target_faces)
+        mesh.update_faces(mesh.nondegenerate_faces())
+        mesh.update_faces(mesh.unique_faces())
+        mesh.remove_unreferenced_vertices()
+        dropped += drop_small_components(mesh, min_component_fraction)
     return mesh, dropped
 
 
