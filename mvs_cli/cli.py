@@ -963,7 +963,10 @@ def mesh_eval(
         click.echo(json.dumps(scores.to_dict(), indent=2))
     else:
         click.echo(format_scores(scores))
-        click.echo(f"error-coloured mesh: {error_ply}")
+        click.echo(
+            f"error-coloured mesh: {error_ply} (blue 0 to red {scores.error_colour_max:.4g} "
+            f"and more; legend {scores.error_legend})"
+        )
 
 
 RUN_STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")

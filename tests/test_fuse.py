@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -285,6 +286,12 @@ def test_cli_mesh_eval_of_a_mesh_against_itself(sphere_ws: Workspace, tmp_path: 
     s = json.loads(r.output)
     assert s["accuracy_mean"] < 1e-5 and s["tolerances"][0]["fscore"] == 1.0
     assert (tmp_path / "e.ply").is_file()
+    # the colour scale: red at the first tolerance, and its legend beside the mesh
+    assert s["error_colour_max"] == pytest.approx(s["tolerances"][0]["value"])
+    legend = cv2.imread(s["error_legend"])
+    assert s["error_legend"] == str(tmp_path / "e.legend.png") and legend.shape[1] > 500
+    bar = legend[20, 16:-16]  # BGR: blue end first, red end last
+    assert bar[0, 0] > bar[0, 2] and bar[-1, 2] > bar[-1, 0]
 
 
 def test_decimation_leaves_no_debris(small_finished_ws: Workspace):

@@ -59,6 +59,10 @@ class MeshScores:
     visible_fraction: float
     tolerances: list[Tolerance] = field(default_factory=list)
     alignment_scale: float | None = None
+    # the error-coloured mesh's scale: blue at 0, red at ``error_colour_max`` (model units)
+    # and beyond, turbo colours; its legend image beside it
+    error_colour_max: float | None = None
+    error_legend: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -161,6 +165,28 @@ def error_colours(distance: np.ndarray, scale: float) -> np.ndarray:
     return lut[(level * 255).astype(np.int64), 0, ::-1]
 
 
+def write_legend(path: Path, scale: float, width_px: int = 512) -> None:
+    """The colour scale of :func:`error_colours` as a PNG: the bar from 0 to ``scale`` with
+    five labelled ticks (model units; the last means ``scale`` and more)."""
+    import cv2
+
+    from mvs_cli.atomic import atomic_path
+
+    bar_h, pad, h = 28, 16, 76
+    img = np.full((h, width_px + 2 * pad, 3), 255, np.uint8)
+    ramp = error_colours(np.linspace(0, scale, width_px), scale)[:, ::-1]  # BGR for OpenCV
+    img[8 : 8 + bar_h, pad : pad + width_px] = ramp[None]
+    for k in range(5):
+        x = pad + int(round(k / 4 * (width_px - 1)))
+        cv2.line(img, (x, 8 + bar_h), (x, 14 + bar_h), (0, 0, 0), 1)
+        label = f"{k / 4 * scale:.3g}" + ("+" if k == 4 else "")
+        (tw, _), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        x0 = min(max(x - tw // 2, 0), img.shape[1] - tw)
+        cv2.putText(img, label, (x0, 30 + bar_h), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    with atomic_path(Path(path), keep_suffix=True) as tmp:
+        cv2.imwrite(str(tmp), img)
+
+
 def evaluate_mesh(
     mesh_path: Path,
     gt_path: Path,
@@ -208,6 +234,8 @@ def evaluate_mesh(
         ref = tolerances[0].value if tolerances else float(np.percentile(acc, 90))
         coloured.visual.vertex_colors = error_colours(d_vertex, ref)
         export_mesh(coloured, Path(error_ply))
+        legend = Path(error_ply).with_suffix(".legend.png")
+        write_legend(legend, ref)
     return MeshScores(
         accuracy_mean=float(acc.mean()),
         accuracy_median=float(np.median(acc)),
@@ -220,6 +248,8 @@ def evaluate_mesh(
         visible_fraction=float(visible.mean()),
         tolerances=tolerances,
         alignment_scale=scale,
+        error_colour_max=None if error_ply is None else ref,
+        error_legend=None if error_ply is None else str(legend),
     )
 
 
