@@ -172,7 +172,14 @@ class FeaturesConfig(_Section):
     max_image_size_px: int = _f(
         2000, "largest image side used for extraction (downscaled)", "px", ge=64
     )
-    max_num_features: int = _f(8192, "most keypoints kept per image", "count", ge=16)
+    max_num_features: int = _f(
+        8192,
+        "most keypoint locations kept per image (pycolmap's SIFT gives a location a second "
+        "orientation where two are strong: up to twice as many keypoints; opencv counts "
+        "keypoints)",
+        "count",
+        ge=16,
+    )
     root_sift: bool = _f(True, "RootSIFT descriptors (L1 normalise, square root) instead of L2")
     peak_threshold: float = _f(
         0.02 / 3, "SIFT DoG peak threshold per octave", "intensity in [0, 1]", gt=0, lt=1
