@@ -31,6 +31,7 @@ import hashlib
 import json
 import logging
 import os
+import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import replace
@@ -122,6 +123,9 @@ class DenseFolder:
         rec.write_binary(str(self.sparse_dir))
 
 
+SPARSE_SOURCE_FILE = "made_from.json"
+
+
 class SparseFolder:
     """The folder ``WS/sparse/<engine>`` being built by ``mvs sfm`` (replaced on success)."""
 
@@ -132,6 +136,10 @@ class SparseFolder:
         out = self.root / str(k)
         out.mkdir()
         rec.write_binary(str(out))
+
+    def save_source(self, source: dict[str, str]) -> None:
+        """``made_from.json``: the runs (features, match) whose database the models come from."""
+        (self.root / SPARSE_SOURCE_FILE).write_text(json.dumps(source, sort_keys=True))
 
     def scratch(self, name: str) -> Path:
         """A folder for a library that writes its own files (removed with the build)."""
@@ -187,6 +195,22 @@ class Workspace:
 
     def sparse_dir(self, engine: str, k: int = 0) -> Path:
         return self.root / "sparse" / engine / str(k)
+
+    def sparse_engines(self) -> list[str]:
+        """The engines with a folder in ``WS/sparse``."""
+        root = self.root / "sparse"
+        return sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+
+    def sparse_source(self, engine: str) -> dict[str, str] | None:
+        """What ``WS/sparse/<engine>`` was made from (:meth:`SparseFolder.save_source`)."""
+        try:
+            data = json.loads((self.root / "sparse" / engine / SPARSE_SOURCE_FILE).read_text())
+        except (OSError, ValueError):
+            return None
+        return data if isinstance(data, dict) else None
+
+    def remove_sparse(self, engine: str) -> None:
+        shutil.rmtree(self.root / "sparse" / engine, ignore_errors=True)
 
     @property
     def dense_dir(self) -> Path:
@@ -761,6 +785,26 @@ class Workspace:
             self.colmap_depth_path(name),
             self.colmap_normal_path(name),
         ]
+
+    def raw_depth_maps(self) -> dict[str, Path]:
+        """The unfiltered PatchMatch results of the workspace by image name."""
+        return depth_map_files(self.root / "depth_raw")
+
+    def remove_raw_depth(self, name: str) -> None:
+        self.depth_raw_path(name).unlink(missing_ok=True)
+
+    def remove_stale_meshes(self, written: Iterable[Path]) -> list[Path]:
+        """The mesh files (``WS/mesh/mesh.<ply|obj|glb>``) this run of the mesh stage did not
+        write: removed; returns them."""
+        keep = {Path(p).name for p in written}
+        stale = [
+            p
+            for p in (self.mesh_export_path(f) for f in ("ply", "obj", "glb"))
+            if p.name not in keep and p.is_file()
+        ]
+        for p in stale:
+            p.unlink(missing_ok=True)
+        return stale
 
     def depth_view_complete(self, name: str) -> bool:
         return all(p.is_file() for p in self.depth_view_files(name))

@@ -162,3 +162,19 @@ def test_undecodable_images_leave_too_few(tmp_path: Path):
         features.run(images, ws, CFG.features)
     assert not ws.database_path.exists()
     assert [p.name for p in ws.root.iterdir() if p.name.endswith(".tmp")] == []
+
+
+def test_a_new_image_folder_is_named_in_a_warning(tmp_path: Path, caplog):
+    import logging
+    import shutil
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    write_views(first, planar_views(3))
+    shutil.copytree(first, second)
+    ws = Workspace(tmp_path / "ws")
+    cfg = load_config().features
+    features.run(first, ws, cfg)
+    with caplog.at_level(logging.WARNING):
+        features.run(second, ws, cfg)
+    (warning,) = [r.getMessage() for r in caplog.records if "was made from" in r.getMessage()]
+    assert str(first.resolve()) in warning and str(second.resolve()) in warning

@@ -107,6 +107,19 @@ def test_mesh_reruns_from_the_saved_volume(sphere_ws: Workspace):
     assert fuse.run(sphere_ws, CFG.fuse).skipped
 
 
+def test_a_mesh_of_other_formats_leaves_no_stale_file(sphere_ws: Workspace, tmp_path: Path):
+    import shutil
+
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(sphere_ws.root, ws.root)
+    mesh.run(ws, dataclasses.replace(CFG.mesh, formats=("obj", "glb"), target_faces=500))
+    assert {p.name for p in ws.mesh_dir.iterdir()} >= {"mesh.ply", "mesh.obj", "mesh.glb"}
+    res = mesh.run(ws, CFG.mesh)  # the defaults: ply only, not decimated
+    assert not res.skipped
+    assert sorted(p.name for p in ws.mesh_dir.iterdir()) == ["mesh.ply"]
+    assert res.counts["faces"] > 500
+
+
 def test_box_surface_and_closed_mesh(tmp_path: Path):
     ws = box_workspace(tmp_path / "ws")
     cfg = dataclasses.replace(CFG.fuse, voxel_size=0.02)

@@ -296,6 +296,12 @@ def test_sample_scene_both_engines(still_life: Path, still_life_copy: Workspace)
     assert errors[SfmEngine.NATIVE] < 0.05
     rec = ws.record("sfm")
     assert rec.details.engine == "native" and rec.counts["mean_reprojection_error_px"] < 1.0
+    # every point's error is written (COLMAP's tools read it; -1 would show as no error)
+    for engine in ("native", "pycolmap", "global"):
+        errors = np.array([p.error for p in load_model(ws.sparse_dir(engine, 0)).points3D.values()])
+        assert (errors > 0).all(), engine
+    errors = np.array([p.error for p in load_model(ws.sparse_dir("native", 0)).points3D.values()])
+    assert errors.mean() == pytest.approx(rec.counts["mean_reprojection_error_px"], abs=1e-3)
     assert sfm.run(ws, CFG).skipped  # same inputs and settings
 
     runner = CliRunner()
@@ -342,6 +348,10 @@ def test_sample_scene_both_engines(still_life: Path, still_life_copy: Workspace)
     assert "pycolmap vs native" in res.output and "global vs native" in res.output
     check = ws.details("sfm").check
     assert check["compared"] == ["pycolmap", "global"]
+    # the stage owns WS/sparse: an engine's models made from another database go when it runs
+    (ws.sparse_dir("pycolmap").parent / "made_from.json").write_text('{"features": "old"}')
+    sfm.run(ws, CFG, force=True)
+    assert ws.sparse_engines() == ["global", "native"]
 
 
 @pytest.mark.slow

@@ -375,6 +375,9 @@ def action(ctx: Context) -> Outcome:
         for name in ws.depth_maps():
             if name not in planned:
                 ws.remove_depth_view(name)
+        for name in ws.raw_depth_maps():  # and their raw maps (the stage owns WS/depth_raw)
+            if name not in planned:
+                ws.remove_raw_depth(name)
     existing = ws.depth_maps()
     ws.save_colmap_stereo_configs(
         {p.ref.name: [s.name for s in p.sources] for p in all_plans if p.ref.name in existing}

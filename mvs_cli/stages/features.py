@@ -29,12 +29,20 @@ log = logging.getLogger(__name__)
 
 def prepare(ctx: Context) -> list:
     image_dir = ctx.params.get("image_dir")
+    last = ctx.ws.details("features")
     if image_dir is None:  # a rerun: the folder the last run read
-        rec = ctx.ws.details("features")
-        if rec is None:
+        if last is None:
             raise MissingInputError(f"no image folder given for the workspace {ctx.ws.root}")
-        image_dir = rec.image_dir
+        image_dir = last.image_dir
     image_dir = Path(image_dir)
+    if last is not None and Path(last.image_dir) != image_dir.resolve() and not ctx.checking:
+        log.warning(
+            "features: %s was made from the images in %s; this run reads %s: every later "
+            "stage runs again and replaces what it made from the old images",
+            ctx.ws.root,
+            last.image_dir,
+            image_dir.resolve(),
+        )
     scan = scan_images(image_dir, ctx.cfg.max_image_pixels)
     warnings = [f"skipping {image_dir / name}: {reason}" for name, reason in scan.skipped]
     for w in warnings if not ctx.checking else ():

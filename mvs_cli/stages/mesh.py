@@ -8,6 +8,7 @@ confidence weight (open3d), cleans it (:mod:`mvs_cli.fusion.meshing`) and writes
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -17,6 +18,8 @@ from mvs_cli.fusion.meshing import build_mesh, clean_mesh, mesh_stats
 from mvs_cli.records import NoDetails
 from mvs_cli.stages.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
 from mvs_cli.workspace import Workspace
+
+log = logging.getLogger(__name__)
 
 
 def prepare(ctx: Context) -> list[Any]:
@@ -41,6 +44,8 @@ def action(ctx: Context) -> Outcome:
     )
     stats = mesh_stats(mesh, dropped)
     outputs = [ws.save_mesh(mesh, fmt.value) for fmt in formats]
+    for stale in ws.remove_stale_meshes(outputs):  # of an earlier run with other formats
+        log.info("mesh: removed %s (not one of this run's formats)", stale)
     counts: dict[str, Any] = {
         "vertices": stats.vertices,
         "faces": stats.faces,

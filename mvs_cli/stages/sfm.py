@@ -96,8 +96,8 @@ def _run_native(
     stats = []
     for k, model in enumerate(models):
         rec = mapper_reconstruction(mapper, model, colors)
+        stats.append(model_stats(rec))  # also sets each point's error, which the files keep
         out.save_model(k, rec)
-        stats.append(model_stats(rec))
     return stats
 
 
@@ -156,8 +156,8 @@ def _save_models(
         )
     stats = []
     for k, rec in enumerate(ordered):
-        out.save_model(k, rec)
         stats.append(model_stats(rec))
+        out.save_model(k, rec)
     return stats
 
 
@@ -258,8 +258,9 @@ def _run_known(
     )
     model = mapper.triangulate_known(poses, cameras)
     rec_out = mapper_reconstruction(mapper, model, track_colors(graph, [model], infos))
+    stats = [model_stats(rec_out)]
     out.save_model(0, rec_out)
-    return [model_stats(rec_out)], {
+    return stats, {
         "known_poses": str(known.resolve()),
         "known_poses_missing": missing,
     }
@@ -295,7 +296,9 @@ def action(ctx: Context) -> Outcome:
             )
     more: dict[str, Any] = {}
     infos = image_infos(ws)
+    source = {s: r.run_id for s in ("features", "match") if (r := ws.record(s)) is not None}
     with ws.replacing_sparse(engine) as out:
+        out.save_source(source)
         if known_poses is not None:
             stats, more = _run_known(ws, graph, cfg, Path(known_poses), out, infos)
         elif cfg.engine is SfmEngine.NATIVE:
@@ -304,6 +307,11 @@ def action(ctx: Context) -> Outcome:
             stats = _run_global(ws, cfg, out)
         else:
             stats = _run_pycolmap(ws, cfg, out)
+    # the stage owns WS/sparse: other engines' models of an earlier database are gone
+    for other in ws.sparse_engines():
+        if other != engine and ws.sparse_source(other) != source:
+            ws.remove_sparse(other)
+            log.info("sfm: removed %s (made from an earlier database)", ws.sparse_dir(other).parent)
     features = ws.record("features")
     total = int(features.counts.get("images", 0)) if features is not None else 0
     counts = {"models": len(stats), "images": total, **stats[0]}
