@@ -212,8 +212,7 @@ class NativeMapper:
                     self.progress(model.num_images, total)
                 trials.clear()
                 if stop is not None and stop(model):
-                    self.ba.global_ba(model, final=True)
-                    return
+                    return  # the caller merges it (or builds it again): no final adjustment
                 break
             if not added:
                 left = set(self.g.image_ids.tolist()) - used - set(model.poses)
