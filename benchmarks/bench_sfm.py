@@ -1,28 +1,39 @@
-"""Orientation: ``mvs sfm`` with the ``native`` engine against the ``pycolmap`` engine.
+"""Orientation: ``mvs sfm`` with the ``native`` engine against the ``pycolmap`` and ``global``
+engines.
+
+The engines (``mvs_cli.config.SfmEngine``): ``native`` (ours), ``pycolmap`` (COLMAP's incremental
+mapper, a reference) and ``global`` (pycolmap's global mapper, GLOMAP's method, a second
+reference). A run that finds no model (e.g. the global mapper raising ``UserInputError`` "found
+no model") counts 0 registered, with the reason in the "every run" table.
 
 For each dataset (the sample scene is generated; the others are under ``../shared/datasets``
 and skipped, with the reason, when absent):
 
 1. a workspace with the project's ``features`` + ``match`` stages (preset ``default``; fountain
    at largest side 1536), made once;
-2. for each engine (native, pycolmap): ``mvs_cli.stages.sfm.run(..., force=True)`` ``--runs``
-   times with seeds 0, 1, ...; per run the largest model's registered images, points, mean
-   reprojection error and wall time, and where a ground truth exists
+2. for each engine (native, pycolmap, global): ``mvs_cli.stages.sfm.run(..., force=True)``
+   ``--runs`` times with seeds 0, 1, ... (the same runs and seeds for every engine); per run
+   the largest model's registered images, points, mean reprojection error and wall time, and
+   where a ground truth exists
    ``mvs_cli.eval.sfm.compare_models(gt, model)``: alignment-free relative rotation errors
    (median and max over image pairs, degrees) and the relative pose AUC@5deg;
 3. where a ground truth exists and the dataset asks for it, the same on a second workspace
    whose ``features`` stage is given the ground-truth intrinsics (PINHOLE, kept fixed by
    ``sfm``), ``--runs-known`` runs per engine.
 
-Targets (PASS/FAIL; exit status 1 when one fails):
+Targets (PASS/FAIL; exit status 1 when one fails); "references" are pycolmap and global:
 
-1. native registers at least as many images as pycolmap on every dataset (native's fewest
-   over runs >= pycolmap's most over runs);
-2. lund: native registers >= 27 of 29 images in one model in every run;
-3. self-calibrated: native median relative rotation error <= pycolmap's + 0.05 deg
-   (medians over runs);
-4. known intrinsics on fountain: native median relative rotation error < 0.1 deg;
-5. native/pycolmap ratio of the median sfm wall time <= 1.5 on every dataset.
+1. native registers at least as many images as the better reference on every dataset and
+   intrinsics mode: native's fewest over runs >= the largest, over both references, of their
+   most over runs;
+2. native median relative rotation error (the table's ``rot_median_deg``: alignment-free
+   relative rotation error, median over pairs, then median over runs) <= the better
+   reference's (the lower of pycolmap's and global's, among references that registered at
+   least 2 images in a run) + 0.05 deg, on every dataset with a ground truth, self-calibrated
+   and with known intrinsics (passes when no reference qualifies and native has a value);
+3. known intrinsics on fountain: native median relative rotation error < 0.1 deg;
+4. native/pycolmap ratio of the median sfm wall time <= 1.0 on every dataset;
+5. lund: native registers all 29 images in one model (the largest) in every run.
 
 The results are printed and written to the section ``## Orientation (sfm)`` of
 ``BENCHMARKS.md`` (the rest of the file is kept).
@@ -65,12 +76,13 @@ log = logging.getLogger("bench_sfm")
 REPO_ROOT = bf.REPO_ROOT
 DATASETS_ROOT = bf.DATASETS_ROOT
 SECTION_TITLE = "## Orientation (sfm)"
-ENGINES = ("native", "pycolmap")
+ENGINES = ("native", "pycolmap", "global")
+REFERENCES = ENGINES[1:]  # the engines native is measured against
 AUC_DEG = 5
-LUND_MIN_REGISTERED = 27
-ROT_TOLERANCE_DEG = 0.05  # target 3: native <= pycolmap + this
-KNOWN_FOUNTAIN_MAX_DEG = 0.1  # target 4
-TIME_RATIO_MAX = 1.5  # target 5
+LUND_MIN_REGISTERED = 29  # target 5: all of lund's images
+ROT_TOLERANCE_DEG = 0.05  # target 2: native <= the better reference + this
+KNOWN_FOUNTAIN_MAX_DEG = 0.1  # target 3
+TIME_RATIO_MAX = 1.0  # target 4: native / pycolmap
 
 
 @dataclass(frozen=True)
@@ -82,7 +94,7 @@ class DatasetSpec:
     gt_rel: str | None  # ground-truth COLMAP model relative to DATASETS_ROOT; None = none
     max_image_size_px: int | None = None  # features' largest side; None = preset default
     known: bool = False  # also run with the ground-truth intrinsics
-    min_registered: int | None = None  # target 2: native registers >= this in every run
+    min_registered: int | None = None  # target 5: native registers >= this in every run
 
 
 DATASETS: tuple[DatasetSpec, ...] = (
@@ -162,9 +174,9 @@ class VariantResult:
     def pycolmap(self) -> EngineResult:
         return self.engines["pycolmap"]
 
-    @property
-    def time_ratio(self) -> float:
-        n, p = self.native.median("wall_s"), self.pycolmap.median("wall_s")
+    def time_ratio(self, reference: str) -> float:
+        """native / ``reference`` of the median sfm wall time (nan when not measured)."""
+        n, p = self.native.median("wall_s"), self.engines[reference].median("wall_s")
         return n / p if p > 0 else math.nan
 
     @property
@@ -373,69 +385,94 @@ def _deg(x: float) -> str:
     return "n/a" if math.isnan(x) else f"{x:.3f}"
 
 
+def _best_reference_rotation(v: VariantResult) -> tuple[float, str]:
+    """The lower median relative rotation error of the references that registered at least 2
+    images in a run, and which reference; (nan, "") when none qualifies."""
+    best = (math.nan, "")
+    for ref in REFERENCES:
+        e = v.engines[ref]
+        m = e.median("rot_median_deg")
+        if max(e.registered) < 2 or math.isnan(m):
+            continue
+        if math.isnan(best[0]) or m < best[0]:
+            best = (m, ref)
+    return best
+
+
 def targets(results: Sequence[VariantResult]) -> list[Target]:
     out: list[Target] = []
     for v in results:  # 1
-        n_min, p_max = min(v.native.registered), max(v.pycolmap.registered)
+        n_min = min(v.native.registered)
+        ref_max = {ref: max(v.engines[ref].registered) for ref in REFERENCES}
         out.append(
             Target(
                 1,
-                "native registered (fewest) >= pycolmap (most)",
+                "native registered (fewest) >= references (most)",
                 v.label,
-                f"{n_min} vs {p_max} of {v.num_images}",
-                n_min >= p_max,
+                f"{n_min} vs "
+                + " / ".join(f"{ref} {k}" for ref, k in ref_max.items())
+                + f" of {v.num_images}",
+                n_min >= max(ref_max.values()),
             )
         )
     for v in results:  # 2
-        if v.spec.min_registered is None or v.intrinsics != "self":
+        if not v.has_gt:
             continue
-        regs = v.native.registered
+        n = v.native.median("rot_median_deg")
+        best, ref = _best_reference_rotation(v)
+        ok = not math.isnan(n) and (math.isnan(best) or n <= best + ROT_TOLERANCE_DEG)
+        others = ", ".join(f"{r} {_deg(v.engines[r].median('rot_median_deg'))}" for r in REFERENCES)
         out.append(
             Target(
                 2,
-                f"native registers >= {v.spec.min_registered} of {v.num_images} in every run",
+                f"native rot. error <= better reference + {ROT_TOLERANCE_DEG} deg",
                 v.label,
-                ", ".join(map(str, regs)),
-                min(regs) >= v.spec.min_registered,
-            )
-        )
-    for v in results:  # 3
-        if v.intrinsics != "self" or not v.has_gt:
-            continue
-        n, p = v.native.median("rot_median_deg"), v.pycolmap.median("rot_median_deg")
-        ok = not math.isnan(n) and (math.isnan(p) or n <= p + ROT_TOLERANCE_DEG)
-        out.append(
-            Target(
-                3,
-                f"native rot. error <= pycolmap + {ROT_TOLERANCE_DEG} deg",
-                v.label,
-                f"{_deg(n)} vs {_deg(p)} deg",
+                f"{_deg(n)} vs {_deg(best)} deg ({ref or 'no reference'}; {others})",
                 ok,
             )
         )
-    for v in results:  # 4
+    for v in results:  # 3
         if v.spec.key != "fountain" or v.intrinsics != "known":
             continue
         n = v.native.median("rot_median_deg")
         out.append(
             Target(
-                4,
+                3,
                 f"native rot. error < {KNOWN_FOUNTAIN_MAX_DEG} deg",
                 v.label,
                 f"{_deg(n)} deg",
                 not math.isnan(n) and n < KNOWN_FOUNTAIN_MAX_DEG,
             )
         )
-    for v in results:  # 5
-        r = v.time_ratio
+    for v in results:  # 4
+        r = v.time_ratio("pycolmap")
         out.append(
             Target(
-                5,
+                4,
                 f"sfm time native/pycolmap <= {TIME_RATIO_MAX}",
                 v.label,
                 f"{v.native.median('wall_s'):.1f} / {v.pycolmap.median('wall_s'):.1f} s = "
                 + ("n/a" if math.isnan(r) else f"{r:.2f}"),
                 not math.isnan(r) and r <= TIME_RATIO_MAX,
+            )
+        )
+    for v in results:  # 5
+        if v.spec.min_registered is None or v.intrinsics != "self":
+            continue
+        regs = v.native.registered
+        want = v.spec.min_registered
+        text = (
+            f"native registers all {v.num_images} in one model in every run"
+            if want >= v.num_images
+            else f"native registers >= {want} of {v.num_images} in one model in every run"
+        )
+        out.append(
+            Target(
+                5,
+                text,
+                v.label,
+                ", ".join(map(str, regs)) + f" of {v.num_images}",
+                min(regs) >= want,
             )
         )
     return out
@@ -459,6 +496,7 @@ HEADER = (
     "reproj. px",
     "sfm s",
     "time native/pycolmap",
+    "time native/global",
 )
 
 
@@ -479,7 +517,8 @@ def table_rows(results: Sequence[VariantResult]) -> list[tuple[str, ...]]:
                     _num(e.median("auc5"), ".3f"),
                     _num(e.median("reproj_px"), ".3f"),
                     _num(e.median("wall_s"), ".1f"),
-                    _num(v.time_ratio, ".2f") if engine == "native" else "",
+                    _num(v.time_ratio("pycolmap"), ".2f") if engine == "native" else "",
+                    _num(v.time_ratio("global"), ".2f") if engine == "native" else "",
                 )
             )
     return rows
@@ -547,11 +586,13 @@ def markdown_section(
     parts = [
         SECTION_TITLE,
         "",
-        f"`{command}` — the `sfm` stage with `engine: native` (ours) against `engine: "
-        "pycolmap` (COLMAP's incremental mapper) on the same workspace: `features` + `match` "
-        "once (preset `default`; fountain at largest side 1536), then `sfm --force` "
-        f"{runs} run(s) per engine, seeds {', '.join(map(str, range(runs)))} (known "
-        f"intrinsics: {runs_known} run(s)). Intrinsics `self`: self-calibrated "
+        f"`{command}` — the `sfm` stage with `engine: native` (ours) against two references, "
+        "`engine: pycolmap` (COLMAP's incremental mapper) and `engine: global` (pycolmap's "
+        "global mapper, GLOMAP's method), on the same workspace: `features` + `match` once "
+        "(preset `default`; fountain at largest side 1536), then `sfm --force` "
+        f"{runs} run(s) per engine (the same for every engine), seeds "
+        f"{', '.join(map(str, range(runs)))} (known intrinsics: {runs_known} run(s)). "
+        "Intrinsics `self`: self-calibrated "
         "(SIMPLE_RADIAL, preset default); `known`: "
         "the ground truth's PINHOLE intrinsics given to `features` and kept fixed by `sfm`. "
         "Registered: images in the largest model, the fewest over runs (every run in "
@@ -561,8 +602,22 @@ def markdown_section(
         f"AUC@{AUC_DEG}deg: relative pose AUC (error = max(rotation, translation "
         "direction)); reprojection error: the model's mean. Rotation errors, AUC, "
         "reprojection error and sfm wall seconds are medians over runs (runs without a model "
-        "left out); a run without a model counts 0 registered. Time ratio: native / pycolmap "
-        "of the median sfm wall time, both measured in this run.",
+        'left out); a run without a model (e.g. the global mapper\'s "found no model") counts '
+        "0 registered, its reason in the last table. Time ratios: native / pycolmap and native "
+        "/ global of the median sfm wall time (a failed run's time is the time until it "
+        "failed), all measured in this run.",
+        "",
+        "Targets (references: pycolmap and global): "
+        "(1) native's fewest registered over runs >= the most over runs of either reference, "
+        "on every dataset and intrinsics mode; "
+        "(2) native's median relative rotation error <= the better reference's (the lower "
+        "median of the references that registered at least 2 images) + "
+        f"{ROT_TOLERANCE_DEG} deg, on every dataset with a ground truth, self-calibrated and "
+        "known intrinsics; "
+        f"(3) fountain with known intrinsics: native's median < {KNOWN_FOUNTAIN_MAX_DEG} deg; "
+        f"(4) native / pycolmap sfm time <= {TIME_RATIO_MAX} on every dataset; "
+        f"(5) lund: native registers all {LUND_MIN_REGISTERED} images in one model in every "
+        "run.",
         "",
         f"Machine: {bf.machine_info()}. Total benchmark time {total_s / 60:.1f} min.",
         "",
