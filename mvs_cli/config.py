@@ -384,6 +384,9 @@ class SfmConfig(_Section):
     ba_loss_scale_px: float = _f(1.0, "bundle adjustment: soft-L1 robust loss scale", "px", gt=0)
     refine_focal_length: bool = _f(True, "refine focal lengths (unless intrinsics were given)")
     refine_principal_point: bool = _f(False, "refine principal points")
+    refine_principal_point_last: bool = _f(
+        False, "refine principal points in each model's last adjustment only"
+    )
     refine_extra_params: bool = _f(True, "refine distortion (unless intrinsics were given)")
     refine_given_intrinsics: bool = _f(False, "refine intrinsics given to `mvs features` too")
     min_model_size: int = _f(3, "smaller models are dropped", "images", ge=2)

@@ -188,6 +188,19 @@ def test_an_image_seeing_few_points_is_registered_when_its_pairs_agree(tmp_path:
     assert not mapper.reg.agrees_with_pairs(model, last, CFG.reg_relaxed_max_rotation_deg)
 
 
+def test_principal_point_is_refined_in_the_last_adjustment_only_when_asked(synth):
+    path, gt = synth
+    graph = load_match_graph(path)
+    centre = list(graph.cameras[1].params[1:3])
+    fixed = NativeMapper(graph, CFG).run()[0]
+    assert list(fixed.cameras[1].params[1:3]) == centre
+    last = NativeMapper(graph, dataclasses.replace(CFG, refine_principal_point_last=True))
+    model = last.run()[0]
+    assert list(model.cameras[1].params[1:3]) != centre  # refined, and still near the truth
+    true_pp = np.asarray(next(iter(gt.cameras.values())).params[1:3])
+    assert np.abs(np.asarray(model.cameras[1].params[1:3]) - true_pp).max() < 2.0
+
+
 def test_native_is_deterministic(synth):
     path, _ = synth
     graph = load_match_graph(path)

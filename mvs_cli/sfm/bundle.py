@@ -190,7 +190,9 @@ class BundleAdjuster:
         opts.print_summary = False
         opts.min_track_length = max(2, min_track_length)
         opts.refine_focal_length = self.cfg.refine_focal_length
-        opts.refine_principal_point = self.cfg.refine_principal_point
+        opts.refine_principal_point = self.cfg.refine_principal_point or (
+            final and self.cfg.refine_principal_point_last
+        )
         opts.refine_extra_params = self.cfg.refine_extra_params
         opts.ceres.loss_function_type = (
             pycolmap.LossFunctionType.SOFT_L1 if robust else pycolmap.LossFunctionType.TRIVIAL
