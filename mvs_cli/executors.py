@@ -82,18 +82,20 @@ class LocalExecutor:
             for t in tasks:
                 yield fn(t)
             return
+        from mvs_cli.procs import abort_pool
+
         ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(
+        pool = cf.ProcessPoolExecutor(
             n, mp_context=ctx, initializer=_local_init, initargs=(init, init_args, os.getpid())
-        ) as pool:
+        )
+        try:
             futures = [pool.submit(fn, t) for t in tasks]
-            try:
-                for fut in futures if ordered else cf.as_completed(futures):
-                    yield fut.result()
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
+            for fut in futures if ordered else cf.as_completed(futures):
+                yield fut.result()
+        except BaseException:  # Ctrl-C, a failed task, the caller stopping: stop the workers now
+            abort_pool(pool)
+            raise
+        pool.shutdown(wait=True)
 
     def check_workspace(self, root: Path) -> None:
         return None

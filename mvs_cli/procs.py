@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from typing import Any
 
 _PR_SET_PDEATHSIG = 1
 
@@ -73,3 +74,21 @@ def sigterm_as_interrupt() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def abort_pool(pool: Any, grace_s: float = 1.0) -> None:
+    """Stop a ``concurrent.futures.ProcessPoolExecutor`` now (Ctrl-C, an error): pending tasks
+    cancelled, running workers terminated (a compiled kernel does not see KeyboardInterrupt
+    until it returns, which can take many seconds), killed after ``grace_s``. Without this the
+    pool's shutdown waits for the running tasks."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)

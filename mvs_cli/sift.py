@@ -150,8 +150,15 @@ def extraction(
         _init_worker(cfg)
         yield lambda images: map(_extract_one, images)
         return
+    from mvs_cli.procs import abort_pool
+
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(
+    pool = ProcessPoolExecutor(
         workers, multiprocessing.get_context(method), _init_worker, (cfg, os.getpid())
-    ) as pool:
+    )
+    try:
         yield lambda images: pool.map(_extract_one, images)
+    except BaseException:  # Ctrl-C or an error: the workers stop now, not after their image
+        abort_pool(pool)
+        raise
+    pool.shutdown(wait=True)

@@ -109,6 +109,72 @@ def test_sigterm_stops_a_command_like_ctrl_c(tmp_path: Path):
     assert not any(p.name.startswith(".mvs-sample-") for p in tmp_path.iterdir())
 
 
+@pytest.mark.parametrize("pool", ["executor", "features"])
+def test_ctrl_c_stops_busy_workers_within_seconds(pool: str):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) while two workers run
+    tasks that do not see it (like a compiled kernel: here they ignore SIGINT and sleep 30 s):
+    the command is gone, workers included, within 5 s, not after its tasks."""
+    if pool == "executor":  # the depth stage's local pool
+        body = """
+            from mvs_cli.executors import LocalExecutor
+            args = dict(init=signal.signal, init_args=(signal.SIGINT, signal.SIG_IGN), workers=2)
+            it = LocalExecutor().map(time.sleep, [30, 30, 30], **args)
+            """
+    else:  # the feature extractor's pool
+        body = """
+            import mvs_cli.sift as sift
+            from mvs_cli.config import FeaturesConfig
+            sift._extract_one = time.sleep
+            real = sift._init_worker
+            sift._init_worker = lambda *a: (real(*a), signal.signal(signal.SIGINT, signal.SIG_IGN))
+            ctx = sift.extraction(FeaturesConfig(num_threads=2), 3)
+            it = ctx.__enter__()([30, 30, 30])
+            """
+    script = (
+        textwrap.dedent(
+            """
+        import os, signal, sys, time
+        """
+        )
+        + textwrap.dedent(body)
+        + textwrap.dedent(
+            """
+        print(os.getpid(), flush=True)
+        try:
+            next(iter(it))
+        except KeyboardInterrupt:
+            if "ctx" in globals():
+                ctx.__exit__(*sys.exc_info())
+            print("interrupted", flush=True)
+        """
+        )
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        proc.stdout.readline()
+        time.sleep(4)  # the workers are started and inside their tasks
+        workers = [
+            int(p)
+            for p in subprocess.run(
+                ["pgrep", "-g", str(proc.pid)], capture_output=True, text=True
+            ).stdout.split()
+            if int(p) != proc.pid
+        ]
+        assert workers, "no worker started"
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+        assert "interrupted" in out and took < 5, took
+        time.sleep(0.5)
+        assert not any(_alive(p) for p in workers)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
 def test_temporaries_of_an_interrupted_write_are_removed_under_the_lock(tmp_path: Path):
     ws = Workspace(tmp_path / "ws")
     ws.ensure_writable()
