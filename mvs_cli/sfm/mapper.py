@@ -203,7 +203,9 @@ class NativeMapper:
                 self.tri.complete_tracks(model, [image_id])
                 mine = np.unique(self.obs.track[self.obs.image == image_id])
                 self.tri.triangulate(model, mine)
-                if self._global_due(model, last_global):
+                # a model grown to be merged (``stop``) gets local adjustments only: the joint
+                # adjustment after merging refines it with the rest
+                if self._global_due(model, last_global) and stop is None:
                     self.ba.global_ba(model)
                     last_global = model.num_images
                 else:
