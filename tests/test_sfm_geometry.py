@@ -78,3 +78,28 @@ def test_scores_reward_spread():
     assert pyramid_score(spread, 640, 480) > pyramid_score(clumped, 640, 480)
     assert grid_coverage(spread, 640, 480) > 0.7 > grid_coverage(clumped, 640, 480)
     assert pyramid_score(np.zeros((0, 2)), 640, 480) == 0.0
+
+
+def test_similarity_from_points_with_outliers():
+
+    from mvs_cli.sfm.merge import robust_similarity, umeyama
+
+    rng = np.random.default_rng(4)
+    xb = rng.normal(size=(40, 3))
+    R = Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_matrix()
+    xa = 2.5 * xb @ R.T + np.array([1.0, -2.0, 0.5])
+    exact = umeyama(xa, xb)
+    assert exact is not None and exact.scale == pytest.approx(2.5)
+    np.testing.assert_allclose(exact.rotation, R, atol=1e-12)
+    np.testing.assert_allclose(exact.apply(xb), xa, atol=1e-12)
+    noisy = xa.copy()
+    noisy[:10] += rng.normal(scale=5.0, size=(10, 3))  # a quarter of wrong correspondences
+    sim, inliers = robust_similarity(noisy, xb, np.full(40, 0.05), rng)
+    assert inliers[10:].all() and not inliers[:10].any()
+    np.testing.assert_allclose(sim.rotation, R, atol=1e-9)
+    # a camera pose carried by the similarity keeps the camera where the points say it is
+    pose_b = np.c_[np.eye(3), np.zeros(3)]  # at the origin of B's frame
+    pose_a = sim.pose(pose_b)
+    centre_a = -pose_a[:, :3].T @ pose_a[:, 3]
+    np.testing.assert_allclose(centre_a, sim.apply(np.zeros((1, 3)))[0], atol=1e-9)
+    assert umeyama(xa[:1].repeat(3, 0), xb[:1].repeat(3, 0)) is None  # degenerate
