@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo
+.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets
 
 setup: $(STAMP)
 
@@ -31,7 +31,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) work *.egg-info
 
-bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo
+bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets
 
 bench-features: setup
 	$(BIN)/python benchmarks/bench_features.py
@@ -65,3 +65,6 @@ bench-cv-stereo: setup
 
 bench-cv-multi: setup
 	$(BIN)/python benchmarks/cv_multi.py
+
+bench-presets: setup
+	$(BIN)/python benchmarks/bench_presets.py

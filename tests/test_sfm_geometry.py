@@ -81,7 +81,6 @@ def test_scores_reward_spread():
 
 
 def test_similarity_from_points_with_outliers():
-
     from mvs_cli.sfm.merge import robust_similarity, umeyama
 
     rng = np.random.default_rng(4)
