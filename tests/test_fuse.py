@@ -319,3 +319,22 @@ def test_decimation_leaves_no_debris(small_finished_ws: Workspace):
     cleaned, dropped = clean_mesh(full.copy(), 0.01, 0, len(full.faces) // 8)
     assert mesh_stats(cleaned).components <= before and dropped > 0
     assert 0.8 * len(full.faces) // 8 <= len(cleaned.faces) <= len(full.faces) // 8
+
+
+def test_fusing_and_meshing_again_gives_the_same_bytes(small_finished_ws: Workspace, tmp_path):
+    """open3d lists the volume's blocks in its hash map's order, which changes between runs;
+    the mesh and the fused points must not."""
+    import shutil
+
+    from conftest import small_config
+
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(small_finished_ws.root, ws.root)
+    cfg = small_config()
+    runs = []
+    for _ in range(2):
+        fuse.run(ws, cfg.fuse, force=True)
+        res = mesh.run(ws, cfg.mesh, force=True)
+        runs.append((ws.mesh_path.read_bytes(), ws.fused_cloud_path.read_bytes(), res.counts))
+    assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]
+    assert runs[0][2]["dropped_components"] == runs[1][2]["dropped_components"]
