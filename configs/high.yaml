@@ -1,10 +1,8 @@
-# Best quality, slower: extraction up to 3200 px and more tie points, larger depth maps.
-# Overrides only. Guided matching is not in it: on fountain-P11 at 1536 px it took 21x the
-# matching time (399 s against 19 s) and 18x the memory (5.3 GB against 0.3 GB) for the same
-# poses (0.238 against 0.241 deg relative rotation median).
-features:
-  max_image_size_px: 3200
-  max_num_features: 16384
+# More detail, slower: larger depth maps, more PatchMatch iterations. Overrides only.
+# Measured on fountain-P11 (BENCHMARKS.md, "Presets"): larger features (3200 px, 16384 per
+# image) cost 1.8x the extraction time and 2.2x its memory and gave the same poses (0.238
+# against 0.237 deg), and guided matching took 21x the matching time and 18x its memory for
+# the same poses, so neither is here; the orientation is the default preset's.
 undistort:
   max_image_size_px: 1600
 depth:
