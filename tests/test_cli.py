@@ -189,7 +189,8 @@ def test_nothing_computed_is_lost_on_bad_rerun(tmp_path: Path, still_life: Path)
 
 def test_config_command(tmp_path: Path):
     res = invoke("config", "--preset", "high")
-    assert res.exit_code == 0 and "max_image_size_px: 3200" in res.output
+    assert res.exit_code == 0 and "max_image_size_px: 1600" in res.output  # its depth maps
+    assert "coarse_iterations: 4" in res.output
     res = invoke("config", "--docs")
     assert "max_image_size_px = 2000 [px]: largest image side" in res.output
     assert "ba_max_iterations = 50 [count]: " in res.output and "; >= 1" in res.output
