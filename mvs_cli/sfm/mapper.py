@@ -171,8 +171,8 @@ class NativeMapper:
         raise NoInitialPairError(
             f"no initial image pair found among {len(cands)} candidates (the best has "
             f"{cands[0][1].num_inliers} inliers): the images may overlap too little or be "
-            "taken from one spot; try more overlapping photos, `mvs match --guided`, or known "
-            "intrinsics (--camera-params)"
+            "taken from one spot; try more overlapping photos, `mvs match --guided-matching` "
+            "(slow), or known intrinsics (--camera / --camera-params)"
         )
 
     # ------------------------------------------------------------------ growth

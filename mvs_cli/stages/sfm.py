@@ -152,7 +152,7 @@ def _save_models(
     if not ordered:
         raise UserInputError(
             f"{what} found no model in {ws.root}; try more overlapping photos, "
-            "`mvs match --guided`, or `--engine native`"
+            "`mvs match --guided-matching` (slow), or `--engine native`"
         )
     stats = []
     for k, rec in enumerate(ordered):
