@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mvs_cli.config import SfmConfig
+from mvs_cli.sfm import geometry
 from mvs_cli.sfm.model import Model, Observations, copy_camera
 
 log = logging.getLogger(__name__)
@@ -50,21 +51,12 @@ class Similarity:
 
 
 def umeyama(xa: np.ndarray, xb: np.ndarray) -> Similarity | None:
-    """The least-squares similarity mapping ``xb`` (N, 3) onto ``xa``; None when degenerate."""
-    ma, mb = xa.mean(0), xb.mean(0)
-    da, db = xa - ma, xb - mb
-    var_b = float((db**2).sum()) / len(xb)
-    if var_b <= 0:
+    """The least-squares similarity mapping ``xb`` (N, 3) onto ``xa``
+    (:func:`mvs_cli.sfm.geometry.umeyama`); None when degenerate."""
+    s, R, t = geometry.umeyama(xa[None], xb[None])
+    if not (np.isfinite(s[0]) and s[0] > 0):
         return None
-    U, S, Vt = np.linalg.svd(da.T @ db / len(xb))
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D)) / var_b
-    if not (s > 0 and np.isfinite(s)):
-        return None
-    return Similarity(s, R, ma - s * R @ mb)
+    return Similarity(float(s[0]), R[0], t[0])
 
 
 def robust_similarity(
@@ -105,11 +97,6 @@ def _centre(pose: np.ndarray) -> np.ndarray:
     return -pose[:, :3].T @ pose[:, 3]
 
 
-def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    c = (np.trace(Ra @ Rb.T) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
-
-
 def align(a: Model, b: Model, cfg: SfmConfig, rng: np.random.Generator) -> Similarity | None:
     """The similarity from ``b``'s frame to ``a``'s, or None when the models do not agree well
     enough to merge (see the module's doc)."""
@@ -143,7 +130,7 @@ def align(a: Model, b: Model, cfg: SfmConfig, rng: np.random.Generator) -> Simil
         )
         return None
     for i in shared:
-        err = _angle_deg(sim.pose(b.poses[i])[:, :3], a.poses[i][:, :3])
+        err = float(geometry.rotation_angle_deg(sim.pose(b.poses[i])[:, :3] @ a.poses[i][:, :3].T))
         if err > cfg.merge_max_rotation_deg:
             log.debug("merge: image %d turns by %.2f deg between the models: refused", i, err)
             return None

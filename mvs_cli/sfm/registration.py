@@ -16,7 +16,7 @@ import pycolmap
 
 from mvs_cli.config import SfmConfig
 from mvs_cli.sfm.data import MatchGraph
-from mvs_cli.sfm.geometry import from_rigid, pyramid_score
+from mvs_cli.sfm.geometry import from_rigid, pyramid_score, rotation_angle_deg
 from mvs_cli.sfm.model import Model, Observations, add_time
 
 
@@ -144,7 +144,6 @@ class Registrar:
                 return False
             R_pair = geom.cam2_from_cam1.rotation.matrix()
             R_model = model.poses[j][:, :3] @ model.poses[i][:, :3].T
-            c = (np.trace(R_pair @ R_model.T) - 1) / 2
-            if np.degrees(np.arccos(np.clip(c, -1, 1))) > max_rotation_deg:
+            if rotation_angle_deg(R_pair @ R_model.T) > max_rotation_deg:
                 return False
         return True

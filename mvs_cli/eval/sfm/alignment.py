@@ -45,6 +45,8 @@ import numpy as np
 import pycolmap
 
 from mvs_cli.errors import ModelMismatchError
+from mvs_cli.sfm.geometry import rotation_angle_deg
+from mvs_cli.sfm.geometry import umeyama as _umeyama
 
 log = logging.getLogger(__name__)
 
@@ -58,22 +60,6 @@ _ZERO_BASELINE_REL = 1e-9  # baseline below this fraction of the model's extent:
 
 # --------------------------------------------------------------------------------------------
 # Geometry helpers
-
-
-def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Rotation angle in degrees (0..180) of rotation matrices ``R`` of shape ``(..., 3, 3)``.
-
-    Uses ``atan2(|axis part|, trace - 1)`` (``|R - R^T|`` gives ``2 sin``, ``trace - 1`` gives
-    ``2 cos``): accurate near 0 and 180 degrees, and, unlike ``arccos((trace - 1) / 2)``, it
-    never leaves its domain when rounding pushes the trace above 3 or below -1.
-    """
-    R = np.asarray(R, dtype=float)
-    v = np.stack(
-        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
-        axis=-1,
-    )
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    return np.degrees(np.arctan2(np.linalg.norm(v, axis=-1), tr - 1.0))
 
 
 def angle_between_deg(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -100,27 +86,6 @@ def _singular_ratio(X: np.ndarray) -> tuple[float, np.ndarray]:
     if len(sv) < 3:
         sv = np.r_[sv, np.zeros(3 - len(sv))]
     return (float(sv[1] / sv[0]) if sv[0] > 0 else 0.0), sv
-
-
-def _umeyama(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Batched Umeyama: for point sets ``P``, ``Q`` of shape ``(m, k, 3)``, the similarity
-    minimising ``sum |P - (s R Q + t)|^2``. Returns ``s`` (m,), ``R`` (m, 3, 3), ``t`` (m, 3);
-    ``s`` is ``nan`` where ``Q``'s points coincide."""
-    k = P.shape[1]
-    mp, mq = P.mean(axis=1), Q.mean(axis=1)
-    Pc, Qc = P - mp[:, None], Q - mq[:, None]
-    cov = np.einsum("mki,mkj->mij", Pc, Qc) / k
-    U, D, Vt = np.linalg.svd(cov)
-    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
-    d[d == 0] = 1.0
-    S = np.ones((len(P), 3))
-    S[:, 2] = d
-    R = (U * S[:, None, :]) @ Vt
-    var_q = np.einsum("mki,mki->m", Qc, Qc) / k
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(var_q > 0, np.sum(D * S, axis=1) / var_q, np.nan)
-    t = mp - s[:, None] * np.einsum("mij,mj->mi", R, mq)
-    return s, R, t
 
 
 def _subsets(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
