@@ -129,19 +129,23 @@ def _pycolmap_options(cfg: SfmConfig, fixed: set[int]) -> pycolmap.IncrementalPi
     return o
 
 
-def _run_pycolmap(ws: Workspace, cfg: SfmConfig, out: SparseFolder) -> list[dict[str, Any]]:
+def _run_colmap_mapper(
+    ws: Workspace, cfg: SfmConfig, out: SparseFolder, engine: SfmEngine
+) -> list[dict[str, Any]]:
+    """One of pycolmap's mappers (``engine`` pycolmap or global) on the database."""
+    if engine is SfmEngine.GLOBAL:
+        mapping, options, what = pycolmap.global_mapping, _global_options, "global"
+    else:
+        mapping, options, what = pycolmap.incremental_mapping, _pycolmap_options, "incremental"
     image_dir = ws.details("features").image_dir
     raw = out.scratch("raw")
     pycolmap.set_random_seed(cfg.seed)
     with colmap_log(ws, "sfm"):
-        models = pycolmap.incremental_mapping(
-            str(ws.database_path),
-            image_dir,
-            str(raw),
-            _pycolmap_options(cfg, _fixed_cameras(ws, cfg)),
+        models = mapping(
+            str(ws.database_path), image_dir, str(raw), options(cfg, _fixed_cameras(ws, cfg))
         )
     shutil.rmtree(raw)
-    return _save_models(ws, models, "pycolmap's incremental mapper", out)
+    return _save_models(ws, models, f"pycolmap's {what} mapper", out)
 
 
 def _save_models(
@@ -178,21 +182,6 @@ def _global_options(cfg: SfmConfig, fixed: set[int]) -> pycolmap.GlobalPipelineO
     ba.refine_principal_point = cfg.refine_principal_point and not fixed
     ba.refine_extra_params = cfg.refine_extra_params and not fixed
     return o
-
-
-def _run_global(ws: Workspace, cfg: SfmConfig, out: SparseFolder) -> list[dict[str, Any]]:
-    image_dir = ws.details("features").image_dir
-    raw = out.scratch("raw")
-    pycolmap.set_random_seed(cfg.seed)
-    with colmap_log(ws, "sfm"):
-        models = pycolmap.global_mapping(
-            str(ws.database_path),
-            image_dir,
-            str(raw),
-            _global_options(cfg, _fixed_cameras(ws, cfg)),
-        )
-    shutil.rmtree(raw)
-    return _save_models(ws, models, "pycolmap's global mapper", out)
 
 
 def load_known_model(path: Path) -> pycolmap.Reconstruction:
@@ -303,10 +292,8 @@ def action(ctx: Context) -> Outcome:
             stats, more = _run_known(ws, graph, cfg, Path(known_poses), out, infos)
         elif cfg.engine is SfmEngine.NATIVE:
             stats = _run_native(ws, graph, cfg, out, infos)
-        elif cfg.engine is SfmEngine.GLOBAL:
-            stats = _run_global(ws, cfg, out)
         else:
-            stats = _run_pycolmap(ws, cfg, out)
+            stats = _run_colmap_mapper(ws, cfg, out, cfg.engine)
     # the stage owns WS/sparse: other engines' models of an earlier database are gone
     for other in ws.sparse_engines():
         if other != engine and ws.sparse_source(other) != source:
