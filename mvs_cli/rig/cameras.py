@@ -154,14 +154,13 @@ def _read_json(path: Path, kind: str) -> dict[str, Any]:
 def write_camera_file(path: Path, camera: CalibratedCamera, extra: dict[str, Any]) -> None:
     """The camera file: ``format``, ``version``, the camera (``model``, ``params``, ``width``,
     ``height``), the pixel convention, and ``extra`` (the calibration's figures)."""
-    data = {
-        "format": CAMERA_FORMAT,
-        "version": FILE_VERSION,
-        **camera.to_dict(),
-        "pixel_convention": PIXEL_CONVENTION,
-        **extra,
-    }
-    atomic_write_text(Path(path), json.dumps(data, indent=2) + "\n")
+    _write_file(path, CAMERA_FORMAT, {**camera.to_dict(), **extra})
+
+
+def _write_file(path: Path, kind: str, body: dict[str, Any]) -> None:
+    """A camera or rig file: ``format``, ``version``, the pixel convention, then ``body``."""
+    data = {"format": kind, "version": FILE_VERSION, "pixel_convention": PIXEL_CONVENTION}
+    atomic_write_text(Path(path), json.dumps({**data, **body}, indent=2) + "\n")
 
 
 def read_camera_file(path: Path) -> CalibratedCamera:
@@ -200,14 +199,7 @@ class Rig:
 
 
 def write_rig_file(path: Path, rig: Rig, extra: dict[str, Any]) -> None:
-    data = {
-        "format": RIG_FORMAT,
-        "version": FILE_VERSION,
-        "pixel_convention": PIXEL_CONVENTION,
-        **rig.to_dict(),
-        **extra,
-    }
-    atomic_write_text(Path(path), json.dumps(data, indent=2) + "\n")
+    _write_file(path, RIG_FORMAT, {**rig.to_dict(), **extra})
 
 
 def read_rig_file(path: Path) -> Rig:
