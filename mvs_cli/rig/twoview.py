@@ -36,7 +36,7 @@ import numpy as np
 
 from mvs_cli.atomic import atomic_path, atomic_write_text
 from mvs_cli.config import DepthConfig
-from mvs_cli.errors import StereoInputError
+from mvs_cli.errors import GroundTruthError, StereoInputError
 from mvs_cli.rig import block
 from mvs_cli.rig.cameras import Rig
 
@@ -171,20 +171,12 @@ def pair_from_calib(
     """A Middlebury 2014 pair (rectified) with its ``calib.txt``."""
     from mvs_cli.eval.stereo import read_calib
 
-    text = Path(calib_path)
-    if not text.is_file():
+    if not Path(calib_path).is_file():
         raise StereoInputError(f"--calib {calib_path}: no such file")
     try:
-        calib = read_calib(text)
-        values = {
-            k.strip(): v
-            for k, v in (ln.split("=", 1) for ln in text.read_text().splitlines() if "=" in ln)
-        }
-        cam0 = np.array(values["cam0"].strip(" []").replace(";", " ").split(), float)
-        cam1 = np.array(values["cam1"].strip(" []").replace(";", " ").split(), float)
-        K0, K1 = cam0.reshape(3, 3), cam1.reshape(3, 3)
-    except Exception as e:  # any malformed calib.txt: one message naming it
-        raise StereoInputError(f"--calib {calib_path}: not a Middlebury calib.txt ({e})") from None
+        calib = read_calib(Path(calib_path))
+    except GroundTruthError as e:
+        raise StereoInputError(f"--calib {e}") from None
     left, right = read_rgb(left_path), read_rgb(right_path)
     _check_sizes(left, right, left_path, right_path)
     if (left.shape[1], left.shape[0]) != (calib.width_px, calib.height_px):
@@ -194,7 +186,7 @@ def pair_from_calib(
         )
     lo = 0 if opts.min_disparity is None else opts.min_disparity
     num = calib.ndisp if opts.num_disparities is None else opts.num_disparities
-    return RectifiedPair(left, right, K0, K1, calib.baseline, lo, num, False)
+    return RectifiedPair(left, right, calib.K0, calib.K1, calib.baseline, lo, num, False)
 
 
 def pair_from_rig(
