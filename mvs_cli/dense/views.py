@@ -133,6 +133,12 @@ def depth_range_of(
         z = np.concatenate([z, z_all[front][inside]])
     if len(z) == 0:
         return None
+    return widened_range(z, margin)
+
+
+def widened_range(z: np.ndarray, margin: float) -> tuple[float, float]:
+    """(min, max) of positive depths ``z``: their 1st-99th percentiles (all of them below 20),
+    widened by ``margin``."""
     lo, hi = np.percentile(z, [1, 99]) if len(z) >= 20 else (z.min(), z.max())
     lo, hi = float(lo) * (1 - margin), float(hi) * (1 + margin)
     lo = max(lo, 1e-6 * hi)

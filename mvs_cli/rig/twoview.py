@@ -256,14 +256,15 @@ def row_matches(pair: RectifiedPair, max_dy_px: float = 1.5) -> np.ndarray:
 def _depth_range(
     z_seeds: np.ndarray, bounds: tuple[float, float], margin: float
 ) -> tuple[float, float]:
-    """The depth stage's rule (1st-99th percentile of the sparse depths, widened by
-    ``margin``) within the bounds the disparity range allows; those bounds alone with fewer
-    than 20 seeds."""
+    """The depth stage's rule (:func:`mvs_cli.dense.views.widened_range`) within the bounds
+    the disparity range allows; those bounds alone with fewer than 20 seeds."""
+    from mvs_cli.dense.views import widened_range
+
     lo_b, hi_b = bounds
     if len(z_seeds) < 20:
         return lo_b, hi_b
-    lo, hi = np.percentile(z_seeds, [1, 99])
-    lo, hi = max(lo * (1 - margin), lo_b), min(hi * (1 + margin), hi_b)
+    lo, hi = widened_range(z_seeds, margin)
+    lo, hi = max(lo, lo_b), min(hi, hi_b)
     return (lo, hi) if hi > lo else (lo_b, hi_b)
 
 
