@@ -338,26 +338,35 @@ def _sfm(ws, cfg: PipelineConfig, known_poses: Path | None, check: bool, force: 
 
 def _comparison_command(
     model_a: Path,
-    model_b: Path,
+    models: list[Path],
     as_json: bool,
     max_rotation_deg: float | None,
     max_position: float | None,
-    labels: tuple[str, str],
+    labels: tuple[str, ...],
 ) -> None:
+    """Each of ``models`` against ``model_a`` (``labels``: A's, then one per model); JSON: one
+    comparison, or a list of them (with ``model``) for several; exit 1 when one exceeds."""
     import json
 
     from mvs_cli.colmap_model import load_model
     from mvs_cli.eval.sfm import compare_models, exceeds, format_comparison
 
-    comparison = compare_models(load_model(model_a), load_model(model_b))
-    reasons = exceeds(comparison, max_rotation_deg, max_position)
+    reference = load_model(model_a)
+    rows, failed = [], False
+    for path, label in zip(models, labels[1:], strict=True):
+        comparison = compare_models(reference, load_model(path))
+        reasons = exceeds(comparison, max_rotation_deg, max_position)
+        failed |= bool(reasons)
+        rows.append({"model": str(path), **comparison.to_dict(), "exceeded": reasons})
+        if not as_json:
+            click.echo(format_comparison(comparison, labels[0], label))
+            for r in reasons:
+                click.echo(f"exceeded: {r}")
     if as_json:
-        click.echo(json.dumps({**comparison.to_dict(), "exceeded": reasons}, indent=2))
-    else:
-        click.echo(format_comparison(comparison, *labels))
-        for r in reasons:
-            click.echo(f"exceeded: {r}")
-    if reasons:
+        if len(rows) == 1:
+            rows[0].pop("model")
+        click.echo(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
+    if failed:
         click.get_current_context().exit(1)
 
 
@@ -396,29 +405,8 @@ def sfm_compare(
     """Align MODEL_B (and each further model, e.g. WS/sparse/pycolmap/0 and
     WS/sparse/global/0) to MODEL_A (robust similarity) and report per-image and relative pose
     errors; exit 1 when the thresholds are exceeded."""
-    if len(models) == 1:
-        _comparison_command(model_a, models[0], as_json, max_rotation_deg, max_position, ("A", "B"))
-        return
-    import json
-
-    from mvs_cli.colmap_model import load_model
-    from mvs_cli.eval.sfm import compare_models, exceeds, format_comparison
-
-    reference = load_model(model_a)
-    rows, failed = [], False
-    for k, path in enumerate(models):
-        comparison = compare_models(reference, load_model(path))
-        reasons = exceeds(comparison, max_rotation_deg, max_position)
-        failed |= bool(reasons)
-        rows.append({"model": str(path), **comparison.to_dict(), "exceeded": reasons})
-        if not as_json:
-            click.echo(format_comparison(comparison, "A", chr(ord("B") + k)))
-            for r in reasons:
-                click.echo(f"exceeded: {r}")
-    if as_json:
-        click.echo(json.dumps(rows, indent=2))
-    if failed:
-        click.get_current_context().exit(1)
+    labels = ("A", *(chr(ord("B") + k) for k in range(len(models))))
+    _comparison_command(model_a, list(models), as_json, max_rotation_deg, max_position, labels)
 
 
 @cli.command("sfm-eval", short_help="Score a model against ground-truth cameras.")
@@ -441,7 +429,7 @@ def sfm_eval(
     """Errors of MODEL against the ground truth: aligned rotation/position per image, and
     alignment-free relative rotation and translation-direction errors with their AUC."""
     _comparison_command(
-        gt_model, model, as_json, max_rotation_deg, max_position, ("truth", "model")
+        gt_model, [model], as_json, max_rotation_deg, max_position, ("truth", "model")
     )
 
 
