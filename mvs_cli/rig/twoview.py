@@ -351,7 +351,7 @@ def window_disparity(
     measured = block.left_right_check(left, right, opts.max_diff_px)
     disp = np.where(measured, left, np.nan).astype(np.float32)
     if opts.fill:
-        # fill in depth (larger is farther); disparity d -> 1 / (d + doffs + lo + 1) keeps the
+        # fill in depth (larger is farther); disparity d -> 1 / (d + doffs - lo + 1) keeps the
         # order and stays positive
         shift = pair.doffs_px - lo + 1.0
         inv = np.where(measured, 1.0 / (disp + shift), 0).astype(np.float32)
