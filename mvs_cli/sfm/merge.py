@@ -67,19 +67,33 @@ def robust_similarity(
     iterations: int = 300,
 ) -> tuple[Similarity, np.ndarray] | None:
     """RANSAC over triples, then a refit on the inliers: (similarity, inlier mask); an
-    inlier's error is within its ``tolerance`` (N,)."""
+    inlier's error is within its ``tolerance`` (N,). The triples are solved and scored in
+    batches (a triple that repeats a point is degenerate and scores nothing)."""
     n = len(xa)
     if n < 3:
         return None
     best: np.ndarray | None = None
-    for _ in range(iterations):
-        sample = rng.choice(n, 3, replace=False)
-        sim = umeyama(xa[sample], xb[sample])
-        if sim is None:
+    batch = max(1, min(iterations, 2_000_000 // max(n, 1)))  # about 50 MB of residuals
+    for start in range(0, iterations, batch):
+        m = min(batch, iterations - start)
+        sample = rng.integers(0, n, size=(m, 3))
+        distinct = (
+            (sample[:, 0] != sample[:, 1])
+            & (sample[:, 0] != sample[:, 2])
+            & (sample[:, 1] != sample[:, 2])
+        )
+        with np.errstate(invalid="ignore"):
+            sc, R, t = geometry.umeyama(xa[sample], xb[sample])
+        ok = distinct & np.isfinite(sc) & (sc > 0)
+        if not ok.any():
             continue
-        inl = np.linalg.norm(sim.apply(xb) - xa, axis=1) <= tolerance
-        if best is None or inl.sum() > best.sum():
-            best = inl
+        sc, R, t = sc[ok], R[ok], t[ok]
+        moved = sc[:, None, None] * np.einsum("nj,mij->mni", xb, R) + t[:, None, :]
+        inl = np.linalg.norm(moved - xa[None], axis=2) <= tolerance[None]
+        counts = inl.sum(axis=1)
+        k = int(np.argmax(counts))  # the first of the best, as a sequential loop keeps
+        if best is None or counts[k] > best.sum():
+            best = inl[k]
     if best is None or best.sum() < 3:
         return None
     for _ in range(3):  # refit on the inliers until they stop changing
