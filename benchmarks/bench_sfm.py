@@ -12,7 +12,10 @@ and skipped, with the reason, when absent):
 1. a workspace with the project's ``features`` + ``match`` stages (preset ``default``; fountain
    at largest side 1536), made once;
 2. for each engine (native, pycolmap, global): ``mvs_cli.stages.sfm.run(..., force=True)``
-   ``--runs`` times with seeds 0, 1, ... (the same runs and seeds for every engine); per run
+   ``--runs`` times with seeds 0, 1, ... (the same runs and seeds for every engine; the
+   engines take turns: native, pycolmap, global with seed 0, then with seed 1, ...; each
+   engine runs once untimed on the first dataset before, so that imports and first-call
+   set-up stay out of the timings); per run
    the largest model's registered images, points, mean reprojection error and wall time, and
    where a ground truth exists
    ``mvs_cli.eval.sfm.compare_models(gt, model)``: alignment-free relative rotation errors
@@ -35,13 +38,17 @@ Targets (PASS/FAIL; exit status 1 when one fails); "references" are pycolmap and
 4. native/pycolmap ratio of the median sfm wall time <= 1.0 on every dataset;
 5. lund: native registers all 29 images in one model (the largest) in every run.
 
+Reported, not a target ("like for like"): where a reference registered fewer images than
+native, both once more on a workspace of only the images that reference registered, so that
+their rotation errors are measured on the same images.
+
 The results are printed and written to the section ``## Orientation (sfm)`` of
 ``BENCHMARKS.md`` (the rest of the file is kept).
 
 Usage::
 
     .venv/bin/python benchmarks/bench_sfm.py [--datasets sample,temple,fountain] [--runs 3]
-        [--runs-known 1] [--out BENCHMARKS.md] [--keep DIR]
+        [--runs-known 3] [--out BENCHMARKS.md] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -136,6 +143,7 @@ class RunResult:
     rot_max_deg: float = math.nan
     auc5: float = math.nan
     error: str | None = None  # why there is no model / no comparison
+    images: frozenset[str] = frozenset()  # the largest model's registered images
 
 
 @dataclass
@@ -165,6 +173,7 @@ class VariantResult:
     features_s: float
     match_s: float
     engines: dict[str, EngineResult]
+    like_for_like: list[LikeForLike] = field(default_factory=list)
 
     @property
     def native(self) -> EngineResult:
@@ -182,6 +191,18 @@ class VariantResult:
     @property
     def label(self) -> str:
         return f"{self.spec.key} ({self.intrinsics})"
+
+
+@dataclass(frozen=True)
+class LikeForLike:
+    """Native and a reference on a workspace of only the images that reference registered
+    (its first run with the most), when that is fewer than native registers: the rotation
+    errors of the two on the same images. Reported, not a target."""
+
+    reference: str
+    num_images: int
+    native: RunResult
+    ref: RunResult
 
 
 @dataclass(frozen=True)
@@ -232,6 +253,9 @@ def make_workspace(
     return ws, f.wall_time_s, m.wall_time_s
 
 
+_WARMED: set[str] = set()  # engines that have run once, untimed, in this process
+
+
 def sfm_once(
     ws: Workspace,
     features_overrides: dict,
@@ -261,9 +285,15 @@ def sfm_once(
     out.models = int(c.get("models", 0))
     out.points = int(c.get("points3D", 0))
     out.reproj_px = float(c.get("mean_reprojection_error_px", math.nan))
+    try:
+        model = load_model(ws.sparse_dir(engine, 0))
+    except UserInputError as e:
+        out.error = f"model: {e}"
+        return out
+    out.images = frozenset(im.name for im in model.images.values() if im.has_pose)
     if gt is not None:
         try:
-            cmp = compare_models(gt, load_model(ws.sparse_dir(engine, 0)))
+            cmp = compare_models(gt, model)
         except UserInputError as e:
             out.error = f"comparison: {e}"
         else:
@@ -291,10 +321,16 @@ def bench_variant(
     ws, feat_s, match_s = make_workspace(image_dir, ws_dir, features_overrides)
     log.info("  features %.1f s, match %.1f s", feat_s, match_s)
     gt = load_model(gt_dir) if gt_dir is not None else None
-    engines = {}
+    engines = {engine: EngineResult(engine) for engine in ENGINES}
     for engine in ENGINES:
-        er = EngineResult(engine)
-        for seed in range(runs):
+        if engine not in _WARMED:  # imports and first-call set-up stay out of the timings
+            sfm_once(ws, features_overrides, engine, 0, None)
+            _WARMED.add(engine)
+    # the engines take turns (seed 0 of each, then seed 1, ...), so that a change in the
+    # machine's load falls on all of them rather than on one engine's runs
+    for seed in range(runs):
+        for engine in ENGINES:
+            er = engines[engine]
             r = sfm_once(ws, features_overrides, engine, seed, gt)
             er.runs.append(r)
             log.info(
@@ -313,10 +349,44 @@ def bench_variant(
                 r.wall_s,
                 f"  [{r.error}]" if r.error else "",
             )
-        engines[engine] = er
-    return VariantResult(
-        spec, intrinsics, len(infos), size, gt is not None, feat_s, match_s, engines
-    )
+    v = VariantResult(spec, intrinsics, len(infos), size, gt is not None, feat_s, match_s, engines)
+    if gt is not None:
+        v.like_for_like = like_for_like(v, image_dir, ws_dir, features_overrides, gt)
+    return v
+
+
+def like_for_like(
+    v: VariantResult, image_dir: Path, ws_dir: Path, features_overrides: dict, gt
+) -> list[LikeForLike]:
+    """For each reference that registered fewer images than native's fewest (at least 3):
+    features, match and one sfm run of native and of that reference (seed 0) on a workspace
+    of the reference's images only."""
+    out = []
+    native_min = min(v.native.registered)
+    for ref in REFERENCES:
+        best = max(v.engines[ref].runs, key=lambda r: r.registered)
+        if not 3 <= best.registered < native_min:
+            continue
+        subset = ws_dir.parent / f"{ws_dir.name}-{ref}-images"
+        shutil.rmtree(subset, ignore_errors=True)
+        subset.mkdir(parents=True)
+        for name in sorted(best.images):
+            (subset / name).parent.mkdir(parents=True, exist_ok=True)
+            (subset / name).symlink_to((image_dir / name).resolve())
+        ws, _, _ = make_workspace(
+            subset, ws_dir.parent / f"{ws_dir.name}-{ref}-ws", features_overrides
+        )
+        runs = {e: sfm_once(ws, features_overrides, e, 0, gt) for e in ("native", ref)}
+        log.info(
+            "  like for like on %s's %d images: native %s deg, %s %s deg",
+            ref,
+            best.registered,
+            _deg(runs["native"].rot_median_deg),
+            ref,
+            _deg(runs[ref].rot_median_deg),
+        )
+        out.append(LikeForLike(ref, best.registered, runs["native"], runs[ref]))
+    return out
 
 
 def dataset_dirs(spec: DatasetSpec, work: Path) -> tuple[Path, Path | None] | str:
@@ -566,6 +636,38 @@ def runs_rows(results: Sequence[VariantResult]) -> list[tuple[str, ...]]:
     return rows
 
 
+LIKE_HEADER = (
+    "dataset",
+    "intrinsics",
+    "images (the reference's)",
+    "engine",
+    "registered",
+    "rot. err. median deg",
+    "rot. err. max deg",
+    "reproj. px",
+)
+
+
+def like_rows(results: Sequence[VariantResult]) -> list[tuple[str, ...]]:
+    rows = []
+    for v in results:
+        for lf in v.like_for_like:
+            for engine, r in (("native", lf.native), (lf.reference, lf.ref)):
+                rows.append(
+                    (
+                        v.spec.key,
+                        v.intrinsics,
+                        f"{lf.num_images} ({lf.reference}'s)",
+                        engine,
+                        f"{r.registered}/{lf.num_images}",
+                        _num(r.rot_median_deg, ".3f"),
+                        _num(r.rot_max_deg, ".3f"),
+                        _num(r.reproj_px, ".3f"),
+                    )
+                )
+    return rows
+
+
 TARGET_HEADER = ("#", "target", "dataset", "measured", "result")
 
 
@@ -590,7 +692,8 @@ def markdown_section(
         "`engine: pycolmap` (COLMAP's incremental mapper) and `engine: global` (pycolmap's "
         "global mapper, GLOMAP's method), on the same workspace: `features` + `match` once "
         "(preset `default`; fountain at largest side 1536), then `sfm --force` "
-        f"{runs} run(s) per engine (the same for every engine), seeds "
+        f"{runs} run(s) per engine (the same for every engine, the engines taking turns run "
+        "by run, each engine run once untimed on the first dataset before), seeds "
         f"{', '.join(map(str, range(runs)))} (known intrinsics: {runs_known} run(s)). "
         "Intrinsics `self`: self-calibrated "
         "(SIMPLE_RADIAL, preset default); `known`: "
@@ -628,6 +731,18 @@ def markdown_section(
         bf.md_table(TARGET_HEADER, target_rows(ts)),
         "",
     ]
+    lfl = like_rows(results)
+    if lfl:
+        parts += [
+            "Like for like (reported, not a target): where a reference registered fewer "
+            "images than native, native and that reference once more (seed 0) on a workspace "
+            "of only the images the reference registered (its run with the most), "
+            "`features` + `match` made again for it; the rotation errors of the two on the "
+            "same images.",
+            "",
+            bf.md_table(LIKE_HEADER, lfl),
+            "",
+        ]
     if skipped:
         parts += ["Skipped:", ""] + [f"- {s}" for s in skipped] + [""]
     parts += [
@@ -649,8 +764,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--runs-known",
         type=int,
-        default=1,
-        help="sfm runs per engine with the ground-truth intrinsics (default 1; 0 = skip)",
+        default=3,
+        help="sfm runs per engine with the ground-truth intrinsics (default 3; 0 = skip)",
     )
     args = p.parse_args(argv)
     args.datasets = bf.chosen(p, args.datasets, DATASETS, "dataset(s)")
@@ -694,6 +809,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(bf.text_table(HEADER, table_rows(results)))
     print()
     print(bf.text_table(TARGET_HEADER, target_rows(ts)))
+    print()
+    if like_rows(results):
+        print()
+        print(bf.text_table(LIKE_HEADER, like_rows(results)))
     print()
     print(bf.text_table(RUNS_HEADER, runs_rows(results)))
     if skipped:
