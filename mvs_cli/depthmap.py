@@ -38,6 +38,21 @@ def backproject(
     return (x_cam - t) @ R  # R^T (x - t), row vectors
 
 
+def false_colour(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """RGB uint8 image of ``values`` colour-mapped (turbo, low blue, high red) between their
+    2nd and 98th percentiles over ``valid``; black elsewhere."""
+    import cv2
+
+    out = np.zeros(values.shape + (3,), np.uint8)
+    if not valid.any():
+        return out
+    lo, hi = np.percentile(values[valid], [2, 98])
+    scaled = np.clip((np.where(valid, values, lo) - lo) / max(hi - lo, 1e-12), 0, 1)
+    colours = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    out[valid] = colours[valid][:, ::-1]
+    return out
+
+
 @dataclass(frozen=True)
 class DepthMap:
     """One view's depth map and camera, with what the stage that made it adds.

@@ -287,7 +287,7 @@ def patchmatch_disparity(
     views and the depth stage's filter (its left-right check)."""
     from mvs_cli.dense.filtering import filter_depth
     from mvs_cli.dense.patchmatch import patchmatch
-    from mvs_cli.depthmap import DepthMap
+    from mvs_cli.depthmap import DepthMap, backproject
     from mvs_cli.stages.depth import filter_settings, patchmatch_params
 
     cfg = two_view_config(depth_cfg)
@@ -298,9 +298,7 @@ def patchmatch_disparity(
     front = z > 0
     seeds, z = seeds[front], z[front]
     K0, K1 = pair.K_left, pair.K_right
-    xyz_l = np.column_stack(
-        [(seeds[:, 0] - K0[0, 2]) / K0[0, 0] * z, (seeds[:, 1] - K0[1, 2]) / K0[1, 1] * z, z]
-    )
+    xyz_l = backproject(K0, np.eye(3, 4), seeds[:, 0], seeds[:, 1], z)
     xyz_r = xyz_l - np.array([B, 0.0, 0.0])
     depth_range = _depth_range(z, _disparity_bounds_as_depth(pair), cfg.depth_margin)
     gl, gr = _grey(pair.left_rgb), _grey(pair.right_rgb)
@@ -384,15 +382,9 @@ class StereoResult:
 
 def disparity_preview(disp: np.ndarray) -> np.ndarray:
     """RGB preview of a disparity map: near (large disparity) warm, black where unknown."""
-    valid = np.isfinite(disp)
-    out = np.zeros(disp.shape + (3,), np.uint8)
-    if not valid.any():
-        return out
-    lo, hi = np.percentile(disp[valid], [2, 98])
-    scaled = np.clip((np.where(valid, disp, lo) - lo) / max(hi - lo, 1e-9), 0, 1)
-    colours = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    out[valid] = colours[valid][:, ::-1]
-    return out
+    from mvs_cli.depthmap import false_colour
+
+    return false_colour(disp, np.isfinite(disp))
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:

@@ -125,18 +125,10 @@ def compute_raw(task: RawTask) -> tuple[str, float]:
 
 def preview_image(depth: np.ndarray) -> np.ndarray:
     """RGB preview: inverse depth colour-mapped (near = warm), black where there is none."""
-    import cv2
+    from mvs_cli.depthmap import false_colour
 
     valid = depth > 0
-    out = np.zeros(depth.shape + (3,), np.uint8)
-    if not valid.any():
-        return out
-    inv = np.where(valid, 1.0 / np.where(valid, depth, 1), 0)
-    lo, hi = np.percentile(inv[valid], [2, 98])
-    scaled = np.clip((inv - lo) / max(hi - lo, 1e-12), 0, 1)
-    colours = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    out[valid] = colours[valid][:, ::-1]
-    return out
+    return false_colour(np.where(valid, 1.0 / np.where(valid, depth, 1), 0), valid)
 
 
 def compute_filtered(task: FilterTask) -> tuple[str, float]:
