@@ -112,6 +112,18 @@ def test_bad_files_are_skipped_with_a_warning(tmp_path: Path, images: Path, name
     assert "images 2" in res.output
 
 
+def test_an_up_to_date_features_stage_does_not_repeat_its_warnings(
+    tmp_path: Path, images: Path
+):
+    (images / "notes.txt").write_bytes(b"hello")
+    first = invoke("features", images, tmp_path / "ws")
+    assert first.exit_code == 0 and "notes.txt" in first.stderr
+    again = invoke("features", images, tmp_path / "ws")
+    assert again.exit_code == 0, again.output
+    assert "up to date" in again.output + again.stderr
+    assert "notes.txt" not in again.stderr
+
+
 def test_mixed_sizes_get_separate_cameras(tmp_path: Path, images: Path):
     write_views(images / "small", planar_views(2, (200, 150)))
     res = invoke("features", images, tmp_path / "ws")

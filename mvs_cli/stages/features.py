@@ -44,9 +44,8 @@ def prepare(ctx: Context) -> list:
             image_dir.resolve(),
         )
     scan = scan_images(image_dir, ctx.cfg.max_image_pixels)
+    # said by action(), when the stage runs: an up-to-date stage does not repeat them
     warnings = [f"skipping {image_dir / name}: {reason}" for name, reason in scan.skipped]
-    for w in warnings if not ctx.checking else ():
-        log.warning(w)
     given = given_camera(ctx.cfg)
     groups = group_cameras(scan.images, ctx.cfg, given)
     ctx.state = (image_dir, scan, groups, warnings)
@@ -58,6 +57,8 @@ def prepare(ctx: Context) -> list:
 def action(ctx: Context) -> Outcome:
     ws, cfg = ctx.ws, ctx.cfg
     image_dir, scan, groups, warnings = ctx.state
+    for w in warnings:
+        log.warning(w)
     camera_of = {name: g for g in groups for name in g.image_names}
 
     per_image: dict[str, int] = {}
