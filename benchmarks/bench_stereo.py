@@ -7,7 +7,7 @@ Data: the 15 quarter-size pairs of ``../shared/datasets/middlebury_stereo_2014_t
 Methods, each the whole command (:func:`mvs_cli.rig.twoview.run` with the pair's
 ``calib.txt`` and ``load_config().depth``; default :class:`StereoOptions` otherwise: the
 disparity range from ``ndisp``, the left-right check at 1 px, the rejected pixels filled along
-their rows):
+their rows and then given the colour-weighted median of their 21x21 window):
 
 - ``block-ncc``, ``block-ssd``: window matching along the rows (9 px window) with the NCC and
   the SSD cost;
@@ -326,7 +326,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "range from `ndisp`, block 9 px window with the NCC or SSD cost, SGBM 5 px window, "
         "PatchMatch with `two_view_config`; both views matched, left-right check (1 px for "
         "block and sgbm, the depth filter's 2 px for patchmatch), rejected pixels filled along "
-        "their rows). Scored on the `disparity.pfm` each writes. `stereo-eval` is "
+        "their rows, then given the colour-weighted median of their 21x21 window). Scored on "
+        "the `disparity.pfm` each writes. `stereo-eval` is "
         "`mvs_cli.eval.stereo.score_scene(..., force=True)`: features, matching, "
         "`sfm --known-poses gt_colmap`, undistort and depth of both views through the pipeline. "
         "Fold A: the pairs `two_view_config` was chosen on (`stereo.TUNED_ON`); fold B: held "

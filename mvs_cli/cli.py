@@ -810,7 +810,8 @@ def resection(points: Path, no_refine: bool, skew: bool, as_json: bool) -> None:
     "--fill/--no-fill",
     default=True,
     show_default=True,
-    help="Fill the pixels the left-right check rejects from their farther row neighbour.",
+    help="Fill the pixels the left-right check rejects from their farther row neighbour, "
+    "then give them the colour-weighted median of their 21x21 window.",
 )
 @click.option(
     "--alpha",

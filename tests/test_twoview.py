@@ -103,6 +103,9 @@ def test_every_method_recovers_the_disparities_and_writes_its_files(pair, tmp_pa
     assert cv2.imread(str(out / "preview.png")).shape == (120, 200, 3)
     summary = json.loads((out / "stereo.json").read_text())
     assert summary["method"] == opts.method and summary["disparity_range"] == [0, 32]
+    if opts.method == "patchmatch":  # calib.txt's ndisp is searched whole: disparity 0.5 .. 32
+        fb = F_PX * BASELINE
+        assert summary["depth_range"] == pytest.approx([fb / 32, fb / 0.5])
     assert result.measured_fraction > 0.6 and result.valid_fraction > 0.9  # block: not its rims
 
 
@@ -219,3 +222,38 @@ def test_a_real_rig_is_rectified_with_its_rig_file(tmp_path: Path):
     z_map = depth[px[:, 1], px[:, 0]]
     ok = z_map > 0
     assert ok.mean() > 0.5 and np.median(np.abs(z_map[ok] / z_pose[ok] - 1)) < 0.03
+
+
+def test_the_median_filter_gives_filled_pixels_the_disparity_of_their_colour():
+    """Two regions of two colours; a streak of the red one was filled with the blue one's
+    disparity (as filling along rows does next to an edge): the weighted median gives it the
+    red region's back; measured and unknown pixels are left as they are."""
+    from mvs_cli.dense.filtering import weighted_median_fill
+
+    rgb = np.zeros((30, 40, 3), np.uint8)
+    rgb[:, :20] = (0, 0, 255)
+    rgb[:, 20:] = (255, 0, 0)
+    disp = np.where(np.arange(40)[None, :] < 20, 10.0, 30.0) * np.ones((30, 1))
+    measured = np.ones(disp.shape, bool)
+    measured[10:20, 20:22] = False  # the streak, filled with the blue side's 10
+    disp[10:20, 20:22] = 10.0
+    disp[0, 0] = np.nan  # unknown: stays unknown
+    measured[0, 0] = False
+    out = weighted_median_fill(disp, measured, rgb, 5, 0.1, 5.0)
+    np.testing.assert_array_equal(out[10:20, 20:22], 30.0)
+    np.testing.assert_array_equal(out[measured], disp[measured])
+    assert np.isnan(out[0, 0])
+
+
+@pytest.mark.parametrize("method", ["patchmatch", "block"])
+def test_no_fill_leaves_the_rejected_pixels_without_a_disparity(pair, tmp_path, method):
+    folder, _ = pair
+    out = tmp_path / "out"
+    opts = StereoOptions(method=method, fill=False)
+    run(folder / "im0.png", folder / "im1.png", out, opts, load_config().depth,
+        calib_path=folder / "calib.txt")  # fmt: skip
+    disp = read_pfm(out / "disparity.pfm")
+    with np.load(out / "depth.npz") as f:
+        measured = f["measured"]
+    assert (~measured).sum() > 100  # the occlusion left of the square at least
+    np.testing.assert_array_equal(np.isfinite(disp), measured)

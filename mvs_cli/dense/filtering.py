@@ -180,6 +180,80 @@ def fill_along_rows(depth: np.ndarray) -> np.ndarray:
     return np.where(valid, depth, np.maximum(d_left, d_right)).astype(depth.dtype)
 
 
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def _weighted_median_at(values, valid, img, ys, xs, radius, sigma_color, sigma_spatial,
+                        out):  # fmt: skip
+    H, W = values.shape
+    side = 2 * radius + 1
+    for k in nb.prange(len(ys)):
+        y, x = ys[k], xs[k]
+        vals = np.empty(side * side)
+        wts = np.empty(side * side)
+        n = 0
+        total = 0.0
+        for dy in range(-radius, radius + 1):
+            qy = y + dy
+            if qy < 0 or qy >= H:
+                continue
+            for dx in range(-radius, radius + 1):
+                qx = x + dx
+                if qx < 0 or qx >= W or not valid[qy, qx]:
+                    continue
+                c = 0.0
+                for ch in range(img.shape[2]):
+                    c += abs(img[qy, qx, ch] - img[y, x, ch])
+                w = math.exp(-c / sigma_color - math.sqrt(dy * dy + dx * dx) / sigma_spatial)
+                vals[n] = values[qy, qx]
+                wts[n] = w
+                total += w
+                n += 1
+        if n == 0:
+            continue
+        order = np.argsort(vals[:n])
+        acc = 0.0
+        for i in range(n):
+            acc += wts[order[i]]
+            if acc >= 0.5 * total:
+                out[k] = vals[order[i]]
+                break
+
+
+def weighted_median_fill(
+    values: np.ndarray,
+    measured: np.ndarray,
+    rgb: np.ndarray,
+    radius_px: int,
+    sigma_color: float,
+    sigma_spatial_px: float,
+) -> np.ndarray:
+    """The filled pixels of ``values`` (finite, not ``measured``) replaced by the weighted
+    median of the values in their ``(2 radius_px + 1)^2`` window, weighted by
+    ``exp(-|colour difference|_1 / sigma_color - distance / sigma_spatial_px)`` (colours in
+    [0, 1]; pixels without a value weigh nothing): the weighted median filter of PatchMatch
+    Stereo's post-processing (Bleyer et al. 2011), which gives the streaks that filling along
+    rows leaves the shape of the surface around them."""
+    valid = np.isfinite(values)
+    ys, xs = np.nonzero(valid & ~measured)
+    out = values.copy()
+    if len(ys) == 0:
+        return out
+    img = np.ascontiguousarray(rgb, dtype=np.float32) / 255.0
+    med = out[ys, xs].astype(np.float64)
+    _weighted_median_at(
+        np.ascontiguousarray(values, dtype=np.float64),
+        valid,
+        img,
+        ys.astype(np.int64),
+        xs.astype(np.int64),
+        int(radius_px),
+        float(sigma_color),
+        float(sigma_spatial_px),
+        med,
+    )
+    out[ys, xs] = med
+    return out
+
+
 def filter_depth(
     ref: DepthMap,
     cost: np.ndarray,

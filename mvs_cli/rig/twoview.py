@@ -7,13 +7,17 @@ or with Middlebury's ``calib.txt`` for a pair rectified already. The left image'
 - ``patchmatch``: our multi-view PatchMatch (:mod:`mvs_cli.dense.patchmatch`) with the right
   image as the only source, for both views, then the left-right check of the depth stage's
   filter (:mod:`mvs_cli.dense.filtering`); the settings are the two-view ones of
-  :func:`two_view_config`. Sparse SIFT matches along the rows give it seeds and its depth range;
+  :func:`two_view_config`. Sparse SIFT matches along the rows give it seeds; it searches
+  the declared disparity range whole (``ndisp`` or ``--num-disparities``), and narrows the
+  guessed one (a quarter of the width) to the seeds' depths, widened;
 - ``sgbm``: OpenCV's semi-global matcher;
 - ``block``: plain window matching along the rows (:mod:`mvs_cli.rig.block`), the textbook
   baseline.
 
 Every method gets the same left-right check against the right view's map, and the pixels it
-rejects are filled along their row from the farther neighbour (occlusions see the background).
+rejects are filled along their row from the farther neighbour (occlusions see the background),
+then given the colour-weighted median of their window
+(:func:`mvs_cli.dense.filtering.weighted_median_fill`, PatchMatch Stereo's post-processing).
 Depth is ``Z = f * baseline / (d + doffs)``, in the baseline's units. Written to OUT:
 ``disparity.pfm`` (inf where unknown), ``depth.npz`` (depth, the measured mask, K, baseline),
 ``cloud.ply`` (the measured pixels, coloured, in the left rectified camera's frame),
@@ -43,6 +47,10 @@ from mvs_cli.rig.cameras import Rig
 log = logging.getLogger(__name__)
 
 SEED_FEATURES = 4000  # SIFT features per image for the seeds
+# the weighted median filter over the filled pixels: its window's radius, chosen on fold A
+# (stereo.TUNED_ON; patchmatch's mean bad-2.0 0.2062 unfiltered, 0.1997 / 0.1970 / 0.1961 with
+# radius 5 / 10 / 17 px): 10 px, within 0.001 of 17 px at a third of its time
+MEDIAN_RADIUS_PX = 10
 METHODS = ("patchmatch", "sgbm", "block")
 
 
@@ -87,7 +95,8 @@ class StereoOptions:
     ``min_disparity`` and ``num_disparities`` (px): the range searched, by default
     Middlebury's ``ndisp`` or a quarter of the image width from 0; ``max_diff_px``: the
     left-right check's tolerance;
-    ``fill``: fill the pixels the check rejects along their rows; ``alpha``: the rectification's
+    ``fill``: fill the pixels the check rejects along their rows, then replace them by the
+    colour-weighted median of their window; ``alpha``: the rectification's
     crop (0 only valid pixels, 1 every pixel of the images)."""
 
     method: str = "patchmatch"
@@ -125,7 +134,8 @@ class StereoOptions:
 class RectifiedPair:
     """Two rectified colour images (RGB uint8) with their pinhole cameras (COLMAP's pixel
     convention): the right camera sits at ``+baseline`` along the left one's x axis;
-    ``doffs_px`` = cx_right - cx_left."""
+    ``doffs_px`` = cx_right - cx_left. ``range_declared``: the disparity range was given (by
+    ``calib.txt``'s ``ndisp`` or ``--num-disparities``) rather than guessed from the width."""
 
     left_rgb: np.ndarray
     right_rgb: np.ndarray
@@ -135,6 +145,7 @@ class RectifiedPair:
     min_disparity: int
     num_disparities: int
     rectified_here: bool
+    range_declared: bool = True
 
     @property
     def f_px(self) -> float:
@@ -214,7 +225,8 @@ def pair_from_rig(
     K1[:2, 2] += 0.5
     lo = 0 if opts.min_disparity is None else opts.min_disparity
     num = opts.num_disparities or max(16, size[0] // 4)
-    pair = RectifiedPair(left_r, right_r, K0, K1, rect.baseline, lo, num, True)
+    declared = opts.num_disparities is not None
+    pair = RectifiedPair(left_r, right_r, K0, K1, rect.baseline, lo, num, True, declared)
     return pair, rect
 
 
@@ -300,7 +312,12 @@ def patchmatch_disparity(
     K0, K1 = pair.K_left, pair.K_right
     xyz_l = backproject(K0, np.eye(3, 4), seeds[:, 0], seeds[:, 1], z)
     xyz_r = xyz_l - np.array([B, 0.0, 0.0])
-    depth_range = _depth_range(z, _disparity_bounds_as_depth(pair), cfg.depth_margin)
+    bounds = _disparity_bounds_as_depth(pair)
+    # a declared range is searched whole (the seeds miss textureless and far regions); chosen
+    # on fold A (stereo.TUNED_ON) with the median filter on: mean bad-2.0 0.1955 against 0.1969
+    # for the seeds' range, and no pair worse than stereo-eval's either way. A guessed range
+    # (a quarter of the width) is narrowed to the seeds' depths, widened.
+    depth_range = bounds if pair.range_declared else _depth_range(z, bounds, cfg.depth_margin)
     gl, gr = _grey(pair.left_rgb), _grey(pair.right_rgb)
     eye = np.eye(3)
     P0 = np.hstack([eye, np.zeros((3, 1))])
@@ -461,8 +478,19 @@ def run(
         pair = pair_from_calib(left_path, right_path, calib_path, opts)
     if opts.method == "patchmatch":
         disp, measured, figures = patchmatch_disparity(pair, depth_cfg)
+        if not opts.fill:  # the depth stage's filter fills along rows: undo it
+            disp = np.where(measured, disp, np.nan).astype(np.float32)
     else:
         disp, measured, figures = window_disparity(pair, opts)
+    if opts.fill:
+        from mvs_cli.dense.filtering import weighted_median_fill
+
+        cfg = two_view_config(depth_cfg)
+        t_wm = time.perf_counter()
+        disp = weighted_median_fill(
+            disp, measured, pair.left_rgb, MEDIAN_RADIUS_PX, cfg.sigma_color, cfg.sigma_spatial_px
+        ).astype(np.float32)
+        figures["median_filter_s"] = round(time.perf_counter() - t_wm, 2)
     files = write_outputs(out_dir, pair, disp, measured)
     seconds = time.perf_counter() - t0
     figures = {
