@@ -112,9 +112,7 @@ def test_bad_files_are_skipped_with_a_warning(tmp_path: Path, images: Path, name
     assert "images 2" in res.output
 
 
-def test_an_up_to_date_features_stage_does_not_repeat_its_warnings(
-    tmp_path: Path, images: Path
-):
+def test_an_up_to_date_features_stage_does_not_repeat_its_warnings(tmp_path: Path, images: Path):
     (images / "notes.txt").write_bytes(b"hello")
     first = invoke("features", images, tmp_path / "ws")
     assert first.exit_code == 0 and "notes.txt" in first.stderr
