@@ -478,7 +478,7 @@ def run(
         pair = pair_from_calib(left_path, right_path, calib_path, opts)
     if opts.method == "patchmatch":
         disp, measured, figures = patchmatch_disparity(pair, depth_cfg)
-        if not opts.fill:  # the depth stage's filter fills along rows: undo it
+        if not opts.fill:  # the measured pixels only: the depth filter fills along rows
             disp = np.where(measured, disp, np.nan).astype(np.float32)
     else:
         disp, measured, figures = window_disparity(pair, opts)
@@ -489,7 +489,7 @@ def run(
         t_wm = time.perf_counter()
         disp = weighted_median_fill(
             disp, measured, pair.left_rgb, MEDIAN_RADIUS_PX, cfg.sigma_color, cfg.sigma_spatial_px
-        ).astype(np.float32)
+        )
         figures["median_filter_s"] = round(time.perf_counter() - t_wm, 2)
     files = write_outputs(out_dir, pair, disp, measured)
     seconds = time.perf_counter() - t0
