@@ -810,10 +810,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print()
     print(bf.text_table(TARGET_HEADER, target_rows(ts)))
     print()
-    if like_rows(results):
+    lfl = like_rows(results)
+    if lfl:
+        print(bf.text_table(LIKE_HEADER, lfl))
         print()
-        print(bf.text_table(LIKE_HEADER, like_rows(results)))
-    print()
     print(bf.text_table(RUNS_HEADER, runs_rows(results)))
     if skipped:
         print("\nskipped:\n" + "\n".join(f"  {s}" for s in skipped))
