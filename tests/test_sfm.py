@@ -261,9 +261,24 @@ def test_disconnected_groups_give_two_models(tmp_path: Path):
             if (i <= 6) != (j <= 6):
                 db.delete_two_view_geometry(i, j)
     graph = load_match_graph(path)
-    models = NativeMapper(graph, CFG).run()
+    mapper = NativeMapper(graph, CFG)
+    calls: list[tuple[int, bool]] = []
+    adjust = mapper.ba.global_ba
+
+    def spy(model, final=False):
+        calls.append((id(model), final))
+        adjust(model, final=final)
+
+    mapper.ba.global_ba = spy
+    models = mapper.run()
     assert [m.num_images for m in models] == [6, 6]
     assert {frozenset(m.poses) for m in models} == {frozenset(range(1, 7)), frozenset(range(7, 13))}
+    # the second model, which holds no image of the first, is kept as it was grown (not built
+    # a second time), and each model's last global adjustment is its one final adjustment
+    for m in models:
+        mine = [final for k, final in calls if k == id(m)]
+        assert mine[-1] and mine.count(True) == 1, mine
+    assert len({k for k, _ in calls}) == 2
 
 
 def test_no_pair_allows_a_pose(tmp_path: Path):

@@ -182,12 +182,21 @@ class NativeMapper:
         n = model.num_images
         return n >= self.cfg.global_ba_ratio * last_global or n <= self.cfg.global_ba_first_images
 
+    def _images_left(self, model: Model, used: set[int]) -> bool:
+        """Whether any image is neither in ``model`` nor in ``used``."""
+        return len(self.g.image_ids) > len(set(model.poses) | used)
+
     def grow(
-        self, model: Model, used: set[int], stop: Callable[[Model], bool] | None = None
+        self,
+        model: Model,
+        used: set[int],
+        stop: Callable[[Model], bool] | None = None,
+        final: bool = True,
     ) -> None:
         """Register images into ``model`` until none can be added, even after a global
         adjustment with retriangulation (or until ``stop(model)`` holds after a
-        registration)."""
+        registration); then the final adjustment, unless ``final`` is false (the caller
+        gives it later)."""
         trials: dict[int, int] = {}
         last_global = model.num_images
         total = len(self.g.image_ids)
@@ -204,8 +213,11 @@ class NativeMapper:
                 mine = np.unique(self.obs.track[self.obs.image == image_id])
                 self.tri.triangulate(model, mine)
                 # a model grown to be merged (``stop``) gets local adjustments only: the joint
-                # adjustment after merging refines it with the rest
-                if self._global_due(model, last_global) and stop is None:
+                # adjustment after merging refines it with the rest. Once no image is left to
+                # register, the final adjustment is the next one and takes the place of both.
+                if stop is None and not self._images_left(model, used):
+                    pass
+                elif self._global_due(model, last_global) and stop is None:
                     self.ba.global_ba(model)
                     last_global = model.num_images
                 else:
@@ -230,7 +242,8 @@ class NativeMapper:
                 self.ba.global_ba(model)
                 last_global = model.num_images
                 trials.clear()
-        self.ba.global_ba(model, final=True)
+        if final:
+            self.ba.global_ba(model, final=True)
 
     def _register_relaxed(self, model: Model, used: set[int]) -> bool:
         """Once growth has stalled after a global adjustment: the images left out, with the
@@ -286,9 +299,13 @@ class NativeMapper:
     def run(self) -> list[Model]:
         """Reconstruct every model that can be made; largest first. With ``merge_models`` a
         later model may register the images of earlier ones, and is merged into the first one
-        it agrees with (:mod:`mvs_cli.sfm.merge`), which then grows on."""
+        it agrees with (:mod:`mvs_cli.sfm.merge`), which then grows on. Each model's final
+        adjustment waits until no later model can be merged into it (a merged model gets the
+        one after merging)."""
         models: list[Model] = []
         used: set[int] = set()
+        defer = self.cfg.merge_models and self.cfg.multiple_models
+        unfinished: list[Model] = []
         while True:
             try:
                 model = self.initialise(used)
@@ -296,24 +313,37 @@ class NativeMapper:
                 if models:
                     break
                 raise
+            target = None
             if models and self.cfg.merge_models:
+                # grown over any image, with its final adjustment (the merge needs it)
                 target = self._grow_and_merge(model, models, used)
-                if target is None:  # not merged: the model of the unused images alone
+                if target is not None:  # finished by the growth after merging
+                    unfinished = [m for m in unfinished if m is not target]
+                elif set(model.poses) & used:
+                    # not merged, but it holds images of earlier models: the model of the
+                    # unused images alone instead (one that holds none is that model already)
                     model = self.initialise(used)
-                    self.grow(model, used)
+                    self.grow(model, used, final=not defer)
+                    if defer:
+                        unfinished.append(model)
             else:
-                self.grow(model, used)
-                target = None
+                self.grow(model, used, final=not defer)
+                if defer:
+                    unfinished.append(model)
             if target is None and model.num_images >= self.cfg.min_model_size:
                 models.append(model)
             used = set().union(*(set(m.poses) for m in models)) | set(model.poses)
+            kept = model if target is None else target
             log.debug(
-                "model %d: %d images, %d points", len(models), model.num_images, model.num_points
+                "model %d: %d images, %d points", len(models), kept.num_images, kept.num_points
             )
             if not self.cfg.multiple_models:
                 break
             if len(self.g.image_ids) - len(used) < self.cfg.min_model_size:
                 break
+        for m in unfinished:
+            if any(m is k for k in models):
+                self.ba.global_ba(m, final=True)
         if not models:
             raise NoInitialPairError(
                 f"no model of at least {self.cfg.min_model_size} images could be built"
@@ -341,14 +371,15 @@ class NativeMapper:
             self.tri.complete_tracks(target, new)
             mine = np.unique(self.obs.track[np.isin(self.obs.image, new)])
             self.tri.triangulate(target, mine)
-            self.ba.global_ba(target)
+            others = set().union(*(set(m.poses) for m in models if m is not target))
+            if self._images_left(target, others):
+                self.ba.global_ba(target)
             log.debug(
                 "merged a model of %d images into one of %d: %d new images",
                 model.num_images,
                 target.num_images - len(new),
                 len(new),
             )
-            others = set().union(*(set(m.poses) for m in models if m is not target))
             self.grow(target, others)
             return target
         return None
