@@ -12,17 +12,16 @@ and skipped, with the reason, when absent):
 1. a workspace with the project's ``features`` + ``match`` stages (preset ``default``; fountain
    at largest side 1536), made once;
 2. for each engine (native, pycolmap, global): ``mvs_cli.stages.sfm.run(..., force=True)``
-   ``--runs`` times with seeds 0, 1, ... (the same runs and seeds for every engine; the
-   engines take turns: native, pycolmap, global with seed 0, then with seed 1, ...; each
-   engine runs once untimed on the first dataset before, so that imports and first-call
-   set-up stay out of the timings); per run
-   the largest model's registered images, points, mean reprojection error and wall time, and
-   where a ground truth exists
+   5 times (fountain 3; ``--runs`` for all) with seeds 0, 1, ... (the same runs and seeds
+   for every engine; the engines take turns: native, pycolmap, global with seed 0, then with
+   seed 1, ...; each engine runs once untimed on the first dataset before, so that imports
+   and first-call set-up stay out of the timings); per run the largest model's registered
+   images, points, mean reprojection error and wall time, and where a ground truth exists
    ``mvs_cli.eval.sfm.compare_models(gt, model)``: alignment-free relative rotation errors
    (median and max over image pairs, degrees) and the relative pose AUC@5deg;
 3. where a ground truth exists and the dataset asks for it, the same on a second workspace
    whose ``features`` stage is given the ground-truth intrinsics (PINHOLE, kept fixed by
-   ``sfm``), ``--runs-known`` runs per engine.
+   ``sfm``), as many runs (``--runs-known``).
 
 Targets (PASS/FAIL; exit status 1 when one fails); "references" are pycolmap and global:
 
@@ -47,8 +46,8 @@ The results are printed and written to the section ``## Orientation (sfm)`` of
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_sfm.py [--datasets sample,temple,fountain] [--runs 3]
-        [--runs-known 3] [--out BENCHMARKS.md] [--keep DIR]
+    .venv/bin/python benchmarks/bench_sfm.py [--datasets sample,temple,fountain] [--runs N]
+        [--runs-known N] [--out BENCHMARKS.md] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -102,6 +101,10 @@ class DatasetSpec:
     max_image_size_px: int | None = None  # features' largest side; None = preset default
     known: bool = False  # also run with the ground-truth intrinsics
     min_registered: int | None = None  # target 5: native registers >= this in every run
+    # sfm runs per engine (``--runs`` overrides): 5, so that the sub-second runs of the small
+    # datasets give their time ratio from more samples of a noisy machine; fountain, whose
+    # runs take 7 to 40 s each, 3
+    runs: int = 5
 
 
 DATASETS: tuple[DatasetSpec, ...] = (
@@ -121,6 +124,7 @@ DATASETS: tuple[DatasetSpec, ...] = (
         "strecha_fountain-P11/gt_colmap",
         max_image_size_px=1536,
         known=True,
+        runs=3,
     ),
     DatasetSpec("lund", "opensfm_lund/images", None, min_registered=LUND_MIN_REGISTERED),
 )
@@ -412,8 +416,16 @@ def dataset_dirs(spec: DatasetSpec, work: Path) -> tuple[Path, Path | None] | st
 
 
 def bench_dataset(
-    spec: DatasetSpec, work_root: Path, runs: int, runs_known: int, skipped: list[str]
+    spec: DatasetSpec,
+    work_root: Path,
+    runs: int | None,
+    runs_known: int | None,
+    skipped: list[str],
 ) -> list[VariantResult]:
+    """Both intrinsics modes of one dataset; ``runs`` / ``runs_known`` None: the dataset's
+    own number of runs."""
+    runs = spec.runs if runs is None else runs
+    runs_known = spec.runs if runs_known is None else runs_known
     work = work_root / spec.key
     dirs = dataset_dirs(spec, work)
     if isinstance(dirs, str):
@@ -675,12 +687,19 @@ def target_rows(ts: Sequence[Target]) -> list[tuple[str, ...]]:
     return [(str(t.number), t.text, t.where, t.measured, "PASS" if t.ok else "FAIL") for t in ts]
 
 
+def runs_text(results: Sequence[VariantResult]) -> str:
+    """The number of runs per engine of each dataset and mode, e.g. "temple 5 (known 5)"."""
+    per: dict[str, list[str]] = {}
+    for v in results:
+        n = len(v.native.runs)
+        per.setdefault(v.spec.key, []).append(str(n) if v.intrinsics == "self" else f"(known {n})")
+    return ", ".join(f"{key} {' '.join(ns)}" for key, ns in per.items())
+
+
 def markdown_section(
     results: Sequence[VariantResult],
     ts: Sequence[Target],
     skipped: Sequence[str],
-    runs: int,
-    runs_known: int,
     command: str,
     total_s: float,
 ) -> str:
@@ -692,9 +711,10 @@ def markdown_section(
         "`engine: pycolmap` (COLMAP's incremental mapper) and `engine: global` (pycolmap's "
         "global mapper, GLOMAP's method), on the same workspace: `features` + `match` once "
         "(preset `default`; fountain at largest side 1536), then `sfm --force` "
-        f"{runs} run(s) per engine (the same for every engine, the engines taking turns run "
-        "by run, each engine run once untimed on the first dataset before), seeds "
-        f"{', '.join(map(str, range(runs)))} (known intrinsics: {runs_known} run(s)). "
+        f"runs per engine with seeds 0, 1, ...: {runs_text(results)} (the same for every "
+        "engine, the engines taking turns run by run, each engine run once untimed on the "
+        "first dataset before; the smaller datasets, with runs of 0.3 to 10 s, get more runs than "
+        "fountain, whose runs take 7 to 40 s). "
         "Intrinsics `self`: self-calibrated "
         "(SIMPLE_RADIAL, preset default); `known`: "
         "the ground truth's PINHOLE intrinsics given to `features` and kept fixed by `sfm`. "
@@ -760,18 +780,23 @@ def markdown_section(
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     bf.add_common_arguments(p, [d.key for d in DATASETS], "datasets")
-    p.add_argument("--runs", type=int, default=3, help="sfm runs per engine (default 3)")
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=None,
+        help="sfm runs per engine on every dataset (default: 5, fountain 3)",
+    )
     p.add_argument(
         "--runs-known",
         type=int,
-        default=3,
-        help="sfm runs per engine with the ground-truth intrinsics (default 3; 0 = skip)",
+        default=None,
+        help="sfm runs per engine with the ground-truth intrinsics (default: as --runs; 0 = skip)",
     )
     args = p.parse_args(argv)
     args.datasets = bf.chosen(p, args.datasets, DATASETS, "dataset(s)")
-    if args.runs < 1:
+    if args.runs is not None and args.runs < 1:
         p.error("--runs must be >= 1")
-    if args.runs_known < 0:
+    if args.runs_known is not None and args.runs_known < 0:
         p.error("--runs-known must be >= 0")
     return args
 
@@ -817,9 +842,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(bf.text_table(RUNS_HEADER, runs_rows(results)))
     if skipped:
         print("\nskipped:\n" + "\n".join(f"  {s}" for s in skipped))
-    section = markdown_section(
-        results, ts, skipped, args.runs, args.runs_known, command.strip(), total_s
-    )
+    section = markdown_section(results, ts, skipped, command.strip(), total_s)
     bf.write_markdown(args.out, section, SECTION_TITLE)
     failed = [t for t in ts if not t.ok]
     for t in failed:
