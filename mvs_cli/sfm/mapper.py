@@ -26,8 +26,14 @@ two-view geometry, P3P/PnP RANSAC with refinement, Ceres bundle adjustment, came
    points seen ``ba_interim_min_track_length`` times or more and stop at
    ``ba_interim_function_tolerance``, the last one a soft-L1 loss, then the points it left out
    (two-view) or whose observations changed with the cameras fixed;
-5. when no image can be added, one global adjustment with retriangulation and another try;
-   then a new model starts from the unused images (disconnected groups give several models).
+5. when no image can be added, one global adjustment with retriangulation and another try,
+   then the images left out with relaxed thresholds (each kept only when its pose agrees with
+   its verified pairs);
+6. then a new model starts. Grown over any image, it is merged into an earlier model when the
+   two agree on their shared images and points (:mod:`mvs_cli.sfm.merge`); else it is a model
+   of the unused images (built again without the earlier models' images if it holds some), so
+   that disconnected groups give several models. A model's final adjustment waits until no
+   later model can be merged into it.
 
 Tracks come from :mod:`mvs_cli.sfm.data` (connected components of all verified matches). Each
 model keeps one pycolmap.Reconstruction for the bundle adjuster, brought up to date before each
