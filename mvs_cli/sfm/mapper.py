@@ -235,7 +235,7 @@ class NativeMapper:
                     return  # the caller merges it (or builds it again): no final adjustment
                 break
             if not added:
-                left = set(self.g.image_ids.tolist()) - used - set(model.poses)
+                left = self._images_left(model, used)
                 if left and last_global == model.num_images and self._register_relaxed(model, used):
                     self.ba.global_ba(model)
                     last_global = model.num_images
@@ -320,19 +320,18 @@ class NativeMapper:
                     break
                 raise
             target = None
+            alone = True  # to be grown below over the unused images only
             if models and self.cfg.merge_models:
                 # grown over any image, with its final adjustment (the merge needs it)
                 target = self._grow_and_merge(model, models, used)
                 if target is not None:  # finished by the growth after merging
                     unfinished = [m for m in unfinished if m is not target]
-                elif set(model.poses) & used:
-                    # not merged, but it holds images of earlier models: the model of the
-                    # unused images alone instead (one that holds none is that model already)
+                # not merged, but it holds images of earlier models: the model of the unused
+                # images alone instead (one that holds none is that model already)
+                alone = target is None and bool(set(model.poses) & used)
+                if alone:
                     model = self.initialise(used)
-                    self.grow(model, used, final=not defer)
-                    if defer:
-                        unfinished.append(model)
-            else:
+            if alone:
                 self.grow(model, used, final=not defer)
                 if defer:
                     unfinished.append(model)
