@@ -387,6 +387,16 @@ class SfmConfig(_Section):
     refine_principal_point_last: bool = _f(
         False, "refine principal points in each model's last adjustment only"
     )
+    principal_point_max_std_rel: float = _f(
+        0.01,
+        "each model's last adjustment also refines a self-calibrated camera's principal point "
+        "where the model determines it this well: the standard deviation along its worst "
+        "direction (from the adjustment's covariance, scaled by the reprojection error), as a "
+        "fraction of the image's larger side (0: never)",
+        "fraction",
+        ge=0,
+        lt=1,
+    )
     refine_extra_params: bool = _f(True, "refine distortion (unless intrinsics were given)")
     refine_given_intrinsics: bool = _f(False, "refine intrinsics given to `mvs features` too")
     min_model_size: int = _f(3, "smaller models are dropped", "images", ge=2)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -188,16 +190,32 @@ def test_an_image_seeing_few_points_is_registered_when_its_pairs_agree(tmp_path:
     assert not mapper.reg.agrees_with_pairs(model, last, CFG.reg_relaxed_max_rotation_deg)
 
 
-def test_principal_point_is_refined_in_the_last_adjustment_only_when_asked(synth):
+def test_principal_point_is_refined_where_the_model_determines_it(synth, caplog):
+    """Twelve views of 400 points with 0.5 px noise pin the principal point down to about a
+    pixel: the last adjustment frees it by default and it ends near the truth. With the bound
+    at 0, or one the model does not meet, it stays at the image centre; the
+    ``refine_principal_point_last`` switch frees it whatever its spread."""
     path, gt = synth
     graph = load_match_graph(path)
-    centre = list(graph.cameras[1].params[1:3])
-    fixed = NativeMapper(graph, CFG).run()[0]
-    assert list(fixed.cameras[1].params[1:3]) == centre
-    last = NativeMapper(graph, dataclasses.replace(CFG, refine_principal_point_last=True))
-    model = last.run()[0]
-    assert list(model.cameras[1].params[1:3]) != centre  # refined, and still near the truth
+    centre = np.asarray(graph.cameras[1].params[1:3])
     true_pp = np.asarray(next(iter(gt.cameras.values())).params[1:3])
+    cam = graph.cameras[1]
+    with caplog.at_level(logging.INFO, logger="mvs_cli.sfm.bundle"):
+        auto = NativeMapper(graph, CFG).run()[0]
+    pp = np.asarray(auto.cameras[1].params[1:3])
+    assert not np.array_equal(pp, centre) and np.abs(pp - true_pp).max() < 2.0
+    (line,) = [r.getMessage() for r in caplog.records if "principal point" in r.getMessage()]
+    std_px = float(re.search(r"standard deviation ([0-9.]+) px", line).group(1))
+    assert "refined" in line and 0.05 < std_px < 2.0
+    limit_px = CFG.principal_point_max_std_rel * max(cam.width, cam.height)
+    assert f"at most {limit_px:.1f} px" in line
+    for rel in (0.0, 0.5 * std_px / max(cam.width, cam.height)):
+        fixed = NativeMapper(graph, dataclasses.replace(CFG, principal_point_max_std_rel=rel))
+        assert np.array_equal(fixed.run()[0].cameras[1].params[1:3], centre)
+    forced = dataclasses.replace(
+        CFG, principal_point_max_std_rel=0.0, refine_principal_point_last=True
+    )
+    model = NativeMapper(graph, forced).run()[0]
     assert np.abs(np.asarray(model.cameras[1].params[1:3]) - true_pp).max() < 2.0
 
 
@@ -245,6 +263,7 @@ def test_mapper_settings_defaults_and_checks():
         "ba_interim_min_track_length": (1, ">= 2"),
         "ba_interim_track_min_images": (1, ">= 2"),
         "ba_single_thread_max_residuals": (-1, ">= 0"),
+        "principal_point_max_std_rel": (1.0, r"in \[0, 1\)"),
     }
     for key, (value, rule) in bad.items():
         with pytest.raises(ConfigError, match=rf"sfm\.{key} = .* must be {rule}"):

@@ -14,6 +14,7 @@ and track completion).
 from __future__ import annotations
 
 import logging
+import math
 import time
 
 import numpy as np
@@ -58,6 +59,62 @@ class BundleAdjuster:
 
     def _refine_intrinsics(self, camera_id: int) -> bool:
         return camera_id not in self.fixed_intrinsics
+
+    def _principal_points_determined(
+        self,
+        rec: pycolmap.Reconstruction,
+        bundle: pycolmap.CeresBundleAdjuster,
+        camera_ids: list[int],
+        sigma_px: float,
+        num_images: int,
+    ) -> bool:
+        """Whether the adjustment ``bundle`` (built with the principal points free) pins every
+        camera of ``camera_ids``'s principal point down: its standard deviation along the worst
+        direction at most ``principal_point_max_std_rel`` of the image's larger side.
+
+        The covariance is pycolmap's (Schur complement of the adjustment's Jacobian, at the
+        current estimate), which assumes residuals of unit variance; it is scaled by
+        ``sigma_px**2``, the reprojection errors' per-axis variance (estimated by the caller
+        from their median, robust to the errors of points a merge has not adjusted yet).
+        A principal point the images barely constrain (few views, a short arc) would take up
+        pose and point errors; one they determine (a closed ring) corrects a centre that is
+        off. False where the covariance cannot be computed.
+        """
+        t0 = time.perf_counter()
+        options = pycolmap.BACovarianceOptions()
+        options.params = pycolmap.BACovarianceOptionsParams.ALL
+        cov = pycolmap.estimate_ba_covariance(options, rec, bundle)
+        ok = cov is not None and sigma_px > 0
+        for cid in camera_ids if ok else []:
+            cam = rec.camera(cid)
+            c = cov.get_other_params_cov(cam.params)
+            free = np.ones(len(cam.params), dtype=bool)
+            if not self.cfg.refine_focal_length:
+                free[list(cam.focal_length_idxs())] = False
+            if not self.cfg.refine_extra_params:
+                free[list(cam.extra_params_idxs())] = False
+            pos = np.cumsum(free) - 1  # a parameter's row among the free ones
+            pp = pos[list(cam.principal_point_idxs())]
+            if c is None or c.shape[0] != int(free.sum()):
+                ok = False
+                break
+            std_px = sigma_px * math.sqrt(max(float(np.linalg.eigvalsh(c[np.ix_(pp, pp)])[-1]), 0))
+            limit_px = self.cfg.principal_point_max_std_rel * max(cam.width, cam.height)
+            ok = std_px <= limit_px
+            log.log(
+                logging.INFO if ok else logging.DEBUG,
+                "camera %d: principal point %s in the last adjustment of %d images (standard "
+                "deviation %.1f px, at most %.1f px to refine it)",
+                cid,
+                "refined" if ok else "kept",
+                num_images,
+                std_px,
+                limit_px,
+            )
+            if not ok:
+                break
+        add_time(self.timings, "principal_point_covariance", t0)
+        return ok
 
     def sync(self, model: Model, min_track_length: int = 2) -> pycolmap.Reconstruction:
         """Bring the model's pycolmap.Reconstruction up to date: cameras, registered images and
@@ -190,9 +247,10 @@ class BundleAdjuster:
         opts.print_summary = False
         opts.min_track_length = max(2, min_track_length)
         opts.refine_focal_length = self.cfg.refine_focal_length
-        opts.refine_principal_point = self.cfg.refine_principal_point or (
+        refine_pp = self.cfg.refine_principal_point or (
             final and self.cfg.refine_principal_point_last
         )
+        opts.refine_principal_point = refine_pp
         opts.refine_extra_params = self.cfg.refine_extra_params
         opts.ceres.loss_function_type = (
             pycolmap.LossFunctionType.SOFT_L1 if robust else pycolmap.LossFunctionType.TRIVIAL
@@ -213,7 +271,23 @@ class BundleAdjuster:
         threads = -1 if self.cfg.num_threads is None else self.cfg.num_threads
         opts.ceres.solver_options.num_threads = 1 if small else threads
         t_solve = time.perf_counter()
-        summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+        bundle = None
+        free = [cid for cid, r in refine.items() if r]
+        if final and variable and free and not refine_pp and self.cfg.principal_point_max_std_rel:
+            # the principal points free where the model determines them (their covariance
+            # at the estimate the adjustment starts from)
+            opts.refine_principal_point = True
+            bundle = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
+            idx = np.flatnonzero(obs & use[self.obs.track])
+            err = self.tri.reproject(model, idx, model.X[self.obs.track[idx]])[0]
+            # the median length of an isotropic 2D Gaussian error is sigma * sqrt(2 ln 2)
+            sigma_px = float(np.median(err[np.isfinite(err)])) / math.sqrt(2 * math.log(2))
+            if not self._principal_points_determined(rec, bundle, free, sigma_px, len(variable)):
+                opts.refine_principal_point = False
+                bundle = None
+        if bundle is None:
+            bundle = pycolmap.create_default_bundle_adjuster(opts, config, rec)
+        summary = bundle.solve()
         add_time(self.timings, "ba_solve", t_solve)
         log.debug(
             "BA %d+%d images, %d points: %s",
