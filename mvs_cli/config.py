@@ -340,7 +340,8 @@ class SfmConfig(_Section):
     )
     ba_interim_function_tolerance: float = _f(
         1e-4,
-        "local and intermediate adjustments: stop at this relative cost change",
+        "local and intermediate adjustments, and those of points alone (cameras fixed): "
+        "stop at this relative cost change",
         "ratio",
         gt=0,
         lt=1,

@@ -260,9 +260,12 @@ class BundleAdjuster:
             self.cfg.ba_max_iterations if final else self.cfg.ba_interim_max_iterations
         )
         tolerance = self.cfg.ba_function_tolerance
-        if variable and not final:
+        if not (variable and final):
             # the next registrations need good poses, not the last 0.01 %: about 1.5x fewer
-            # solver iterations; the final adjustment runs to ba_function_tolerance
+            # solver iterations; the final adjustment of poses runs to ba_function_tolerance.
+            # Points alone (cameras fixed) are as many small independent problems: one trust
+            # region for all makes the last 0.01 % of their cost take 4x the iterations
+            # (temple, final: 19 instead of 4, the cost 0.05 % lower)
             tolerance = max(tolerance, self.cfg.ba_interim_function_tolerance)
         opts.ceres.solver_options.function_tolerance = tolerance
         # small problems solve faster on one thread (no thread start-up per iteration); two
