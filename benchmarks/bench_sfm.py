@@ -11,14 +11,14 @@ and skipped, with the reason, when absent):
 
 1. a workspace with the project's ``features`` + ``match`` stages (preset ``default``; fountain
    at largest side 1536), made once;
-2. for each engine (native, pycolmap, global): ``mvs_cli.stages.sfm.run(..., force=True)``
-   5 times (fountain 3; ``--runs`` for all) with seeds 0, 1, ... (the same runs and seeds
-   for every engine; the engines take turns: native, pycolmap, global with seed 0, then with
-   seed 1, ...; each engine runs once untimed on the first dataset before, so that imports
-   and first-call set-up stay out of the timings); per run the largest model's registered
-   images, points, mean reprojection error and wall time, and where a ground truth exists
-   ``mvs_cli.eval.sfm.compare_models(gt, model)``: alignment-free relative rotation errors
-   (median and max over image pairs, degrees) and the relative pose AUC@5deg;
+2. for each engine (native, pycolmap, global): ``mvs_cli.stages.sfm.run(..., force=True)`` 5
+   times (temple and dino 9, fountain 3; ``--runs`` for all) with seeds 0, 1, ... (the same runs
+   and seeds for every engine; the engines take turns: native, pycolmap, global with seed 0,
+   then with seed 1, ...; each engine runs once untimed on the first dataset before, so that
+   imports and first-call set-up stay out of the timings); per run the largest model's
+   registered images, points, mean reprojection error and wall time, and where a ground truth
+   exists ``mvs_cli.eval.sfm.compare_models(gt, model)``: alignment-free relative rotation
+   errors (median and max over image pairs, degrees) and the relative pose AUC@5deg;
 3. where a ground truth exists and the dataset asks for it, the same on a second workspace
    whose ``features`` stage is given the ground-truth intrinsics (PINHOLE, kept fixed by
    ``sfm``), as many runs (``--runs-known``).
@@ -101,8 +101,9 @@ class DatasetSpec:
     max_image_size_px: int | None = None  # features' largest side; None = preset default
     known: bool = False  # also run with the ground-truth intrinsics
     min_registered: int | None = None  # target 5: native registers >= this in every run
-    # sfm runs per engine (``--runs`` overrides): 5, so that the sub-second runs of the small
-    # datasets give their time ratio from more samples of a noisy machine; fountain, whose
+    # sfm runs per engine (``--runs`` overrides): 5, so that the short runs of the small
+    # datasets give their time ratio from more samples of a noisy machine; temple and dino,
+    # whose runs take 0.3 to 2 s and vary by +-25 % from run to run here, 9; fountain, whose
     # runs take 7 to 40 s each, 3
     runs: int = 5
 
@@ -114,9 +115,13 @@ DATASETS: tuple[DatasetSpec, ...] = (
         "middlebury_mview_templeSparseRing",
         "middlebury_mview_templeSparseRing/gt_colmap",
         known=True,
+        runs=9,
     ),
     DatasetSpec(
-        "dino", "middlebury_mview_dinoSparseRing", "middlebury_mview_dinoSparseRing/gt_colmap"
+        "dino",
+        "middlebury_mview_dinoSparseRing",
+        "middlebury_mview_dinoSparseRing/gt_colmap",
+        runs=9,
     ),
     DatasetSpec(
         "fountain",
@@ -713,8 +718,8 @@ def markdown_section(
         "(preset `default`; fountain at largest side 1536), then `sfm --force` "
         f"runs per engine with seeds 0, 1, ...: {runs_text(results)} (the same for every "
         "engine, the engines taking turns run by run, each engine run once untimed on the "
-        "first dataset before; the smaller datasets, with runs of 0.3 to 10 s, get more runs than "
-        "fountain, whose runs take 7 to 40 s). "
+        "first dataset before; the smaller datasets get more runs than fountain, whose runs take "
+        "7 to 40 s, and temple and dino, whose runs of 0.3 to 2 s vary most, the most). "
         "Intrinsics `self`: self-calibrated "
         "(SIMPLE_RADIAL, preset default); `known`: "
         "the ground truth's PINHOLE intrinsics given to `features` and kept fixed by `sfm`. "
