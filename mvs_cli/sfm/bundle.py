@@ -38,7 +38,8 @@ class BundleAdjuster:
         tri: filtering, retriangulation and track completion after the adjustments.
         cfg: the ``sfm`` configuration.
         fixed_intrinsics: camera ids whose intrinsics stay as given.
-        timings: seconds per step, added to (keys ``bundle_adjust``, ``ba_solve``).
+        timings: seconds per step, added to (keys ``bundle_adjust``, ``ba_solve``,
+            ``principal_point_covariance``).
     """
 
     def __init__(
@@ -80,7 +81,6 @@ class BundleAdjuster:
         pose and point errors; one they determine (a closed ring) corrects a centre that is
         off. False where the covariance cannot be computed.
         """
-        t0 = time.perf_counter()
         options = pycolmap.BACovarianceOptions()
         options.params = pycolmap.BACovarianceOptionsParams.ALL
         cov = pycolmap.estimate_ba_covariance(options, rec, bundle)
@@ -88,6 +88,9 @@ class BundleAdjuster:
         for cid in camera_ids if ok else []:
             cam = rec.camera(cid)
             c = cov.get_other_params_cov(cam.params)
+            if c is None:
+                ok = False
+                break
             free = np.ones(len(cam.params), dtype=bool)
             if not self.cfg.refine_focal_length:
                 free[list(cam.focal_length_idxs())] = False
@@ -95,7 +98,7 @@ class BundleAdjuster:
                 free[list(cam.extra_params_idxs())] = False
             pos = np.cumsum(free) - 1  # a parameter's row among the free ones
             pp = pos[list(cam.principal_point_idxs())]
-            if c is None or c.shape[0] != int(free.sum()):
+            if c.shape[0] != int(free.sum()):
                 ok = False
                 break
             std_px = sigma_px * math.sqrt(max(float(np.linalg.eigvalsh(c[np.ix_(pp, pp)])[-1]), 0))
@@ -113,7 +116,6 @@ class BundleAdjuster:
             )
             if not ok:
                 break
-        add_time(self.timings, "principal_point_covariance", t0)
         return ok
 
     def sync(self, model: Model, min_track_length: int = 2) -> pycolmap.Reconstruction:
@@ -273,12 +275,12 @@ class BundleAdjuster:
         small = 2 * int(n[points].sum()) < self.cfg.ba_single_thread_max_residuals
         threads = -1 if self.cfg.num_threads is None else self.cfg.num_threads
         opts.ceres.solver_options.num_threads = 1 if small else threads
-        t_solve = time.perf_counter()
         bundle = None
         free = [cid for cid, r in refine.items() if r]
         if final and variable and free and not refine_pp and self.cfg.principal_point_max_std_rel:
             # the principal points free where the model determines them (their covariance
             # at the estimate the adjustment starts from)
+            t_pp = time.perf_counter()
             opts.refine_principal_point = True
             bundle = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
             idx = np.flatnonzero(obs & use[self.obs.track])
@@ -288,6 +290,8 @@ class BundleAdjuster:
             if not self._principal_points_determined(rec, bundle, free, sigma_px, len(variable)):
                 opts.refine_principal_point = False
                 bundle = None
+            add_time(self.timings, "principal_point_covariance", t_pp)
+        t_solve = time.perf_counter()
         if bundle is None:
             bundle = pycolmap.create_default_bundle_adjuster(opts, config, rec)
         summary = bundle.solve()
