@@ -130,13 +130,37 @@ def test_mixed_sizes_get_separate_cameras(tmp_path: Path, images: Path):
     assert res.exit_code == 2 and "--camera-mode single" in error_line(res)
 
 
-def test_large_image_is_downscaled(tmp_path: Path, images: Path):
+def test_large_image_is_downscaled(tmp_path: Path, images: Path, monkeypatch):
+    """A 4000 x 3000 photo reaches SIFT at 800 x 600 (--max-image-size-px 800), the small
+    ones at their own size; its camera and keypoints stay in the photo's pixels."""
     import cv2
+    import numpy as np
+
+    from mvs_cli import sift
+    from mvs_cli.database import open_database
 
     big = cv2.resize(planar_views(1, (400, 300))[0], (4000, 3000))
     cv2.imwrite(str(images / "big.jpg"), big)
-    res = invoke("features", images, tmp_path / "ws", "--max-image-size-px", "800")
-    assert res.exit_code == 0 and "images 3" in res.output
+    seen: list[tuple[int, ...]] = []  # the shapes SIFT was given, in this process
+    real_call = sift._Extractor.__call__
+
+    def spy(self, gray):
+        seen.append(gray.shape)
+        return real_call(self, gray)
+
+    monkeypatch.setattr(sift._Extractor, "__call__", spy)
+    ws = tmp_path / "ws"
+    res = invoke("features", images, ws, "--max-image-size-px", "800", "--num-threads", "1")
+    assert res.exit_code == 0 and "images 3" in res.output, res.output
+    assert sorted(seen) == [(180, 240), (180, 240), (600, 800)], seen
+    with open_database(ws / "database.db") as db:
+        (image,) = [im for im in db.read_all_images() if im.name == "big.jpg"]
+        cam = db.read_camera(image.camera_id)
+        kp = db.read_keypoints(image.image_id)
+    assert (cam.width, cam.height) == (4000, 3000)
+    # scaled back to the photo's pixels: spread over it, not over its top-left 800 x 600
+    assert len(kp) > 100 and kp[:, 0].max() > 3000 and kp[:, 1].max() > 2200
+    assert np.all(kp[:, :2] >= 0) and kp[:, 0].max() <= 4000 and kp[:, 1].max() <= 3000
 
 
 def test_workspace_not_writable(tmp_path: Path, images: Path):
@@ -234,10 +258,45 @@ def test_every_setting_has_an_option_and_every_option_a_setting(stage):
     want |= {"--no-" + s.key.replace("_", "-") for s in settings if s.base is bool}
     got = _option_names(cli.commands[stage]) - COMMON_OPTIONS - {"-h"}
     assert got == want | EXTRA_OPTIONS[stage]
-    help_text = invoke(stage, "--help").output
-    for s in settings:  # each option's help gives the unit and the default
-        assert s.doc.split()[0] in help_text
-    assert "default" in help_text
+    blocks = _help_blocks(invoke(stage, "--help").output)
+    for s in settings:  # each option's help gives its doc, its unit and its default
+        text = blocks["--" + s.key.replace("_", "-")]
+        assert " ".join(s.doc.split()) in text, (s.key, text)
+        if s.unit:
+            assert f" [{s.unit}];" in text, (s.key, text)
+        assert text.endswith(f"; default {_shown(s.default)}."), (s.key, text)
+
+
+def _help_blocks(help_text: str) -> dict[str, str]:
+    """An option's help text on the rendered --help page, by its first flag, the lines that
+    click wrapped joined by single spaces."""
+    import re
+
+    blocks: dict[str, list[str]] = {}
+    current = None
+    for line in help_text.splitlines():
+        if line.startswith("  -"):
+            opts, *rest = re.split(r"\s{2,}", line.strip(), maxsplit=1)
+            current = blocks.setdefault(opts.split()[0].split("/")[0], [])
+            current += rest
+        elif line.startswith("      ") and current is not None:
+            current.append(line.strip())
+        else:
+            current = None
+    return {flag: " ".join(" ".join(parts).split()) for flag, parts in blocks.items()}
+
+
+def _shown(value) -> str:
+    """A default as the help should give it: none, an enum's value, a list comma-joined."""
+    import enum
+
+    if value is None:
+        return "none"
+    if isinstance(value, enum.Enum):
+        return str(value.value)
+    if isinstance(value, (list, tuple)):
+        return ",".join(_shown(v) for v in value)
+    return str(value)
 
 
 def test_run_has_every_setting_of_every_stage():
