@@ -4,7 +4,8 @@ World frame: right-handed, z up, the ground plane is ``z = 0``; lengths are in *
 (think of one unit as one metre; the scale is arbitrary, as in any SfM result).
 
 Cameras: one shared PINHOLE camera, on a jittered ring around the scene looking at its
-centre, with alternating elevations so that the camera centres are not coplanar. Poses are
+centre (or a short arc of that ring: ``narrow``, ``lawn``), with alternating elevations so
+that the camera centres are not coplanar. Poses are
 ``cam_from_world`` (COLMAP's convention: ``x_cam = R x_world + t``; camera x right, y down,
 z forward).
 """
@@ -20,7 +21,7 @@ from numpy.typing import NDArray
 from mvs_cli.errors import SampleSceneError
 from mvs_cli.sample import geometry
 from mvs_cli.sample.geometry import Part
-from mvs_cli.sample.textures import GROUND_MOSAIC, TextureSpec
+from mvs_cli.sample.textures import GROUND_MOSAIC, SoftTextureSpec, TextureSpec
 
 FloatArray = NDArray[np.float64]
 
@@ -306,11 +307,101 @@ def _scene_yard() -> SceneSpec:
     )
 
 
+# The lawn scene's layout, world units: the facade's front (y), the cameras' height range
+# above the ground (z), and the look-at point (on the facade, below eye height).
+LAWN_FACADE_Y = 3.5
+LAWN_TARGET = (0.0, LAWN_FACADE_Y, 0.85)
+LAWN_DISTANCE = 3.58  # camera centre to LAWN_TARGET: 3.5 along the ground, 0.75 up
+
+
+def _scene_lawn() -> SceneSpec:
+    """A facade photographed from a lawn at eye height, the near lawn in the bottom rows.
+
+    Three wall panels (2.4 wide, the middle one 0.25 proud and taller) and a planter in front,
+    3.5 units from 9 cameras on a 24 deg arc around a point of the facade (3 deg between
+    neighbours, so 3-15 deg triangulation angles on the facade), 1.53-1.66 above the ground
+    and pitched down 11-13 deg; a wide-angle lens (f = 500 px, 65 x 51 deg). The ground, a
+    low-contrast lawn (grass photo at 12 % of its contrast, faint detail layer), reaches
+    under and behind the cameras: the bottom rows of every view see it 2-3.5 units away, where
+    the tie points find almost nothing on it, while its pixel-scale texture is left for
+    PatchMatch to match.
+    """
+    y = LAWN_FACADE_Y
+    objects = (
+        ObjectSpec("ground", "ground", (12.0, 12.0), (0.0, 2.0, 0.0), 0.0, ("lawn",)),
+        ObjectSpec(
+            "box",
+            "wall_left",
+            (2.4, 0.4, 2.3),
+            (-2.4, y + 0.2, 0.0),
+            0.0,
+            ("brick", "brick", "brick", "brick", "gravel", "gravel"),
+        ),
+        ObjectSpec(
+            "box",
+            "wall_middle",
+            (2.4, 0.65, 2.7),
+            (0.0, y + 0.325 - 0.25, 0.0),
+            0.0,
+            ("brick", "brick", "brick", "rocket", "gravel", "gravel"),
+        ),
+        ObjectSpec(
+            "box",
+            "wall_right",
+            (2.4, 0.4, 2.3),
+            (2.4, y + 0.2, 0.0),
+            0.0,
+            ("brick", "brick", "brick", "chelsea", "gravel", "gravel"),
+        ),
+        ObjectSpec(
+            "box",
+            "planter",
+            (1.1, 0.45, 0.5),
+            (-1.9, y - 0.5, 0.0),
+            0.0,
+            ("coffee", "coffee", "coffee", "astronaut", "grass", "gravel"),
+        ),
+    )
+    textures = {
+        **_textures(),
+        "lawn": SoftTextureSpec(
+            "grass",
+            tint=(0.58, 0.78, 0.42),
+            detail_repeat=1.0,
+            detail_strength=0.05,
+            contrast=0.12,
+        ),
+    }
+    return SceneSpec(
+        name="lawn",
+        description="a facade seen from a lawn at eye height, the low-contrast near lawn in the "
+        "bottom rows of every view (depth ranges that reach it); 9 views, 640x480",
+        seed=4242,
+        objects=objects,
+        textures=textures,
+        rig=RigSpec(
+            num_views=9,
+            focal_px=500.0,
+            distance=LAWN_DISTANCE,
+            elevations_deg=(11.0, 13.0),
+            azimuth_start_deg=-102.0,
+            azimuth_span_deg=27.0,
+            target=LAWN_TARGET,
+            jitter_distance=0.01,
+            jitter_target=0.03,
+            jitter_roll_deg=1.0,
+            jitter_azimuth_deg=0.5,
+        ),
+        light=LightSpec(sun_azimuth_deg=-115.0, sun_elevation_deg=42.0),
+    )
+
+
 _SCENES = {
     "still_life": _scene_still_life,
     "plane_box": _scene_plane_box,
     "narrow": _scene_narrow,
     "yard": _scene_yard,
+    "lawn": _scene_lawn,
 }
 
 

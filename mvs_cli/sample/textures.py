@@ -67,6 +67,21 @@ class TextureSpec:
     mosaic_contrast: float = 0.18
 
 
+@dataclass(frozen=True)
+class SoftTextureSpec(TextureSpec):
+    """A photo texture with its contrast lowered: weak, fine texture (a lawn seen up close).
+
+    A class of its own rather than a field of :class:`TextureSpec`, so that the scene.json of
+    the scenes made before it stays byte-identical.
+
+    Attributes:
+        contrast: Multiplier of the photo's deviations from its mean (1: unchanged; 0: flat,
+            leaving only the detail layer).
+    """
+
+    contrast: float = 1.0
+
+
 class MipTexture:
     """An RGB or grey float32 texture with its mip pyramid (level 0 = full resolution)."""
 
@@ -221,6 +236,9 @@ def make_texture(spec: TextureSpec, seed: int) -> MipTexture:
         )
     else:
         img = load_photo(spec.source)
+        if isinstance(spec, SoftTextureSpec):
+            mean = img.mean(axis=(0, 1), dtype=np.float64).astype(np.float32)
+            img = mean + (img - mean) * np.float32(spec.contrast)
         if img.ndim == 2:
             img = np.repeat(img[..., None], 3, axis=2)
     img = img * np.asarray(spec.tint, dtype=np.float32)
