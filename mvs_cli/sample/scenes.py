@@ -307,8 +307,8 @@ def _scene_yard() -> SceneSpec:
     )
 
 
-# The lawn scene's layout, world units: the facade's front (y), the cameras' height range
-# above the ground (z), and the look-at point (on the facade, below eye height).
+# The lawn scene's layout, world units: the facade's front (y) and the point the cameras
+# look at (on the facade, below eye height), and their distance from it.
 LAWN_FACADE_Y = 3.5
 LAWN_TARGET = (0.0, LAWN_FACADE_Y, 0.85)
 LAWN_DISTANCE = 3.58  # camera centre to LAWN_TARGET: 3.5 along the ground, 0.75 up
@@ -318,13 +318,13 @@ def _scene_lawn() -> SceneSpec:
     """A facade photographed from a lawn at eye height, the near lawn in the bottom rows.
 
     Three wall panels (2.4 wide, the middle one 0.25 proud and taller) and a planter in front,
-    3.5 units from 9 cameras on a 24 deg arc around a point of the facade (3 deg between
-    neighbours, so 3-15 deg triangulation angles on the facade), 1.53-1.66 above the ground
-    and pitched down 11-13 deg; a wide-angle lens (f = 500 px, 65 x 51 deg). The ground, a
-    low-contrast lawn (grass photo at 12 % of its contrast, faint detail layer), reaches
-    under and behind the cameras: the bottom rows of every view see it 2-3.5 units away, where
-    the tie points find almost nothing on it, while its pixel-scale texture is left for
-    PatchMatch to match.
+    3.5 units from 9 cameras on a 24 deg arc around a point of the facade (3 deg of azimuth
+    between neighbours: 3-4 deg triangulation angles on the facade, 12 deg four views
+    apart, 24 end to end), 1.5-1.7 above the ground and pitched down 11-13 deg; a wide-angle
+    lens (f = 500 px, 65 x 51 deg). The ground, a low-contrast lawn (grass photo at 12 % of
+    its contrast, faint detail layer), reaches under and behind the cameras: the bottom
+    quarter of every view sees it 2.3-3.6 units away (z-depth), where the tie points find
+    almost nothing on it, while its pixel-scale texture is left for PatchMatch to match.
     """
     y = LAWN_FACADE_Y
     objects = (
