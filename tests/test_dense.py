@@ -332,10 +332,23 @@ def test_patchmatch_recovers_synthetic_depth(scene):
     within = (rel[inner] < 0.01).mean()
     assert within > (0.9 if scene == "plane" else 0.8), within
     assert np.median(rel[inner]) < 0.003
-    # normals face the camera and are unit length
-    rays = np.stack(np.meshgrid(np.arange(W), np.arange(H)), -1)
+    # normals are unit length and face the camera: against the ray through every pixel
     assert np.allclose(np.linalg.norm(r.normal, axis=-1), 1, atol=1e-4)
-    assert rays.shape[:2] == r.depth.shape
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    facing = (r.normal * rays).sum(-1)
+    assert (facing < 0).all(), np.argwhere(facing >= 0)[:5]
+    # and they are the surface's: the reference camera is the world frame (at 0, looking +z)
+    X = rays * z[..., None]
+    if scene == "plane":
+        true_normal = np.broadcast_to(_plane_normal_cam(np.eye(3, 4)), X.shape)
+    else:  # the sphere (centre (0, 0, 4), radius 1.2), else the plane z = 6 behind it
+        on_sphere = np.abs(np.linalg.norm(X - [0, 0, 4], axis=-1) - 1.2) < 1e-3
+        true_normal = np.where(on_sphere[..., None], (X - [0, 0, 4]) / 1.2, [0, 0, -1.0])
+    cos = np.clip((r.normal * true_normal).sum(-1), -1, 1)
+    angle_deg = np.degrees(np.arccos(cos[inner]))
+    # measured: median 1.9 deg (plane), 4.5 deg (sphere: its rim is seen edge-on)
+    assert np.median(angle_deg) < (4.0 if scene == "plane" else 8.0), np.median(angle_deg)
 
 
 def test_patchmatch_is_deterministic_for_a_seed():
