@@ -50,16 +50,28 @@ def _without_source(error: str) -> str:
     return re.sub(r" \([^()]*\)$", "", error)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _chromium() -> None:
+def _without_a_browser(test):
+    """Marks a test that needs no Chromium: the skip below leaves it to run."""
+    test.without_a_browser = True
+    return test
+
+
+def _skip_without_chromium() -> None:
     if browser.find_chromium() is None:
         pytest.skip("chromium is not installed (apt-get install chromium)")
+
+
+@pytest.fixture(autouse=True)
+def _chromium(request: pytest.FixtureRequest) -> None:
+    if not getattr(request.function, "without_a_browser", False):
+        _skip_without_chromium()
 
 
 @pytest.fixture(scope="module")
 def pages(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """report.html (scatter3d + mesh3d, camera from the fragment), report_errors.html (the same
     with a throw and a console.error), kinds.html (ERROR_KINDS), blank.html."""
+    _skip_without_chromium()  # set up before the autouse skip: a module fixture goes first
     go = pytest.importorskip("plotly.graph_objects")
     pio = pytest.importorskip("plotly.io")
     rng = np.random.default_rng(0)
@@ -104,9 +116,32 @@ def pages(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return paths
 
 
-def test_find_chromium_gives_an_executable() -> None:
+@_without_a_browser
+def test_find_chromium_gives_the_first_executable_on_the_path(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Fake browsers on a PATH of their own: a file that is not executable is passed over,
+    the names are tried in their order (chromium, chromium-browser, google-chrome), and
+    without any the answer is None."""
+    first, second, empty = tmp_path / "first", tmp_path / "second", tmp_path / "empty"
+    for folder in (first, second, empty):
+        folder.mkdir()
+
+    def fake(path: Path, executable: bool = True) -> Path:
+        path.write_text("#!/bin/sh\nexit 0\n")
+        path.chmod(0o755 if executable else 0o644)
+        return path
+
+    fake(first / "chromium", executable=False)
+    chrome = fake(first / "google-chrome")
+    chromium_browser = fake(second / "chromium-browser")
+    monkeypatch.setenv("PATH", f"{first}{os.pathsep}{second}")
     path = browser.find_chromium()
-    assert path is not None and os.access(path, os.X_OK)
+    assert path == str(chromium_browser) and os.access(path, os.X_OK)
+    chromium_browser.unlink()
+    assert browser.find_chromium() == str(chrome)
+    monkeypatch.setenv("PATH", str(empty))
+    assert browser.find_chromium() is None
 
 
 def test_plotly_report_has_no_console_errors(pages: dict[str, Path]) -> None:
