@@ -83,14 +83,48 @@ def test_verified_geometry_is_the_plane(matched_ws):
     )
 
 
-def test_rerun_is_skipped_unless_inputs_or_settings_change(matched_ws):
-    images, ws = matched_ws
-    assert features.run(images, ws, CFG.features).skipped
-    assert match.run(ws, CFG.match).skipped
+def test_rerun_is_skipped_unless_inputs_or_settings_change(tmp_path: Path):
+    import os
+
+    import cv2
+
+    images = tmp_path / "images"
+    views = planar_views(4, (240, 180))
+    paths = write_views(images, views[:3])
+    ws = Workspace(tmp_path / "ws")
+    one = dataclasses.replace(CFG.features, num_threads=1)  # no process pool: faster here
+
+    def rerun(features_cfg=one, match_cfg=CFG.match) -> tuple[bool, bool]:
+        """Whether features, then match, were skipped as up to date."""
+        f = features.run(images, ws, features_cfg)
+        return f.skipped, match.run(ws, match_cfg).skipped
+
+    assert rerun() == (False, False)
+    assert rerun() == (True, True)
+    # the inputs: an image replaced by another, an image's time alone, an image added or
+    # removed; each redoes the features and, as they changed, the matches
+    cv2.imwrite(str(paths[1]), cv2.cvtColor(views[3], cv2.COLOR_RGB2BGR))
+    assert rerun() == (False, False)
+    assert rerun() == (True, True)
+    st = paths[0].stat()
+    os.utime(paths[0], ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert rerun() == (False, False)
+    assert rerun() == (True, True)
+    (added,) = write_views(tmp_path / "more", views[3:])
+    added.rename(images / "view_09.png")
+    assert rerun() == (False, False) and ws.record("features").counts["images"] == 4
+    (images / "view_09.png").unlink()
+    assert rerun() == (False, False) and ws.record("features").counts["images"] == 3
+    assert rerun() == (True, True)
+    # the settings: a stage's own redo it and the stages after it, not those before
+    stricter = dataclasses.replace(CFG.match, max_ratio=0.7)
+    assert rerun(match_cfg=stricter) == (True, False)
+    assert rerun(match_cfg=stricter) == (True, True)
+    assert rerun() == (True, False)  # back to the old settings: redo
+    fewer = dataclasses.replace(one, max_num_features=1000)
+    assert rerun(fewer) == (False, False)
+    assert rerun(fewer) == (True, True)
     assert not match.run(ws, CFG.match, force=True).skipped
-    changed = dataclasses.replace(CFG.match, max_ratio=0.7)
-    assert not match.run(ws, changed).skipped
-    assert not match.run(ws, CFG.match).skipped  # back to the old settings: redo
 
 
 def test_downscaled_keypoints_are_in_original_pixels(tmp_path: Path):
