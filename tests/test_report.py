@@ -128,17 +128,33 @@ def test_progress_off_a_terminal_is_log_lines_not_a_bar(caplog):
     assert all("\r" not in x for x in lines)
 
 
-def test_peak_memory_sees_an_allocation_of_the_block():
+def test_peak_memory_sees_an_allocation_of_the_block(monkeypatch):
+    """Each block gets its own peak: a 400 MB array freed inside one block shows in its peak
+    and not in the next block's. Where the kernel's high-water mark cannot be reset the
+    meter says so (exact False) and gives the process's peak so far, an upper bound."""
+    from mvs_cli import memory
     from mvs_cli.memory import peak_memory
 
     with peak_memory() as small:
         np.ones(1000)
+    if not small.exact:
+        pytest.skip(
+            "this kernel does not let the process reset its peak memory (/proc/self/clear_refs):"
+            " a block's own peak cannot be told from the process's peak so far"
+        )
     with peak_memory() as big:
         a = np.ones(50_000_000)  # 400 MB, touched
         del a
-    if big.exact and small.exact:
-        assert big.peak_mb - small.peak_mb > 300
-    assert big.peak_mb > 400
+    with monkeypatch.context() as m:  # as where the reset is refused: the peak so far
+        m.setattr(memory, "_reset_high_water", lambda: False)
+        with peak_memory() as bound:
+            np.ones(1000)
+    with peak_memory() as after:
+        np.ones(1000)
+    assert big.exact and after.exact and not bound.exact
+    assert big.peak_mb > 400 and big.peak_mb - small.peak_mb > 300, (small, big)
+    assert bound.peak_mb >= big.peak_mb, (big, bound)
+    assert big.peak_mb - after.peak_mb > 300, (big, after)  # the block's own, not the past's
 
 
 # ---- tier 2: a finished workspace ------------------------------------------------------------
