@@ -42,17 +42,17 @@ def test_lawn_rig_at_eye_height_on_a_short_arc() -> None:
     spec = scenes.get_scene("lawn")
     assert (spec.rig.width_px, spec.rig.height_px, spec.rig.num_views) == (640, 480, 9)
     centres = np.array([-R.T @ t for R, t in scenes.camera_poses(spec)])
-    assert np.all((centres[:, 2] > 1.45) & (centres[:, 2] < 1.7))  # eye height
+    assert np.all((centres[:, 2] > 1.45) & (centres[:, 2] < 1.75))  # eye height
     assert np.ptp(centres[:, 2]) > 0.08  # not coplanar
-    # Triangulation angles on the facade: 3-4 deg between neighbours (3 deg of azimuth, the
-    # elevations alternating by 2), 12 over 4 steps, 24 end to end.
+    # Triangulation angles on the facade: 2.5-3.5 deg between neighbours (2.5 deg of azimuth,
+    # the elevations alternating by 1.5), 10 over 4 steps, 20 end to end.
     target = np.asarray(scenes.LAWN_TARGET)
     rays = target - centres
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     angle = np.rad2deg(np.arccos(np.clip(np.sum(rays[:-1] * rays[1:], axis=1), -1, 1)))
-    assert np.all((angle > 2.5) & (angle < 4.5))
-    assert 10.0 < np.rad2deg(np.arccos(rays[0] @ rays[4])) < 14.0
-    assert np.rad2deg(np.arccos(rays[0] @ rays[-1])) < 26.0
+    assert np.all((angle > 2.0) & (angle < 4.0))
+    assert 9.0 < np.rad2deg(np.arccos(rays[0] @ rays[4])) < 11.0
+    assert 18.0 < np.rad2deg(np.arccos(rays[0] @ rays[-1])) < 22.0
 
 
 @pytest.fixture(scope="module")
@@ -89,16 +89,16 @@ def test_small_lawn_near_ground_in_the_bottom_rows(small_lawn: Path) -> None:
         assert depth.shape == (SMALL_H, SMALL_W)
         ground = ground_plane_mask(depth, K, cam_from_world)
         near, max_depth = near_ground_mask(depth, ground)
-        assert 0.18 < ground.mean() < 0.30  # the lawn: a quarter of the view
-        assert ground[int(0.8 * SMALL_H) :].mean() > 0.85  # ... nearly all the bottom 20 %
-        assert ground[: SMALL_H // 2].mean() == 0.0  # the facade fills the middle
-        assert 0.09 < near.mean() < 0.14  # the nearest half of it
-        assert near[int(0.9 * SMALL_H) :].mean() > 0.95  # ... fills the bottom 10 %
-        assert not near[: int(0.85 * SMALL_H)].any()
-        assert 2.6 < max_depth < 3.0  # ground 2.3-2.9 units from the camera
-        assert 2.2 < depth[near].min() < 2.5
+        assert 0.32 < ground.mean() < 0.42  # the lawn: over a third of the view
+        assert ground[int(0.7 * SMALL_H) :].mean() > 0.95  # ... all the bottom 30 %
+        assert not ground[: SMALL_H // 2].any()  # the facade fills the middle
+        assert 0.16 < near.mean() < 0.21  # the nearest half of it
+        assert near[int(0.82 * SMALL_H) :].mean() > 0.98  # ... is the bottom 18 %
+        assert not near[: int(0.78 * SMALL_H)].any()
+        assert 3.0 < max_depth < 3.5  # the near lawn 2.2-3.4 units from the camera
+        assert 2.1 < depth[near].min() < 2.5
         facade = (depth > 0) & ~ground
-        assert 3.0 < np.median(depth[facade]) < 4.0  # the facade 3.5 units away
+        assert 5.0 < np.median(depth[facade]) < 6.5  # the facade 5.5 units away
 
 
 def test_small_lawn_scores_its_own_ground_truth(small_lawn: Path, tmp_path: Path) -> None:

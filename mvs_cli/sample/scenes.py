@@ -307,57 +307,52 @@ def _scene_yard() -> SceneSpec:
     )
 
 
-# The lawn scene's layout, world units: the facade's front (y) and the point the cameras
-# look at (on the facade, below eye height), and their distance from it.
-LAWN_FACADE_Y = 3.5
-LAWN_TARGET = (0.0, LAWN_FACADE_Y, 0.85)
-LAWN_DISTANCE = 3.58  # camera centre to LAWN_TARGET: 3.5 along the ground, 0.75 up
+# The lawn scene's layout, world units: the facade's front (y), the point the cameras look
+# at (on the facade, below eye height) and their distance from it.
+LAWN_FACADE_Y = 5.5
+LAWN_TARGET = (0.0, LAWN_FACADE_Y, 0.7)
+LAWN_DISTANCE = 5.58  # camera centre to LAWN_TARGET: 5.5 along the ground, about 0.9 up
 
 
 def _scene_lawn() -> SceneSpec:
     """A facade photographed from a lawn at eye height, the near lawn in the bottom rows.
 
-    Three wall panels (2.4 wide, the middle one 0.25 proud and taller) and a planter in front,
-    3.5 units from 9 cameras on a 24 deg arc around a point of the facade (3 deg of azimuth
-    between neighbours: 3-4 deg triangulation angles on the facade, 12 deg four views
-    apart, 24 end to end), 1.5-1.7 above the ground and pitched down 11-13 deg; a wide-angle
-    lens (f = 500 px, 65 x 51 deg). The ground, a low-contrast lawn (grass photo at 12 % of
-    its contrast, faint detail layer), reaches under and behind the cameras: the bottom
-    quarter of every view sees it 2.3-3.6 units away (z-depth), where the tie points find
-    almost nothing on it, while its pixel-scale texture is left for PatchMatch to match.
+    Four wall panels (2.4 wide, 3 high; two of them proud of the others, one taller) and a
+    planter at their foot, 5.5 units from 9 cameras on a 20 deg arc around a point of the
+    facade (2.5 deg of azimuth between neighbours, the elevations alternating: about 3 deg
+    triangulation angles on the facade between neighbours, 10 deg four views apart, 20 end
+    to end), 1.5-1.7 above the ground and pitched down 8.5-10 deg; a wide-angle lens
+    (f = 450 px, 71 x 56 deg). The ground, a low-contrast lawn (grass photo at 12 % of its
+    contrast, faint detail layer), reaches under and behind the cameras and fills the bottom
+    ~37 % of every view; its nearer half (the bottom ~18 % of the rows) lies 2.2-3.4 units
+    away (z-depth), where the tie points find nothing: the sparse points all lie 4.4 units
+    or more from every camera, so a depth range from them alone cuts the near lawn off,
+    while its pixel-scale texture is left for PatchMatch to match.
     """
     y = LAWN_FACADE_Y
+
+    def panel(name: str, x: float, front: str, proud: float = 0.0, height: float = 3.0):
+        depth = 0.4 + proud
+        return ObjectSpec(
+            "box",
+            name,
+            (2.4, depth, height),
+            (x, y - proud + depth / 2, 0.0),
+            0.0,
+            ("brick", "brick", "brick", front, "gravel", "gravel"),
+        )
+
     objects = (
-        ObjectSpec("ground", "ground", (12.0, 12.0), (0.0, 2.0, 0.0), 0.0, ("lawn",)),
-        ObjectSpec(
-            "box",
-            "wall_left",
-            (2.4, 0.4, 2.3),
-            (-2.4, y + 0.2, 0.0),
-            0.0,
-            ("brick", "brick", "brick", "brick", "gravel", "gravel"),
-        ),
-        ObjectSpec(
-            "box",
-            "wall_middle",
-            (2.4, 0.65, 2.7),
-            (0.0, y + 0.325 - 0.25, 0.0),
-            0.0,
-            ("brick", "brick", "brick", "rocket", "gravel", "gravel"),
-        ),
-        ObjectSpec(
-            "box",
-            "wall_right",
-            (2.4, 0.4, 2.3),
-            (2.4, y + 0.2, 0.0),
-            0.0,
-            ("brick", "brick", "brick", "chelsea", "gravel", "gravel"),
-        ),
+        ObjectSpec("ground", "ground", (16.0, 16.0), (0.0, 3.0, 0.0), 0.0, ("lawn",)),
+        panel("wall_1", -3.6, "brick"),
+        panel("wall_2", -1.2, "rocket", proud=0.3, height=3.4),
+        panel("wall_3", 1.2, "ihc"),
+        panel("wall_4", 3.6, "chelsea", proud=0.15),
         ObjectSpec(
             "box",
             "planter",
-            (1.1, 0.45, 0.5),
-            (-1.9, y - 0.5, 0.0),
+            (1.2, 0.5, 0.55),
+            (2.6, y - 0.4, 0.0),
             0.0,
             ("coffee", "coffee", "coffee", "astronaut", "grass", "gravel"),
         ),
@@ -381,11 +376,11 @@ def _scene_lawn() -> SceneSpec:
         textures=textures,
         rig=RigSpec(
             num_views=9,
-            focal_px=500.0,
+            focal_px=450.0,
             distance=LAWN_DISTANCE,
-            elevations_deg=(11.0, 13.0),
-            azimuth_start_deg=-102.0,
-            azimuth_span_deg=27.0,
+            elevations_deg=(8.5, 10.0),
+            azimuth_start_deg=-100.0,
+            azimuth_span_deg=22.5,
             target=LAWN_TARGET,
             jitter_distance=0.01,
             jitter_target=0.03,
