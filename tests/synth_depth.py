@@ -3,6 +3,7 @@ workspace holding them as ``mvs depth`` writes them, for the fusion and meshing 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -79,15 +80,23 @@ def box_depth(K, pose, size, lo, hi) -> np.ndarray:
     return np.where(hit, tmin, 0).reshape(h, w).astype(np.float32)
 
 
+def world_points(depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """The world point seen at each pixel of a z-depth map, (H, W, 3) (garbage where 0)."""
+    h, w = depth.shape
+    o, d = _rays(K, pose, w, h)
+    return (o + d * depth.reshape(-1, 1)).reshape(h, w, 3)
+
+
 def write_views(
     ws: Workspace,
     depths: list[np.ndarray],
     K: np.ndarray,
     poses: list[np.ndarray],
-    colour: tuple[int, int, int] = (200, 120, 40),
+    colour: tuple[int, int, int] | Callable[[np.ndarray], np.ndarray] = (200, 120, 40),
 ) -> list[str]:
-    """Depth maps (confidence 1 where there is depth) and flat colour images written through
-    the workspace, recorded as given depth maps; returns the names."""
+    """Depth maps (confidence 1 where there is depth) and colour images written through the
+    workspace, recorded as given depth maps; returns the names. ``colour``: one for every
+    pixel, or a function of the world points (N, 3) giving their colours (N, 3) in 0..255."""
     from mvs_cli.depthmap import DepthMap
     from mvs_cli.stages.depth import record_given_maps
 
@@ -106,19 +115,26 @@ def write_views(
             )
         )
         img = np.zeros(d.shape + (3,), np.uint8)
-        img[...] = colour
+        if callable(colour):
+            seen = d > 0
+            rgb = colour(world_points(d, K, pose)[seen])
+            img[seen] = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
+        else:
+            img[...] = colour
         Image.fromarray(img).save(ws.dense_images_dir / name)
         names.append(name)
     record_given_maps(ws, "synthetic views")
     return names
 
 
-def sphere_workspace(root: Path, radius: float = 1.0, size=(160, 120), n: int = 8) -> Workspace:
+def sphere_workspace(
+    root: Path, radius: float = 1.0, size=(160, 120), n: int = 8, colour=(200, 120, 40)
+) -> Workspace:
     ws = Workspace(root)
     K = intrinsics(*size, f=size[0] * 0.9)
     poses = ring_cameras(n, 4.0 * radius)
     depths = [sphere_depth(K, p, size, (0, 0, 0), radius) for p in poses]
-    write_views(ws, depths, K, poses)
+    write_views(ws, depths, K, poses, colour)
     return ws
 
 

@@ -28,9 +28,26 @@ from synth_depth import box_workspace, sphere_workspace  # isort: skip
 CFG = load_config()
 
 
+def colour_at(p: np.ndarray) -> np.ndarray:
+    """The sphere's colour at world points (N, 3), 0..255: linear in the position, so that a
+    colour moved to another vertex shows (a flat colour would hide it)."""
+    return 127.5 + 127.0 * np.asarray(p, float)
+
+
+def colour_error(m) -> float:
+    """The largest difference between a mesh's (or cloud's) vertex colours and colour_at."""
+    c = np.asarray(m.visual.vertex_colors)[:, :3].astype(float)
+    return float(np.abs(c - colour_at(m.vertices)).max())
+
+
+# a voxel (0.04 here) moves the colour by 5: TSDF colours are the views' at the voxels, within
+# a voxel of the surface point (measured: at most 4.4)
+COLOUR_TOLERANCE = 8.0
+
+
 @pytest.fixture(scope="module")
 def sphere_ws(tmp_path_factory) -> Workspace:
-    ws = sphere_workspace(tmp_path_factory.mktemp("sphere") / "ws")
+    ws = sphere_workspace(tmp_path_factory.mktemp("sphere") / "ws", colour=colour_at)
     fuse.run(ws, CFG.fuse)
     mesh.run(ws, dataclasses.replace(CFG.mesh, formats=("ply", "obj", "glb")))
     return ws
@@ -77,8 +94,7 @@ def test_sphere_mesh_is_closed_and_coloured(sphere_ws: Workspace):
     m = trimesh.load(sphere_ws.mesh_path)
     assert m.is_watertight
     assert abs(m.volume - 4 / 3 * np.pi) / (4 / 3 * np.pi) < 0.01
-    colours = np.asarray(m.visual.vertex_colors)[:, :3]
-    assert np.abs(colours.astype(int) - [200, 120, 40]).max() <= 2
+    assert colour_error(m) < COLOUR_TOLERANCE
 
 
 def test_exports_read_back(sphere_ws: Workspace):
@@ -87,8 +103,7 @@ def test_exports_read_back(sphere_ws: Workspace):
         m = trimesh.load(sphere_ws.mesh_export_path(fmt), force="mesh")
         assert len(m.faces) == len(ref.faces), fmt
         assert abs(m.area - ref.area) / ref.area < 1e-4, fmt
-        c = np.asarray(m.visual.vertex_colors)
-        assert np.abs(c[:, :3].astype(int) - [200, 120, 40]).max() <= 2, fmt
+        assert colour_error(m) < COLOUR_TOLERANCE, fmt
 
 
 def test_fused_points_lie_on_the_sphere(sphere_ws: Workspace):
@@ -96,6 +111,9 @@ def test_fused_points_lie_on_the_sphere(sphere_ws: Workspace):
     r = np.linalg.norm(cloud.vertices, axis=1)
     voxel = sphere_ws.record("fuse").counts["voxel_size"]
     assert len(r) > 5000 and np.percentile(np.abs(r - 1), 99) < 0.5 * voxel
+    assert voxel == pytest.approx(0.04, rel=0.05)  # COLOUR_TOLERANCE's voxel
+    c = np.asarray(cloud.colors)[:, :3].astype(float)
+    assert np.abs(c - colour_at(cloud.vertices)).max() < COLOUR_TOLERANCE
 
 
 def test_mesh_reruns_from_the_saved_volume(sphere_ws: Workspace):

@@ -63,13 +63,19 @@ def test_coarsen_and_decimate_keep_the_surface_and_the_colours():
 
     sphere = trimesh.creation.icosphere(subdivisions=6)  # 81920 faces, radius 1
     v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
-    colours = np.tile(np.array([200, 30, 30], np.uint8), (len(v), 1))
+
+    def colour_at(p: np.ndarray) -> np.ndarray:  # linear in the position: a colour moved to
+        return 127.5 + 127.0 * p  # another vertex, or averaged over far ones, shows
+
+    colours = np.round(colour_at(v)).astype(np.uint8)
     for reduce, target in ((coarsen, 20_000), (decimate, 5_000)):
         rv, rf, rc = reduce(v, f, colours, target)
         assert 0.4 * target <= len(rf) <= 1.25 * target, (reduce.__name__, len(rf))
         assert np.abs(np.linalg.norm(rv, axis=1) - 1).max() < 0.05
         assert rf.max() < len(rv) and len(rc) == len(rv)
-        assert (np.abs(rc.astype(int) - [200, 30, 30]) <= 1).all()
+        # each vertex keeps the colour of where it is (measured: within 1.0 and 3.6)
+        err = np.abs(rc.astype(float) - colour_at(rv)).max()
+        assert err < 5, (reduce.__name__, err)
     assert coarsen(v, f, colours, 10**6)[1] is f  # small enough: the mesh itself
 
 
