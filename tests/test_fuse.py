@@ -341,18 +341,49 @@ def test_decimation_leaves_no_debris(small_finished_ws: Workspace):
 
 def test_fusing_and_meshing_again_gives_the_same_bytes(small_finished_ws: Workspace, tmp_path):
     """open3d lists the volume's blocks in its hash map's order, which changes between runs;
-    the mesh and the fused points must not."""
+    the mesh and the fused points must not: twice here, then once more in a second process
+    (its own hash seed too), as a rerun of `mvs fuse` and `mvs mesh` would be."""
+    import hashlib
+    import os
     import shutil
+    import subprocess
+    import sys
 
-    from conftest import small_config
+    from conftest import REPO, small_config
 
     ws = Workspace(tmp_path / "ws")
     shutil.copytree(small_finished_ws.root, ws.root)
     cfg = small_config()
+
+    def outputs() -> tuple[str, str]:  # digests: a failure does not print megabytes
+        return tuple(
+            hashlib.sha256(p.read_bytes()).hexdigest() for p in (ws.mesh_path, ws.fused_cloud_path)
+        )
+
     runs = []
     for _ in range(2):
         fuse.run(ws, cfg.fuse, force=True)
         res = mesh.run(ws, cfg.mesh, force=True)
-        runs.append((ws.mesh_path.read_bytes(), ws.fused_cloud_path.read_bytes(), res.counts))
-    assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]
-    assert runs[0][2]["dropped_components"] == runs[1][2]["dropped_components"]
+        runs.append((*outputs(), res.counts["dropped_components"]))
+    assert runs[0] == runs[1]
+    ws.mesh_path.unlink()
+    ws.fused_cloud_path.unlink()
+    again = (
+        "import sys; sys.path.insert(0, sys.argv[2])\n"
+        "from conftest import small_config\n"
+        "from mvs_cli.stages import fuse, mesh\n"
+        "from mvs_cli.workspace import Workspace\n"
+        "ws, cfg = Workspace(sys.argv[1]), small_config()\n"
+        "fuse.run(ws, cfg.fuse, force=True)\n"
+        "print(mesh.run(ws, cfg.mesh, force=True).counts['dropped_components'])\n"
+    )
+    env = {**os.environ, "PYTHONHASHSEED": "random"}
+    done = subprocess.run(
+        [sys.executable, "-c", again, str(ws.root), str(REPO / "tests")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (*outputs(), int(done.stdout.split()[-1])) == runs[0]
