@@ -308,6 +308,19 @@ class SfmConfig(_Section):
     tri_min_angle_deg: float = _f(
         1.5, "triangulation: least angle between two rays", "deg", ge=0, lt=90
     )
+    known_min_points: int = _f(
+        20,
+        "--known-poses: an image with fewer points has its tracks triangulated again down to "
+        "the angle of known_min_parallax_px",
+        "count",
+        ge=0,
+    )
+    known_min_parallax_px: float = _f(
+        2.0,
+        "--known-poses: least parallax of those points (an angle of this over the focal length)",
+        "px",
+        gt=0,
+    )
     tri_num_passes: int = _f(
         2, "triangulation: passes, each dropping rays above max_reproj_error_px", "count", ge=1
     )
@@ -497,7 +510,11 @@ class DepthConfig(_Section):
         le=64,
     )
     depth_margin: float = _f(
-        0.25, "depth range: sparse depths' 1-99 percentiles widened by this", "fraction", ge=0
+        0.25,
+        "random start: the sparse depths' 1-99 percentiles widened by this (the search spans "
+        "the frusta's overlap)",
+        "fraction",
+        ge=0,
     )
     seed_from_points: bool = _f(True, "start the pixels of sparse points from their depth")
     window_radius_px: int = _f(5, "matching window half size", "px", ge=1, le=32)
@@ -552,6 +569,14 @@ class DepthConfig(_Section):
         True,
         "filter: a rejected pixel takes the nearest surface that min_consistent_views other "
         "views' maps agree on there, when its own image matches it (cost <= max_cost)",
+    )
+    init_wide_fraction: float = _f(
+        0.25,
+        "random start: pixels drawing their depth from the whole search range (the frusta's "
+        "overlap) instead of the sparse points' range",
+        "fraction",
+        ge=0,
+        le=1,
     )
     seed: int = _f(0, "random seed of PatchMatch (deterministic runs)", ge=0)
     num_workers: int | None = _f(

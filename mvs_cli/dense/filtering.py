@@ -149,6 +149,11 @@ def remove_small_regions(depth: np.ndarray, min_region_px: int, max_rel_step: fl
     return out
 
 
+# the window radius of the weighted median over filled pixels (two views: `mvs stereo` and the
+# depth stage with fill_holes); chosen on Middlebury's fold A, see mvs_cli.rig.twoview
+MEDIAN_RADIUS_PX = 10
+
+
 @dataclass(frozen=True)
 class FilterSettings:
     """How raw maps are filtered; :class:`mvs_cli.config.DepthConfig` documents each (the two

@@ -107,6 +107,7 @@ class PatchMatchParams:
     view_selection: bool = True
     depth_perturbation: float = 0.05
     normal_perturbation: float = 0.3
+    init_wide_fraction: float = 0.25
     seed: int = 0
 
 
@@ -405,9 +406,12 @@ def _cost(y, x, d, n0, n1, n2, ref, weights, sum_w, mean, var, oy, ox, srcs, src
 # ---- initialisation and sweeps -------------------------------------------------------------
 @nb.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def initialise(depth, normal, cost, seeded, ref, weights, sum_w, mean, var, oy, ox, srcs,
-               src_hw, A, b, cam, dmin, dmax, top_k, seed):  # fmt: skip
+               src_hw, A, b, cam, dmin, dmax, imin, imax, wide_fraction, top_k,
+               seed):  # fmt: skip
     """Random planes (uniform inverse depth, normals facing the camera) where ``seeded`` is
-    False; the given depth with a fronto-parallel normal where it is True. Costs filled in."""
+    False: a ``wide_fraction`` of the pixels draw their depth from the whole range [dmin,
+    dmax], the others from [imin, imax] (where the sparse points are); the given depth with a
+    fronto-parallel normal where ``seeded`` is True. Costs filled in."""
     H, W = depth.shape
     for y in nb.prange(H):
         buf = np.empty(MAX_SOURCES, np.float64)
@@ -419,7 +423,11 @@ def initialise(depth, normal, cost, seeded, ref, weights, sum_w, mean, var, oy, 
                 norm = math.sqrt(rx * rx + ry * ry + rz * rz)
                 n0, n1, n2 = -rx / norm, -ry / norm, -rz / norm
             else:
-                d = _random_depth(dmin, dmax, _uniform(seed, p, 0, 0))
+                u = _uniform(seed, p, 0, 0)
+                if _uniform(seed, p, 0, 3) < wide_fraction:
+                    d = _random_depth(dmin, dmax, u)
+                else:
+                    d = _random_depth(imin, imax, u)
                 n0, n1, n2 = _random_normal(rx, ry, rz, seed, p, 0, 1)
             depth[y, x] = d
             normal[y, x, 0] = n0
@@ -724,13 +732,17 @@ def patchmatch(
     params: PatchMatchParams,
     seeds_cam: np.ndarray | None = None,
     timings: dict[str, float] | None = None,
+    init_range: tuple[float, float] | None = None,
 ) -> PatchMatchResult:
     """Run PatchMatch for one reference view, coarse to fine.
 
     ``ref`` and ``srcs``: grey images (float, [0, 1]); ``K_*``: COLMAP pinhole matrices (pixel
     centres at +0.5); ``poses``: (R, t) source from reference; ``depth_range``: (min, max) in
     model units; ``seeds_cam``: optional (N, 3) sparse points in the reference camera frame,
-    whose pixels start from the points' depths instead of random planes.
+    whose pixels start from the points' depths instead of random planes; ``init_range``: where
+    the other pixels' random depths are drawn from, but for ``params.init_wide_fraction`` of
+    them, which draw from the whole ``depth_range`` (default: all from ``depth_range``). The
+    search itself always spans ``depth_range``.
 
     The coarsest level starts from random planes and scores every candidate on the ``top_k``
     best of all sources; each finer level starts from the planes of the level above and, with
@@ -749,6 +761,10 @@ def patchmatch(
     dmin, dmax = float(depth_range[0]), float(depth_range[1])
     if not (0 < dmin < dmax):
         raise ValueError(f"bad depth range {depth_range}")
+    imin, imax = (dmin, dmax) if init_range is None else (float(v) for v in init_range)
+    imin, imax = max(imin, dmin), min(imax, dmax)
+    if not imin < imax:
+        imin, imax = dmin, dmax
     levels = pyramid_levels(ref.shape, params)
     ref_pyr = _pyramid(ref, levels)
     src_pyr = [_pyramid(s, levels) for s in srcs]
@@ -777,7 +793,8 @@ def patchmatch(
             depth = _rasterise_seeds(seeds_cam, K_l, (H, W))
             seeded = depth > 0
             normal = np.zeros((H, W, 3), np.float32)
-            initialise(depth, normal, cost, seeded, *level.common, dmin, dmax, top_k, seed)
+            initialise(depth, normal, cost, seeded, *level.common, dmin, dmax, imin, imax,
+                       float(params.init_wide_fraction), top_k, seed)  # fmt: skip
             clock.lap("initialise")
             iterations, n_refine = params.coarse_iterations, params.coarse_refinements
         else:

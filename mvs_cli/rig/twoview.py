@@ -8,8 +8,9 @@ or with Middlebury's ``calib.txt`` for a pair rectified already. The left image'
   image as the only source, for both views, then the left-right check of the depth stage's
   filter (:mod:`mvs_cli.dense.filtering`); the settings are the two-view ones of
   :func:`two_view_config`. Sparse SIFT matches along the rows give it seeds; it searches
-  the declared disparity range whole (``ndisp`` or ``--num-disparities``), and narrows the
-  guessed one (a quarter of the width) to the seeds' depths, widened;
+  the declared disparity range whole (``ndisp`` or ``--num-disparities``); without one, every
+  disparity the image width allows (the depth stage's frustum rule), the seeds' depths only
+  centring its random start;
 - ``sgbm``: OpenCV's semi-global matcher;
 - ``block``: plain window matching along the rows (:mod:`mvs_cli.rig.block`), the textbook
   baseline.
@@ -40,6 +41,7 @@ import numpy as np
 
 from mvs_cli.atomic import atomic_path, atomic_write_text
 from mvs_cli.config import DepthConfig
+from mvs_cli.dense.filtering import MEDIAN_RADIUS_PX
 from mvs_cli.errors import GroundTruthError, StereoInputError
 from mvs_cli.rig import block
 from mvs_cli.rig.cameras import Rig
@@ -47,10 +49,10 @@ from mvs_cli.rig.cameras import Rig
 log = logging.getLogger(__name__)
 
 SEED_FEATURES = 4000  # SIFT features per image for the seeds
-# the weighted median filter over the filled pixels: its window's radius, chosen on fold A
-# (stereo.TUNED_ON; patchmatch's mean bad-2.0 0.2062 unfiltered, 0.1997 / 0.1970 / 0.1961 with
-# radius 5 / 10 / 17 px): 10 px, within 0.001 of 17 px at a third of its time
-MEDIAN_RADIUS_PX = 10
+# the weighted median filter over the filled pixels: its window's radius
+# (filtering.MEDIAN_RADIUS_PX, 10 px), chosen on fold A (stereo.TUNED_ON; patchmatch's mean
+# bad-2.0 0.2062 unfiltered, 0.1997 / 0.1970 / 0.1961 with radius 5 / 10 / 17 px): within
+# 0.001 of 17 px at a third of its time
 METHODS = ("patchmatch", "sgbm", "block")
 
 
@@ -238,7 +240,7 @@ def _grey(rgb: np.ndarray) -> np.ndarray:
 def row_matches(pair: RectifiedPair, max_dy_px: float = 1.5) -> np.ndarray:
     """(N, 3) ``u, v, d``: left pixels (COLMAP convention) and disparities of OpenCV SIFT
     matches (Lowe's ratio test at ``match.max_ratio``, mutual) that lie on one row (within
-    ``max_dy_px``) and in the disparity range."""
+    ``max_dy_px``) and in the disparity range (a declared one; else up to the width)."""
     from mvs_cli.config import MatchConfig
 
     sift = cv2.SIFT_create(nfeatures=SEED_FEATURES)
@@ -261,6 +263,8 @@ def row_matches(pair: RectifiedPair, max_dy_px: float = 1.5) -> np.ndarray:
     b = np.array([kr[i].pt for i in idx[:, 1]])
     d = a[:, 0] - b[:, 0]
     lo, hi = pair.min_disparity, pair.min_disparity + pair.num_disparities
+    if not pair.range_declared:  # a guessed range: any disparity the width allows
+        hi = pair.shape[1]
     keep = (np.abs(a[:, 1] - b[:, 1]) <= max_dy_px) & (d >= lo) & (d <= hi)
     return np.column_stack([a[keep] + 0.5, d[keep]])
 
@@ -278,6 +282,28 @@ def _depth_range(
     lo, hi = widened_range(z_seeds, margin)
     lo, hi = max(lo, lo_b), min(hi, hi_b)
     return (lo, hi) if hi > lo else (lo_b, hi_b)
+
+
+def _frustum_range(pair: RectifiedPair, cfg: DepthConfig) -> tuple[float, float]:
+    """The depths where either view's frustum overlaps the other's with measurable parallax
+    (:func:`mvs_cli.dense.views.frustum_depth_range`, the depth stage's rule): disparities
+    from ``min_parallax_px`` up to the image width."""
+    from mvs_cli.dense.views import ViewCamera, frustum_depth_range
+    from mvs_cli.stages.depth import view_settings
+
+    h, w = pair.shape
+    left = ViewCamera("left", pair.K_left, np.hstack([np.eye(3), np.zeros((3, 1))]), w, h)
+    right = ViewCamera(
+        "right", pair.K_right, np.hstack([np.eye(3), [[-pair.baseline], [0.0], [0.0]]]), w, h
+    )
+    settings = view_settings(cfg)
+    ranges = [frustum_depth_range(a, [b], settings) for a, b in ((left, right), (right, left))]
+    found = [r for r in ranges if r is not None]
+    if not found:
+        raise StereoInputError(
+            "the two rectified views do not overlap: check the rig file or the pair's order"
+        )
+    return min(r[0] for r in found), max(r[1] for r in found)
 
 
 def _disparity_bounds_as_depth(pair: RectifiedPair) -> tuple[float, float]:
@@ -312,19 +338,27 @@ def patchmatch_disparity(
     K0, K1 = pair.K_left, pair.K_right
     xyz_l = backproject(K0, np.eye(3, 4), seeds[:, 0], seeds[:, 1], z)
     xyz_r = xyz_l - np.array([B, 0.0, 0.0])
-    bounds = _disparity_bounds_as_depth(pair)
-    # a declared range is searched whole (the seeds miss textureless and far regions); chosen
-    # on fold A (stereo.TUNED_ON) with the median filter on: mean bad-2.0 0.1955 against 0.1969
-    # for the seeds' range, and no pair worse than stereo-eval's either way. A guessed range
-    # (a quarter of the width) is narrowed to the seeds' depths, widened.
-    depth_range = bounds if pair.range_declared else _depth_range(z, bounds, cfg.depth_margin)
+    # A declared range is searched whole (the seeds miss textureless and far regions; chosen
+    # on fold A, stereo.TUNED_ON, with the median filter on: mean bad-2.0 0.1955 against
+    # 0.1969 for the seeds' range, and no pair worse than stereo-eval's either way). Without
+    # one, the search spans every disparity the image width allows, as the depth stage's
+    # frustum rule gives it (from min_parallax_px up to the width); the seeds, where there are
+    # 20 or more, only centre the random start.
+    depth_range = (
+        _disparity_bounds_as_depth(pair) if pair.range_declared else _frustum_range(pair, cfg)
+    )
+    init_range = _depth_range(z, depth_range, cfg.depth_margin) if len(z) >= 20 else None
     gl, gr = _grey(pair.left_rgb), _grey(pair.right_rgb)
     eye = np.eye(3)
     P0 = np.hstack([eye, np.zeros((3, 1))])
     P1 = np.hstack([eye, np.array([[-B], [0.0], [0.0]])])
     t0 = time.perf_counter()
-    raw_l = patchmatch(gl, K0, [gr], [K1], [(eye, P1[:, 3])], depth_range, params, xyz_l)
-    raw_r = patchmatch(gr, K1, [gl], [K0], [(eye, -P1[:, 3])], depth_range, params, xyz_r)
+    raw_l = patchmatch(
+        gl, K0, [gr], [K1], [(eye, P1[:, 3])], depth_range, params, xyz_l, init_range=init_range
+    )
+    raw_r = patchmatch(
+        gr, K1, [gl], [K0], [(eye, -P1[:, 3])], depth_range, params, xyz_r, init_range=init_range
+    )
     t_pm = time.perf_counter() - t0
     src = DepthMap(
         "right",
@@ -341,6 +375,7 @@ def patchmatch_disparity(
     figures = {
         "seeds": int(len(z)),
         "depth_range": [round(float(v), 6) for v in depth_range],
+        "start_range": None if init_range is None else [round(float(v), 6) for v in init_range],
         "patchmatch_s": round(t_pm, 2),
     }
     return disp, measured, figures

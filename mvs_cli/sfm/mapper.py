@@ -43,6 +43,7 @@ adjustment (only what changed), and written out at the end (:meth:`NativeMapper.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 
@@ -287,19 +288,59 @@ class NativeMapper:
     def triangulate_known(
         self, poses: dict[int, np.ndarray], cameras: dict[int, pycolmap.Camera]
     ) -> Model:
-        """Keep the given poses and cameras fixed; triangulate, refine points only, filter."""
+        """Keep the given poses and cameras fixed; triangulate, refine points only, filter.
+
+        An image left with fewer than ``known_min_points`` points (a stereo pair or a strip
+        whose baselines are all short: every angle under ``tri_min_angle_deg``) has its tracks
+        triangulated again down to the angle of ``known_min_parallax_px`` at its focal length:
+        with the poses given, such points are still good depths for the dense stages' seeds,
+        and the other images' points keep the usual least angle."""
         model = new_model(self.g)
         model.poses = {i: p.copy() for i, p in poses.items()}
         for cid, cam in cameras.items():
             model.cameras[cid] = copy_camera(cam)
         fixed = set(model.poses)
+        self._triangulate_fixed(model, fixed, None)
+        few = [i for i, n in self._points_per_image(model).items() if n < self.cfg.known_min_points]
+        if few:
+            focal = max(float(model.cameras[self.g.camera_of[i]].mean_focal_length()) for i in few)
+            angle = min(self.cfg.tri_min_angle_deg, float(np.degrees(
+                self.cfg.known_min_parallax_px / focal)))  # fmt: skip
+            tracks = np.unique(self.obs.track[np.isin(self.obs.image, few)])
+            before = model.num_points
+            cfg = self.tri.cfg
+            self.tri.cfg = dataclasses.replace(cfg, tri_min_angle_deg=angle)
+            try:
+                self._triangulate_fixed(model, fixed, tracks)
+            finally:
+                self.tri.cfg = cfg
+            log.info(
+                "known poses: %d image(s) had fewer than %d points; their tracks triangulated "
+                "again down to %.3g deg: %d points more",
+                len(few),
+                self.cfg.known_min_points,
+                angle,
+                model.num_points - before,
+            )
+        return model
+
+    def _triangulate_fixed(self, model: Model, fixed: set[int], tracks: np.ndarray | None) -> None:
+        """Triangulate (only ``tracks``, when given), complete, filter and refine the points of
+        a model whose poses are fixed, twice."""
         for _ in range(2):
-            self.tri.triangulate(model)
+            self.tri.triangulate(model, tracks)
             self.tri.complete_tracks(model)
             self.tri.filter(model)
             self.ba.adjust(model, set(), fixed, refine_intrinsics=False)
             self.tri.filter(model)
-        return model
+
+    def _points_per_image(self, model: Model) -> dict[int, int]:
+        """Each posed image's number of points (its inlier observations of triangulated
+        tracks)."""
+        obs = self.obs
+        mask = model.inlier[obs.order] & model.triangulated[obs.track]
+        counts = np.bincount(obs.image[mask], minlength=obs.num_ids)
+        return {int(i): int(counts[i]) for i in model.poses}
 
     # ------------------------------------------------------------------ driver
     def run(self) -> list[Model]:

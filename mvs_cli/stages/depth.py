@@ -46,7 +46,7 @@ from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1  # of the fingerprints: a change recomputes every view
+FORMAT_VERSION = 2  # of the fingerprints: a change recomputes every view
 
 
 def patchmatch_params(cfg: DepthConfig) -> PatchMatchParams:
@@ -105,6 +105,7 @@ def compute_raw(task: RawTask) -> tuple[str, float]:
         plan.depth_range,
         task.params,
         seeds_cam=plan.seeds_cam,
+        init_range=plan.init_range,
     )
     ws.save_depth_map(
         DepthMap(
@@ -146,6 +147,8 @@ def compute_filtered(task: FilterTask) -> tuple[str, float]:
     filtered, confidence, normal = filter_depth(
         ref, raw.cost, sources, settings, _cost_function(task)
     )
+    if settings.fill_holes:
+        filtered = _median_of_filled(ws, view.name, filtered, confidence > 0, task.params)
     ws.save_depth_map(
         DepthMap(
             view.name,
@@ -160,6 +163,27 @@ def compute_filtered(task: FilterTask) -> tuple[str, float]:
     ws.save_depth_preview(view.name, preview_image(filtered))
     ws.save_colmap_depth(view.name, filtered, normal)
     return view.name, float((filtered > 0).mean())
+
+
+def _median_of_filled(
+    ws: Workspace, name: str, depth: np.ndarray, measured: np.ndarray, params: PatchMatchParams
+) -> np.ndarray:
+    """The pixels filled along rows (``fill_holes``: two views) given the colour-weighted
+    median of their window's inverse depths, as ``mvs stereo`` gives its disparities
+    (:func:`mvs_cli.dense.filtering.weighted_median_fill`; for a rectified pair the disparity
+    is affine in the inverse depth, so the median is the same)."""
+    from mvs_cli.dense.filtering import MEDIAN_RADIUS_PX, weighted_median_fill
+
+    rgb = ws.load_undistorted_rgb(name, depth.shape)
+    if rgb is None:
+        return depth
+    with np.errstate(divide="ignore"):
+        inv = np.where(depth > 0, 1.0 / depth, np.nan)
+    inv = weighted_median_fill(
+        inv, measured, rgb, MEDIAN_RADIUS_PX, params.sigma_color, params.sigma_spatial_px
+    )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(inv > 0, 1.0 / inv, 0).astype(np.float32)
 
 
 def _cost_function(task: FilterTask):
@@ -266,6 +290,7 @@ def _raw_fingerprint(
             cam(plan.ref),
             [cam(s) for s in plan.sources],
             np.round(plan.depth_range, 9).tolist(),
+            None if plan.init_range is None else np.round(plan.init_range, 9).tolist(),
             (len(seeds), float(np.round(seeds.sum(), 6)) if len(seeds) else 0.0),
         ]
     )
@@ -290,6 +315,13 @@ def action(ctx: Context) -> Outcome:
     for s in skipped:
         log.warning("depth: %s skipped: %s", s.name, s.reason)
     for p in plans:
+        if p.from_cameras:
+            log.warning(
+                "depth: %s shares too few sparse points with any view; its %d sources are "
+                "chosen from the cameras alone (frustum overlap and baseline)",
+                p.ref.name,
+                len(p.sources),
+            )
         if p.narrow:
             log.warning(
                 "depth: %s: no source sees its points at %g deg or more (a narrow baseline); "
@@ -387,6 +419,8 @@ def action(ctx: Context) -> Outcome:
     }
     if any(p.narrow for p in plans):
         counts["narrow_baseline_views"] = sum(p.narrow for p in plans)
+    if any(p.from_cameras for p in plans):
+        counts["views_planned_from_cameras"] = sum(p.from_cameras for p in plans)
     if computed:  # throughput of pass 1 on all cores, not one worker's time
         mpix = sum(p.ref.width_px * p.ref.height_px / 1e6 for p in computed)
         counts["s_per_view"] = round(pass1_s / len(computed), 2)
