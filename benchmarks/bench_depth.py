@@ -8,6 +8,9 @@ multi-view scenes with ground-truth cameras.
    on the same pair in the same run: bad-2.0 over all pixels with a finite ground truth (a
    missing value counts as bad) and over ``mask0nocc.png``; seconds per pair (ours: the depth
    stage; SGBM: its compute call).
+1b. Small pairs: the same 15 pairs resized by 0.5 and 0.25
+   (:func:`mvs_cli.eval.stereo.scale_scene`), ours and SGBM on each: small images with small
+   disparities, where few or no sparse points survive triangulation; no pair may fail.
 2. Multi-view, on ground-truth cameras (``sfm --known-poses``): the sample scene (ground-truth
    depth: within 1 % of the truth, completeness, accuracy of the estimated pixels) and
    ``middlebury_mview_templeSparseRing`` (no depth ground truth: valid fraction only); seconds
@@ -21,7 +24,8 @@ multi-view scenes with ground-truth cameras.
    the share of each phase (``patchmatch(..., timings=)``).
 
 Targets (PASS/FAIL; exit 1 when one fails): mean bad-2.0 (all pixels) over the pairs at most
-0.55 x SGBM's, the held-out pairs' at most 0.65 x, no pair worse than SGBM; sample scene
+0.50 x SGBM's, the held-out pairs' at most 0.65 x, no pair worse than SGBM; the small pairs:
+none fails, their mean below SGBM's and none worse; sample scene
 (``still_life``, held out of ``cv_multi.py``'s choice of the multi-view settings):
 completeness >= 92 % with >= 99 % of the estimated pixels within 1 %; one 640x480 view with 5
 sources in under 10 s; narrow: a map for every view and >= 80 % of the pixels within 2 %;
@@ -31,7 +35,8 @@ Writes the section ``## Depth maps`` of ``BENCHMARKS.md``.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_depth.py [--parts stereo,sample,temple] [--scenes A,B]
+    .venv/bin/python benchmarks/bench_depth.py [--parts stereo,small,sample,temple]
+        [--scenes A,B]
         [--out BENCHMARKS.md] [--keep DIR]
 """
 
@@ -77,7 +82,15 @@ class Part:
     key: str
 
 
-PARTS = [Part("stereo"), Part("sample"), Part("temple"), Part("narrow"), Part("speed")]
+PARTS = [
+    Part("stereo"),
+    Part("small"),
+    Part("sample"),
+    Part("temple"),
+    Part("narrow"),
+    Part("speed"),
+]
+SMALL_FACTORS = (0.5, 0.25)
 FOUNTAIN = DATASETS / "strecha_fountain-P11"
 SPEED_SIZES = (640, 1000, 2000)
 SPEED_VIEW = "0005.jpg"
@@ -122,15 +135,20 @@ def sgbm(scene: Path) -> tuple[float, float, float]:
     return bad_pixels(disp, gt, None), bad_pixels(disp, gt, mask), seconds
 
 
-def bench_stereo(work: Path, scenes: list[str] | None) -> list[PairRow]:
+def bench_stereo(work: Path, scenes: list[str] | None, factor: float = 1.0) -> list[PairRow]:
+    """Ours and SGBM on each pair; with ``factor`` < 1 on the pairs resized by it
+    (:func:`mvs_cli.eval.stereo.scale_scene`: small images, small disparities)."""
     cfg = load_config()
     rows = []
+    tag = "stereo" if factor == 1.0 else f"stereo_x{factor:g}"
     for scene in stereo_eval.find_scenes(STEREO, scenes):
-        ours = stereo_eval.score_scene(scene, work / "stereo", cfg, force=True)  # failed: all bad
+        if factor != 1.0:
+            scene = stereo_eval.scale_scene(scene, work / f"{tag}_pairs" / scene.name, factor)
+        ours = stereo_eval.score_scene(scene, work / tag, cfg, force=True)  # failed: all bad
         s_all, s_nonocc, s_s = sgbm(scene)
         rows.append(
             PairRow(
-                scene.name,
+                scene.name if ours.error is None else f"{scene.name} (failed)",
                 ours.bad2_all,
                 ours.bad2_nonocc,
                 ours.depth_seconds,
@@ -332,9 +350,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ratio = m["ours_all"] / m["sgbm_all"]
                 verdicts.append(
                     (
-                        "mean bad-2.0 (all) <= 0.55 x SGBM's",
+                        "mean bad-2.0 (all) <= 0.50 x SGBM's",
                         f"{m['ours_all']:.3f} vs {m['sgbm_all']:.3f} (x{ratio:.2f})",
-                        ratio <= 0.55,
+                        ratio <= 0.50,
                     )
                 )
                 worse = [r.scene for r in rows if r.ours_all > r.sgbm_all]
@@ -362,6 +380,62 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ]
             elif "stereo" in parts:
                 log.warning("skipping stereo: %s is absent", STEREO)
+            if "small" in parts and STEREO.is_dir():
+                scenes = args.scenes.split(",") if args.scenes else None
+                header = ["pair", "size", "ours all", "SGBM all", "ours s"]
+                table, verdict_rows = [], []
+                for factor in SMALL_FACTORS:
+                    rows = bench_stereo(work, scenes, factor)
+                    calib = [
+                        read_calib(
+                            work / f"stereo_x{factor:g}_pairs" / r.scene.split()[0] / "calib.txt"
+                        )
+                        for r in rows
+                    ]
+                    for r, c in zip(rows, calib, strict=True):
+                        table.append(
+                            [
+                                r.scene,
+                                f"{c.width_px}x{c.height_px}",
+                                _f(r.ours_all),
+                                _f(r.sgbm_all),
+                                _f(r.ours_s, 1),
+                            ]
+                        )
+                    mean_o = float(np.mean([r.ours_all for r in rows]))
+                    mean_s = float(np.mean([r.sgbm_all for r in rows]))
+                    table.append([f"**mean x{factor:g}**", "", _f(mean_o), _f(mean_s), ""])
+                    failed = [r.scene for r in rows if r.scene.endswith("(failed)")]
+                    worse = [r.scene for r in rows if r.ours_all > r.sgbm_all]
+                    verdict_rows += [
+                        (
+                            f"pairs at x{factor:g}: none fails",
+                            ", ".join(failed) or "none",
+                            not failed,
+                        ),
+                        (
+                            f"pairs at x{factor:g}: mean bad-2.0 below SGBM's, none worse",
+                            f"{mean_o:.3f} vs {mean_s:.3f}; worse: {', '.join(worse) or 'none'}",
+                            mean_o < mean_s and not worse,
+                        ),
+                    ]
+                verdicts += verdict_rows
+                print(bf.text_table(header, table))
+                sections += [
+                    "### Small pairs: Middlebury 2014 Q resized (bad-2.0, missing counted bad)",
+                    "",
+                    bf.md_table(header, table),
+                    "",
+                    "The same 15 pairs resized by "
+                    + " and ".join(f"{f:g}" for f in SMALL_FACTORS)
+                    + " (`mvs_cli.eval.stereo.scale_scene`: images area-averaged, the true "
+                    "disparity and `calib.txt` scaled): small images with small disparities "
+                    "and triangulation angles, where too few sparse points survive to choose "
+                    "sources or a depth range from. Ours: `stereo-eval` through the pipeline "
+                    "as above; SGBM as above on the resized pair (its `ndisp` scaled). No "
+                    "setting was chosen on these.",
+                    "",
+                ]
             multi = []
             one_view = None
             if "sample" in parts:

@@ -196,3 +196,37 @@ def test_the_side_without_sparse_points_comes_back(undistorted, still_life: Path
     clipped = within_1pct(_raw_depth(undistorted, cut, cut.init_range, None))
     assert ours >= every - 0.1, (ours, every)
     assert clipped < ours - 0.1, (clipped, ours)
+
+
+def test_the_ground_in_front_of_the_cameras_gets_its_depth(tmp_path: Path):
+    """The ``lawn`` scene (a facade photographed from a lawn at eye height), rendered at 320 x
+    240 with 5 of its views: no sparse point lies on the near lawn (the nearest are 4.4 units
+    off, the near lawn 2.2-3.4), so a range from the points cuts it off (0.03 of it within 1 %
+    at 640 x 480 before). At least 80 % of the near lawn's pixels must be within 1 % of the
+    truth; the facade's accuracy is checked over the whole view."""
+    from unittest import mock
+
+    from mvs_cli.eval.depth import evaluate_workspace, summarise
+    from mvs_cli.eval.ground import score_near_ground
+    from mvs_cli.pipeline import run_pipeline
+    from mvs_cli.sample import scenes, writer
+    from mvs_cli.workspace import Workspace
+
+    spec = scenes.get_scene("lawn")
+    w, h = 320, 240
+    rig = dataclasses.replace(
+        spec.rig, width_px=w, height_px=h, focal_px=spec.rig.focal_px * w / spec.rig.width_px,
+        num_views=5,
+    )  # fmt: skip
+    spec = dataclasses.replace(spec, rig=rig, supersample=1)
+    scene = tmp_path / "lawn"
+    with mock.patch.object(writer, "get_scene", lambda name: spec):
+        writer.write_scene("lawn", scene)
+    ws = Workspace(tmp_path / "ws")
+    params = {"sfm": {"known_poses": scene / "gt" / "sparse"}}
+    run_pipeline(ws, load_config(), scene / "images", until="depth", params=params)
+    near = score_near_ground(ws, scene / "gt" / "depth", scene / "gt" / "sparse")
+    assert near.near_pixels > 0.08 * 5 * w * h  # the near lawn: the bottom fifth or so
+    assert near.within >= 0.80, near.within
+    whole = summarise(evaluate_workspace(ws, scene / "gt" / "depth"))
+    assert whole["within"]["1%"] >= 0.85 and whole["completeness"] >= 0.9, whole

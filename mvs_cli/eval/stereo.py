@@ -283,3 +283,53 @@ def bad_pixels(
     err = np.abs(disparity - gt)
     bad = ~np.isfinite(err) | (err > threshold_px)
     return float(bad[valid].mean()) if valid.any() else float("nan")
+
+
+def scale_scene(scene: Path, out: Path, factor: float) -> Path:
+    """A copy of the Middlebury scene folder ``scene`` resized by ``factor`` (0 < factor <= 1)
+    into ``out`` (the folder is written, then returned): the images area-averaged, the
+    ground-truth disparity sampled at the nearest pixel and scaled, ``calib.txt``'s focal
+    lengths, principal points, ``doffs``, ``ndisp`` and size scaled, and ``gt_colmap``'s
+    cameras with them (the baseline stays). Small pairs of small disparities, from real ones."""
+    import cv2
+
+    from mvs_cli.colmap_model import load_model
+    from mvs_cli.rig.block import write_pfm
+
+    if not 0 < factor <= 1:
+        raise GroundTruthError(f"--scale {factor}: must be in (0, 1]")
+    calib = read_calib(scene / "calib.txt")
+    w = max(8, int(round(calib.width_px * factor)))
+    h = max(8, int(round(calib.height_px * factor)))
+    sx, sy = w / calib.width_px, h / calib.height_px
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("im0.png", "im1.png"):
+        img = cv2.imread(str(scene / name), cv2.IMREAD_COLOR)
+        if img is None:
+            raise GroundTruthError(f"{scene / name} is not a readable image")
+        cv2.imwrite(str(out / name), cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA))
+    gt = read_pfm(scene / "disp0GT.pfm")
+    write_pfm(out / "disp0GT.pfm", cv2.resize(gt, (w, h), interpolation=cv2.INTER_NEAREST) * sx)
+    if (scene / "mask0nocc.png").is_file():
+        mask = cv2.imread(str(scene / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(
+            str(out / "mask0nocc.png"), cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST)
+        )
+
+    def k_text(K: np.ndarray) -> str:
+        return f"[{K[0, 0] * sx} 0 {K[0, 2] * sx} ; 0 {K[1, 1] * sy} {K[1, 2] * sy} ; 0 0 1]"
+
+    (out / "calib.txt").write_text(
+        f"cam0={k_text(calib.K0)}\ncam1={k_text(calib.K1)}\ndoffs={calib.doffs * sx}\n"
+        f"baseline={calib.baseline}\nwidth={w}\nheight={h}\n"
+        f"ndisp={max(1, int(np.ceil(calib.ndisp * sx)))}\nisint=0\n"
+    )
+    rec = load_model(scene / "gt_colmap")
+    for cam in rec.cameras.values():
+        fx, fy, cx, cy = cam.params
+        cam.params = [fx * sx, fy * sy, cx * sx, cy * sy]
+        cam.width, cam.height = w, h
+    (out / "gt_colmap").mkdir(exist_ok=True)
+    rec.write_text(str(out / "gt_colmap"))
+    return out
