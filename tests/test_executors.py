@@ -91,23 +91,32 @@ def test_a_worker_killed_mid_run_does_not_fail_it(cluster, small_finished_ws, tm
     for p in (ws.root / "depth_raw").rglob("*.npz"):
         p.unlink()  # so that the first raw map written marks the middle of the run
     killed: list[str] = []
+    at_kill: dict = {}  # what the run was doing when the first raw map appeared
+    run_over = threading.Event()
 
     pids = cluster.client.run(os.getpid)  # {worker address: process id}
 
+    def raw_maps() -> int:
+        return len(list((ws.root / "depth_raw").rglob("*.npz")))
+
     def kill_one_when_started() -> None:
         until = time.monotonic() + 120
-        while time.monotonic() < until and not any((ws.root / "depth_raw").rglob("*.npz")):
+        while time.monotonic() < until and not run_over.is_set() and not raw_maps():
             time.sleep(0.1)
-        worker = sorted(pids)[0]
-        os.kill(pids[worker], signal.SIGKILL)
-        killed.append(worker)
+        busy = sorted(w for w, keys in cluster.client.processing().items() if keys)
+        at_kill.update(raw_maps=raw_maps(), busy=busy, run_over=run_over.is_set())
+        if busy:  # a worker with a view of its own to compute, not an idle one
+            os.kill(pids[busy[0]], signal.SIGKILL)
+            killed.append(busy[0])
 
     t = threading.Thread(target=kill_one_when_started, daemon=True)
     t.start()
     with executors.using(cluster):
         _depth_again(ws)
+    run_over.set()
     t.join(5)
-    assert killed, "a worker was killed during the run"
+    assert killed, f"a busy worker was killed during the run: {at_kill}"
+    assert not at_kill["run_over"] and 1 <= at_kill["raw_maps"] < 8, at_kill  # in the middle
     assert killed[0] not in cluster.client.scheduler_info()["workers"]  # it died; its nanny
     assert len(cluster.client.scheduler_info()["workers"]) == 2  # started another
     assert _maps(ws) == _maps(small_finished_ws)

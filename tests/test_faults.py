@@ -234,11 +234,26 @@ def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
     }
 
 
+def _pool_workers(pid: int) -> list[int]:
+    """The process pool's workers among ``pid``'s children (not multiprocessing's resource
+    tracker, which lives as long as the process whether a pool runs or not)."""
+    out = []
+    for child in _children(pid):
+        with contextlib.suppress(OSError):
+            if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                out.append(child)
+    return out
+
+
 def test_nothing_is_written_after_a_depth_run_is_killed(finished, tmp_path):
     """kill -9 of `mvs depth` while its workers compute: within a second no worker lives, and
     no file of the workspace changes after that."""
     ws = _copy(finished, tmp_path)
     started = time.time_ns()
+
+    def new_raw_maps() -> int:
+        return sum(p.stat().st_mtime_ns > started for p in ws.root.glob("depth_raw/*.npz"))
+
     proc = subprocess.Popen(
         [sys.executable, "-m", "mvs_cli.cli", "depth", str(ws.root), "--force"]
         + ["--num-workers", "2"],
@@ -247,14 +262,16 @@ def test_nothing_is_written_after_a_depth_run_is_killed(finished, tmp_path):
     )
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # until the first new raw map is there
-            if any(p.stat().st_mtime_ns > started for p in ws.root.glob("depth_raw/*.npz")):
-                break
-            time.sleep(0.05)
-        workers = _children(proc.pid)
+        while time.monotonic() < deadline and proc.poll() is None and not new_raw_maps():
+            time.sleep(0.05)  # until the first new raw map is there
+        workers = _pool_workers(proc.pid)
+        assert proc.poll() is None, "mvs depth ended before it could be killed"
+        assert new_raw_maps(), "no raw map in 60 s: the kill would not be in the middle"
         assert workers, "the depth pool should be running"
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
+        # killed in the middle: views were still to compute
+        assert new_raw_maps() < VIEWS, "the kill came after every view's PatchMatch"
         time.sleep(1.0)
         assert not [w for w in workers if _alive(w)]
         before = _snapshot(ws.root)
