@@ -113,7 +113,7 @@ def test_rerun_skips_and_a_filter_change_keeps_the_patchmatch_results(dense_copy
 
 def test_no_overlap_is_a_clear_error(dense_copy: Workspace):
     cfg = dataclasses.replace(load_config().depth, min_source_points=10**6)
-    with pytest.raises(NoDepthViewsError, match="no source view shares"):
+    with pytest.raises(NoDepthViewsError, match="can get a depth map"):
         depth.run(dense_copy, cfg, names=VIEWS[:1])
 
 
@@ -133,11 +133,26 @@ def test_cli_bad_input(tmp_path: Path, still_life_copy: Workspace):
 
 
 def test_cli_depth_eval_reports_means(dense_ws: Workspace, still_life: Path):
-    r = CliRunner().invoke(
-        cli, ["depth-eval", str(dense_ws.root), "--gt-depth", str(still_life / "gt" / "depth")]
-    )
+    """A row per view, then the mean of each column (the median for the median error), as
+    the library computes them."""
+    gt = still_life / "gt" / "depth"
+    r = CliRunner().invoke(cli, ["depth-eval", str(dense_ws.root), "--gt-depth", str(gt)])
     assert r.exit_code == 0, r.output
-    assert r.output.splitlines()[-1].startswith("mean")
+    head, *body, last = [ln.split() for ln in r.output.strip().splitlines()]
+    assert " ".join(head) == (
+        "view complete within 0.5% within 1% within 2% acc 0.5% acc 1% acc 2% med rel err"
+    )
+    assert sorted(row[0] for row in body) == VIEWS and last[0] == "mean"
+    views = np.array([[float(x) for x in row[1:]] for row in body])
+    mean = np.array([float(x) for x in last[1:]])
+    assert views.shape == (len(VIEWS), 8) and mean.shape == (8,)
+    # printed to 3 decimals (the median error to 4): a mean of rounded values is within 1e-3
+    np.testing.assert_allclose(mean[:7], views[:, :7].mean(axis=0), atol=1e-3)
+    assert mean[7] == pytest.approx(np.median(views[:, 7]), abs=1e-4)
+    m = summarise(evaluate_workspace(dense_ws, gt))
+    want = [m["completeness"], *m["within"].values(), *m["accuracy"].values()]
+    np.testing.assert_allclose(mean, [*want, m["median_rel_error"]], atol=6e-4)
+    assert mean[5] >= 0.95  # accuracy within 1 %, as in the test of the target above
 
 
 @pytest.mark.real
