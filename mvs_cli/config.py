@@ -578,6 +578,11 @@ class DepthConfig(_Section):
         ge=0,
         le=1,
     )
+    widen_piled_bounds: bool = _f(
+        True,
+        "where the depths pile up against a bound of the search after the coarsest level, "
+        "widen it (the far one 4x, the near one 0.5x) and run that level again",
+    )
     seed: int = _f(0, "random seed of PatchMatch (deterministic runs)", ge=0)
     num_workers: int | None = _f(
         None, f"views computed at once (processes), {_THREADS}", "count", ge=1, hashed=False

@@ -230,3 +230,40 @@ def test_the_ground_in_front_of_the_cameras_gets_its_depth(tmp_path: Path):
     assert near.within >= 0.80, near.within
     whole = summarise(evaluate_workspace(ws, scene / "gt" / "depth"))
     assert whole["within"]["1%"] >= 0.85 and whole["completeness"] >= 0.9, whole
+
+
+@pytest.mark.parametrize("widen", [True, False])
+def test_depths_piled_up_against_the_far_bound_widen_it(widen: bool):
+    """A textured plane at 0.5 px of disparity, beyond the frusta rule's far bound (1 px of
+    parallax): its depths pile up there after the coarsest level, the far bound moves out to
+    4x (0.25 px) and the plane gets its depth; without widening it stays at the bound."""
+    from mvs_cli.dense.patchmatch import PatchMatchParams, patchmatch
+    from mvs_cli.dense.views import ViewCamera, ViewSettings, frustum_depth_range
+
+    w, h, f, b = 240, 180, 240.0, 0.1
+    tex = cv2.cvtColor(texture(512, seed=9), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255
+    tex = cv2.resize(tex, (w + 20, h), interpolation=cv2.INTER_AREA)
+    left = np.ascontiguousarray(tex[:, :w])
+    xs = np.arange(w, dtype=np.float32)[None, :] + 0.5  # right pixel u sees left u + 0.5
+    right = cv2.remap(tex, np.broadcast_to(xs, (h, w)).copy(),
+                      np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)).copy(),
+                      cv2.INTER_CUBIC)  # fmt: skip
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    views = [
+        ViewCamera(n, K, np.hstack([np.eye(3), [[-x], [0.0], [0.0]]]), w, h)
+        for n, x in (("left", 0.0), ("right", b))
+    ]
+    rng = frustum_depth_range(views[0], [views[1]], ViewSettings())
+    assert rng[1] == pytest.approx(f * b, rel=0.02)  # 1 px of disparity
+    params = PatchMatchParams(top_k=1, widen_piled_bounds=widen)
+    pose = (np.eye(3), np.array([-b, 0.0, 0.0]))
+    r = patchmatch(left, K, [right], [K], [pose], rng, params)
+    inner = r.depth[20:-20, 20:-20]
+    z_true = f * b / 0.5
+    if widen:
+        assert r.widened == ("far",) and r.depth_range[1] == pytest.approx(4 * rng[1])
+        # 20 % of the depth is 0.1 px of disparity here (measured: 11 %, 0.055 px)
+        assert np.median(np.abs(inner - z_true) / z_true) < 0.2
+    else:
+        assert r.widened == () and r.depth_range == rng
+        assert np.median(inner) < 0.55 * z_true

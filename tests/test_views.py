@@ -63,9 +63,10 @@ def test_wide_baselines_are_not_narrow_and_no_parallax_is_skipped():
 
 
 def test_the_search_range_reaches_where_parallax_is_lost_and_the_start_is_the_sparse_range():
-    """The arc's points lie at depths of about 2.9-3.5, but the search spans the frusta's overlap: out to
-    where the widest source's parallax falls to 1 px (about f * baseline), narrow or not; the
-    sparse points only give the random start's range (their percentiles, widened 25 %)."""
+    """The arc's points lie at depths of about 2.9-3.5, but the search spans the frusta's
+    overlap: out to where the widest source's parallax falls to 1 px (about f * baseline),
+    narrow or not; the sparse points only give the random start's range (their percentiles,
+    widened 25 %)."""
     for angles in ([0.0, 0.5, 1.0, 1.5], [0.0, 10.0, 20.0]):
         plans, _ = plan_views(_arc_model(angles), ViewSettings(num_sources=3))
         first = plans[0]

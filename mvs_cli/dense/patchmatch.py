@@ -108,6 +108,7 @@ class PatchMatchParams:
     depth_perturbation: float = 0.05
     normal_perturbation: float = 0.3
     init_wide_fraction: float = 0.25
+    widen_piled_bounds: bool = True
     seed: int = 0
 
 
@@ -582,6 +583,33 @@ class PatchMatchResult:
     depth: np.ndarray  # (H, W) float32, model units
     normal: np.ndarray  # (H, W, 3) float32, reference camera frame, facing the camera
     cost: np.ndarray  # (H, W) float32, aggregated 1 - NCC in [0, 2]
+    depth_range: tuple[float, float] | None = None  # searched in the end (widened, or given)
+    widened: tuple[str, ...] = ()  # the bounds widened because depths piled up there
+
+
+# Depths piling up against a bound of the search: after the coarsest level, more than
+# PILE_FRACTION of the pixels matched well (cost under PILE_COST) with an inverse depth within
+# PILE_BAND of the span from a bound. The far bound is then moved out to PILE_FAR_FACTOR times
+# its depth (a quarter of the parallax), the near one in to PILE_NEAR_FACTOR, those pixels
+# start again in the new band, and the coarsest level's iterations run once more.
+PILE_COST = 0.5
+PILE_BAND = 0.01
+PILE_FRACTION = 0.02
+PILE_FAR_FACTOR = 4.0
+PILE_NEAR_FACTOR = 0.5
+
+
+def piled_up(
+    depth: np.ndarray, cost: np.ndarray, dmin: float, dmax: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Masks of the well-matched pixels whose depth lies against the far and the near bound
+    (see ``PILE_*``)."""
+    inv = 1.0 / np.maximum(depth, 1e-12)
+    span = 1.0 / dmin - 1.0 / dmax
+    good = cost < PILE_COST
+    far = good & (inv - 1.0 / dmax <= PILE_BAND * span)
+    near = good & (1.0 / dmin - inv <= PILE_BAND * span)
+    return far, near
 
 
 def relative_poses(
@@ -772,6 +800,7 @@ def patchmatch(
     top_k = int(min(params.top_k, len(srcs)))
     seed = int(params.seed)
     areas, area_len = propagation_areas()
+    widened: tuple[str, ...] = ()
     depth = normal = None
     K_prev = None
     step = 0  # iteration counter across levels: perturbations shrink with it
@@ -805,31 +834,74 @@ def patchmatch(
             if not params.view_selection:
                 views[:] = 0
             iterations, n_refine = params.fine_iterations, params.fine_refinements
-        for _ in range(iterations):
-            scale = 0.5**step
-            for color in (0, 1):
-                sweep(
-                    color,
-                    2 * step + color,
-                    depth,
-                    normal,
-                    cost,
-                    views,
-                    *level.common,
-                    dmin,
-                    dmax,
-                    top_k,
-                    areas,
-                    area_len,
-                    n_refine,
-                    params.depth_perturbation * scale,
-                    params.normal_perturbation * scale,
-                    seed,
+        sweeps = (depth, normal, cost, views, level, top_k, areas, area_len, n_refine, params)
+        step = _sweeps(*sweeps, iterations, step, dmin, dmax)
+        if lev == levels - 1 and params.widen_piled_bounds:
+            far, near = piled_up(depth, cost, dmin, dmax)
+            new_min = dmin * PILE_NEAR_FACTOR if near.mean() > PILE_FRACTION else dmin
+            new_max = dmax * PILE_FAR_FACTOR if far.mean() > PILE_FRACTION else dmax
+            if (new_min, new_max) != (dmin, dmax):
+                widened = tuple(
+                    n for n, w in (("near", new_min < dmin), ("far", new_max > dmax)) if w
                 )
-            step += 1
+                _restart_in_band(depth, normal, cost, level, top_k, seed,
+                                 far if new_max > dmax else None, (dmax, new_max),
+                                 near if new_min < dmin else None, (new_min, dmin))  # fmt: skip
+                dmin, dmax = new_min, new_max
+                step = _sweeps(*sweeps, iterations, step, dmin, dmax)
         clock.lap("sweep")
         K_prev = K_l
-    return PatchMatchResult(depth, normal, cost)
+    return PatchMatchResult(depth, normal, cost, (dmin, dmax), widened)
+
+
+def _sweeps(depth, normal, cost, views, level, top_k, areas, area_len, n_refine, params,
+            iterations, step, dmin, dmax) -> int:  # fmt: skip
+    """``iterations`` red-black sweeps over [dmin, dmax]; returns the iteration counter after
+    them (the perturbations shrink with it)."""
+    for _ in range(iterations):
+        scale = 0.5**step
+        for color in (0, 1):
+            sweep(
+                color,
+                2 * step + color,
+                depth,
+                normal,
+                cost,
+                views,
+                *level.common,
+                dmin,
+                dmax,
+                top_k,
+                areas,
+                area_len,
+                n_refine,
+                params.depth_perturbation * scale,
+                params.normal_perturbation * scale,
+                int(params.seed),
+            )
+        step += 1
+    return step
+
+
+def _restart_in_band(depth, normal, cost, level, top_k, seed, far, far_band, near,
+                     near_band) -> None:  # fmt: skip
+    """The pixels of the masks ``far`` and ``near`` (None: none) start again from random
+    depths (uniform in inverse depth) within their band, facing the camera; costs refreshed."""
+    rng = np.random.default_rng(int(seed) + 7919)
+    cam = level.common[-1]
+    for mask, (lo, hi) in ((far, far_band), (near, near_band)):
+        if mask is None or not mask.any():
+            continue
+        ys, xs = np.nonzero(mask)
+        inv = 1 / hi + rng.random(len(ys)) * (1 / lo - 1 / hi)
+        d = (1.0 / inv).astype(np.float64)
+        rays = np.stack([(xs - cam[2]) / cam[0], (ys - cam[3]) / cam[1], np.ones(len(ys))], 1)
+        n = -rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        out = np.empty(len(ys), np.float64)
+        _costs_at(ys.astype(np.int64), xs.astype(np.int64), d, n, out, *level.common, top_k)
+        depth[ys, xs] = d
+        normal[ys, xs] = n
+        cost[ys, xs] = out
 
 
 class _PhaseClock:

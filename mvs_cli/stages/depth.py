@@ -91,8 +91,9 @@ def _images_and_poses(ws: Workspace, plan: ViewPlan):
     return ref, srcs, poses
 
 
-def compute_raw(task: RawTask) -> tuple[str, float]:
-    """PatchMatch of one view into its raw map; returns (name, seconds)."""
+def compute_raw(task: RawTask) -> tuple[str, float, tuple[str, ...], tuple[float, float]]:
+    """PatchMatch of one view into its raw map; returns (name, seconds, the bounds widened
+    where depths piled up against them, the range searched in the end)."""
     t0 = time.perf_counter()
     plan, ws = task.plan, task.ws
     ref, srcs, poses = _images_and_poses(ws, plan)
@@ -115,13 +116,13 @@ def compute_raw(task: RawTask) -> tuple[str, float]:
             plan.ref.cam_from_world,
             normal=result.normal,
             cost=result.cost,
-            depth_range=plan.depth_range,
+            depth_range=result.depth_range,
             sources=tuple(s.name for s in plan.sources),
             fingerprint=task.fingerprint,
         ),
         raw=True,
     )
-    return plan.ref.name, time.perf_counter() - t0
+    return plan.ref.name, time.perf_counter() - t0, result.widened, result.depth_range
 
 
 def preview_image(depth: np.ndarray) -> np.ndarray:
@@ -351,13 +352,25 @@ def action(ctx: Context) -> Outcome:
         if force or ws.depth_fingerprint(plan.ref.name, raw=True) != raw_fp[plan.ref.name]
     ]
     times: dict[str, float] = {}
+    widened_views: dict[str, list[float]] = {}
     pass1_s = 0.0
     if raw_tasks:
         _warm_up()
         t1 = time.perf_counter()
         n = max(1, min(workers, len(raw_tasks)))
-        times = dict(_run_pool(compute_raw, raw_tasks, n, max(1, cores // n), "depth"))
+        done = _run_pool(compute_raw, raw_tasks, n, max(1, cores // n), "depth")
         pass1_s = time.perf_counter() - t1
+        times = {name: s for name, s, _, _ in done}
+        for name, _, widened, rng in done:
+            if widened:
+                log.warning(
+                    "depth: %s: depths piled up against the %s bound of its search; widened "
+                    "to %.4g-%.4g and searched again",
+                    name,
+                    " and ".join(widened),
+                    *rng,
+                )
+                widened_views[name] = [round(float(x), 6) for x in rng]
 
     # Pass 2: filtering against the sources' raw maps.
     settings = filter_settings(cfg)
@@ -421,6 +434,8 @@ def action(ctx: Context) -> Outcome:
         counts["narrow_baseline_views"] = sum(p.narrow for p in plans)
     if any(p.from_cameras for p in plans):
         counts["views_planned_from_cameras"] = sum(p.from_cameras for p in plans)
+    if widened_views:
+        counts["views_with_widened_range"] = len(widened_views)
     if computed:  # throughput of pass 1 on all cores, not one worker's time
         mpix = sum(p.ref.width_px * p.ref.height_px / 1e6 for p in computed)
         counts["s_per_view"] = round(pass1_s / len(computed), 2)
@@ -428,7 +443,10 @@ def action(ctx: Context) -> Outcome:
     details = DepthRecord(
         skipped_views={s.name: s.reason for s in skipped},
         sources={p.ref.name: [s.name for s in p.sources] for p in plans},
-        depth_ranges={p.ref.name: [round(x, 6) for x in p.depth_range] for p in plans},
+        depth_ranges={
+            p.ref.name: widened_views.get(p.ref.name, [round(x, 6) for x in p.depth_range])
+            for p in plans
+        },
         max_pixels=int(max(pixels)),
     )
     warnings = tuple(f"{s.name}: {s.reason}" for s in skipped)
