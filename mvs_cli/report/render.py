@@ -51,7 +51,9 @@ def colour_depth(depth_m: np.ndarray) -> np.ndarray:
 
 
 def _o3d_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray):
-    import open3d as o3d
+    from mvs_cli.o3d import open3d
+
+    o3d = open3d()  # loads the libusb that open3d's wheel links first
 
     mesh = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
