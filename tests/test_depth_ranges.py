@@ -172,7 +172,7 @@ def test_the_side_without_sparse_points_comes_back(undistorted, still_life: Path
     from mvs_cli.stages.depth import view_settings
 
     rec = undistorted.load_dense_model("depth")
-    settings = view_settings(load_config().depth)
+    settings = dataclasses.replace(view_settings(load_config().depth), num_sources=4)  # time
     (full,) = plan_views(rec, settings, names=[VIEW])[0]
     z_near, z_far = np.percentile(full.seeds_cam[:, 2], [20, 80] if kept == "near" else [10, 95])
     R, t = full.ref.cam_from_world[:, :3], full.ref.cam_from_world[:, 3]
