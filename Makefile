@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets
+.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs
 
 setup: $(STAMP)
 
@@ -31,7 +31,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) work *.egg-info
 
-bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets
+bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs
 
 bench-features: setup
 	$(BIN)/python benchmarks/bench_features.py
@@ -68,3 +68,6 @@ bench-cv-multi: setup
 
 bench-presets: setup
 	$(BIN)/python benchmarks/bench_presets.py
+
+bench-openmvs: setup
+	$(BIN)/python benchmarks/bench_openmvs.py
