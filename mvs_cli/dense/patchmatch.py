@@ -597,16 +597,19 @@ PILE_BAND = 0.01
 PILE_FRACTION = 0.02
 PILE_FAR_FACTOR = 4.0
 PILE_NEAR_FACTOR = 0.5
+PILE_MIN_STD = 0.005  # intensity in [0, 1]: 1.3 grey levels; a sky's gradient has about 0.003
 
 
 def piled_up(
-    depth: np.ndarray, cost: np.ndarray, dmin: float, dmax: float
+    depth: np.ndarray, cost: np.ndarray, var: np.ndarray, dmin: float, dmax: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Masks of the well-matched pixels whose depth lies against the far and the near bound
-    (see ``PILE_*``)."""
+    """Masks of the well-matched, textured pixels (the reference window's intensity standard
+    deviation ``sqrt(var)`` at least PILE_MIN_STD) whose depth lies against the far and the
+    near bound (see ``PILE_*``). Without the texture a smooth gradient (a clear sky) counts:
+    it matches itself at every depth, and would pile up at the far bound of every view."""
     inv = 1.0 / np.maximum(depth, 1e-12)
     span = 1.0 / dmin - 1.0 / dmax
-    good = cost < PILE_COST
+    good = (cost < PILE_COST) & (var >= PILE_MIN_STD**2)
     far = good & (inv - 1.0 / dmax <= PILE_BAND * span)
     near = good & (1.0 / dmin - inv <= PILE_BAND * span)
     return far, near
@@ -837,7 +840,7 @@ def patchmatch(
         sweeps = (depth, normal, cost, views, level, top_k, areas, area_len, n_refine, params)
         step = _sweeps(*sweeps, iterations, step, dmin, dmax)
         if lev == levels - 1 and params.widen_piled_bounds:
-            far, near = piled_up(depth, cost, dmin, dmax)
+            far, near = piled_up(depth, cost, level.common[4], dmin, dmax)
             new_min = dmin * PILE_NEAR_FACTOR if near.mean() > PILE_FRACTION else dmin
             new_max = dmax * PILE_FAR_FACTOR if far.mean() > PILE_FRACTION else dmax
             if (new_min, new_max) != (dmin, dmax):
