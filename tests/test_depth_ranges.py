@@ -138,14 +138,14 @@ def undistorted(still_life: Path, still_life_ws, tmp_path_factory):
     return ws
 
 
-def _raw_depth(ws, plan, depth_range, init_range):
+def _raw_depth(ws, plan, depth_range, init_range, widen: bool = True):
     from mvs_cli.dense.patchmatch import patchmatch, relative_poses
     from mvs_cli.stages.depth import patchmatch_params
 
     ref = ws.load_undistorted_gray(plan.ref.name)
     srcs = [ws.load_undistorted_gray(s.name) for s in plan.sources]
     poses = relative_poses(plan.ref.cam_from_world, [s.cam_from_world for s in plan.sources])
-    params = patchmatch_params(load_config().depth)
+    params = dataclasses.replace(patchmatch_params(load_config().depth), widen_piled_bounds=widen)
     return patchmatch(
         ref,
         plan.ref.K,
@@ -193,7 +193,8 @@ def test_the_side_without_sparse_points_comes_back(undistorted, still_life: Path
 
     every = within_1pct(_raw_depth(undistorted, full, full.depth_range, full.start_range))
     ours = within_1pct(_raw_depth(undistorted, cut, cut.depth_range, cut.start_range))
-    clipped = within_1pct(_raw_depth(undistorted, cut, cut.init_range, None))
+    # the old rule: the points' range alone, and nothing widened where depths pile up at it
+    clipped = within_1pct(_raw_depth(undistorted, cut, cut.init_range, None, widen=False))
     assert ours >= every - 0.1, (ours, every)
     assert clipped < ours - 0.1, (clipped, ours)
 
