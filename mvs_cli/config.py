@@ -570,6 +570,21 @@ class DepthConfig(_Section):
         "filter: a rejected pixel takes the nearest surface that min_consistent_views other "
         "views' maps agree on there, when its own image matches it (cost <= max_cost)",
     )
+    fill_gap_px: int = _f(
+        15,
+        "filter: gaps of at most this many pixels along a row or column are closed by "
+        "interpolation where their two ends lie on one surface (0 = off; chosen on yard)",
+        "px",
+        ge=0,
+        le=64,
+    )
+    fill_gap_max_rel_step: float = _f(
+        0.025,
+        "filter: a gap's two ends lie on one surface when their depths differ by at most this",
+        "fraction",
+        gt=0,
+        le=1,
+    )
     init_wide_fraction: float = _f(
         0.25,
         "random start: pixels drawing their depth from the whole search range (the frusta's "

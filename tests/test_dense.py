@@ -377,6 +377,50 @@ def test_fill_along_rows_takes_the_farther_neighbour():
     np.testing.assert_array_equal(out[2], [3, 3, 3, 3, 3])
 
 
+@pytest.mark.parametrize("size", [(60, 80), (480, 640)])
+def test_fill_gaps_closes_short_gaps_on_a_surface_and_nothing_else(size):
+    """On a slanted plane (inverse depth affine in the pixels) the closed gaps get the plane's
+    depth; a gap longer than the limit, one at the border and one across a depth step stay
+    empty; normals are interpolated unit vectors, confidences the lower end's. At 80 x 60 and
+    640 x 480: the limit is in pixels, and what it closes is decided by the two ends."""
+    from mvs_cli.dense.filtering import fill_gaps
+
+    h, w = size
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    z = 1.0 / (0.2 + 0.0002 * u + 0.0001 * v)  # a plane seen by the camera
+    z[:, w // 2 :] *= np.where(np.arange(h) < 10, 1.5, 1.0)[:, None]  # a step in rows 0-9
+    depth = z.astype(np.float32)
+    normal = np.zeros((h, w, 3), np.float32)
+    normal[..., 2] = -1
+    normal[:, w // 2 :, 0] = -1  # the right half's normals lean: interpolation shows
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    conf = np.full((h, w), 0.9, np.float32)
+    conf[:, w // 2 :] = 0.5
+    holes = np.zeros((h, w), bool)
+    holes[20, w // 2 - 3 : w // 2 + 3] = True  # 6 px across the halves: closed
+    holes[28:36, 10:18] = True  # 8 x 8 px: too long both ways
+    holes[38:46, 0:3] = True  # at the border, and 8 px tall
+    holes[0:9, w // 2 - 2 : w // 2 + 2] = True  # across the step, and at the top border
+    holes[50:55, 30] = True  # a vertical run of 5: closed along the column
+    holes[50:55, 29] = True
+    holes[50:55, 31] = True
+    d_in = np.where(holes, 0, depth)
+    d, n, c = fill_gaps(d_in, normal, conf, max_gap_px=7, max_rel_step=0.025)
+    closed = holes & (d > 0)
+    assert closed[20].sum() == 6 and closed[50:55, 29:32].all()
+    assert not closed[28:36, 10:18].any() and not closed[38:46, :3].any()
+    assert not closed[0:9].any()
+    rel = np.abs(d[closed] - depth[closed]) / depth[closed]
+    assert rel.max() < 1e-4, rel.max()  # inverse depth interpolation is exact on a plane
+    np.testing.assert_allclose(np.linalg.norm(n[closed], axis=-1), 1, atol=1e-5)
+    assert (n[20, w // 2 - 3 : w // 2 + 3, 0] < 0).all()  # between the two halves' normals
+    assert (n[20, w // 2 - 3 : w // 2 + 3, 0] > -np.sqrt(0.5)).all()
+    assert c[20, w // 2 - 3 : w // 2 + 3].max() == pytest.approx(0.5)
+    np.testing.assert_array_equal(d[~holes], depth[~holes])  # nothing else changes
+    d0, _, _ = fill_gaps(d_in, normal, conf, max_gap_px=0, max_rel_step=0.025)
+    np.testing.assert_array_equal(d0, d_in)
+
+
 def test_depth_range_of_a_view_without_its_own_sparse_points():
     from mvs_cli.dense.views import ViewCamera, depth_range_of
 

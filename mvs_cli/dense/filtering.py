@@ -167,6 +167,54 @@ class FilterSettings:
     region_max_rel_step: float = 0.02
     fill_holes: bool = False
     fill_from_views: bool = True
+    fill_gap_px: int = 15
+    fill_gap_max_rel_step: float = 0.025
+
+
+def fill_gaps(
+    depth: np.ndarray,
+    normal: np.ndarray,
+    confidence: np.ndarray,
+    max_gap_px: int,
+    max_rel_step: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Short runs of missing depth closed where both ends lie on one surface: along each row,
+    then along each column of the result, a run of at most ``max_gap_px`` pixels whose two
+    neighbours' depths differ by at most ``max_rel_step`` (relative to the nearer) takes the
+    inverse depth interpolated linearly between them (a plane's inverse depth is affine in
+    the pixel coordinates), the normal interpolated likewise and renormalised, and the lower
+    of the two confidences. A run that touches the border, or whose ends are a depth step (an
+    occluding edge), stays empty. Returns new arrays."""
+    depth = depth.astype(np.float32, copy=True)
+    normal = normal.astype(np.float32, copy=True)
+    confidence = confidence.astype(np.float32, copy=True)
+    if max_gap_px <= 0:
+        return depth, normal, confidence
+    for axis in (1, 0):
+        d = depth if axis == 1 else depth.T
+        n = normal if axis == 1 else normal.transpose(1, 0, 2)
+        c = confidence if axis == 1 else confidence.T
+        rows, length = d.shape
+        valid = d > 0
+        idx = np.broadcast_to(np.arange(length), d.shape)
+        left = np.maximum.accumulate(np.where(valid, idx, -1), axis=1)
+        right = np.minimum.accumulate(np.where(valid, idx, length)[:, ::-1], axis=1)[:, ::-1]
+        gap = right - left - 1
+        ys, xs = np.nonzero(~valid & (left >= 0) & (right < length) & (gap <= max_gap_px))
+        if len(ys) == 0:
+            continue
+        lo, hi = left[ys, xs], right[ys, xs]
+        d0, d1 = d[ys, lo], d[ys, hi]
+        ok = np.abs(d1 - d0) <= max_rel_step * np.minimum(d0, d1)
+        ys, xs, lo, hi, d0, d1 = ys[ok], xs[ok], lo[ok], hi[ok], d0[ok], d1[ok]
+        t = ((xs - lo) / (hi - lo)).astype(np.float32)
+        inv = (1 - t) / d0 + t / d1
+        d[ys, xs] = 1.0 / inv
+        m = (1 - t)[:, None] * n[ys, lo] + t[:, None] * n[ys, hi]
+        norm = np.linalg.norm(m, axis=1, keepdims=True)
+        n[ys, xs] = np.where(norm > 1e-6, m / np.maximum(norm, 1e-6), 0)
+        c[ys, xs] = np.minimum(c[ys, lo], c[ys, hi])
+    return depth, normal, confidence
 
 
 def fill_along_rows(depth: np.ndarray) -> np.ndarray:
@@ -281,6 +329,12 @@ def filter_depth(
     this view settled on the wrong plane (an occluder's, next to its edge) or only one of its
     sources sees the surface, the views that see it well still give it.
 
+    Then short gaps between two ends on one surface are closed (:func:`fill_gaps`,
+    ``fill_gap_px``, ``fill_gap_max_rel_step``; OpenMVS's depth-map gap interpolation does the
+    same, with 7 px and 2.5 %). The closed pixels are not checked against the other views: on
+    ``yard`` (the multi-view tuning scene) checking them kept 0.951 of the pixels within 1 %
+    against 0.962 without, both at least 99.2 % accurate.
+
     With ``fill_holes`` the rejected pixels are filled along rows (:func:`fill_along_rows`) and
     get confidence 0, so that fusion can leave them out.
     """
@@ -305,6 +359,9 @@ def filter_depth(
     depth = remove_small_regions(depth, s.min_region_px, s.region_max_rel_step)
     confidence = np.where(depth > 0, agree * np.clip(1 - cost / 2, 0, 1), 0).astype(np.float32)
     normal[depth <= 0] = 0
+    depth, normal, confidence = fill_gaps(
+        depth, normal, confidence, s.fill_gap_px, s.fill_gap_max_rel_step
+    )
     if s.fill_holes:
         depth = fill_along_rows(depth)  # the filled pixels keep no normal
     return depth, confidence, normal
