@@ -44,7 +44,7 @@ SECTION_TITLE = "## Two-view settings, cross-validated"
 GRID = {
     "num_levels": (2, 3),
     "window": ((5, 2), (6, 3)),  # (window_radius_px, window_step_px)
-    "sigma_color": (0.1, 0.2),
+    "sigma_color": (0.05, 0.1),
     "fine_iterations": (1, 2),
 }
 KEYS = ("num_levels", "window_radius_px", "window_step_px", "sigma_color", "fine_iterations")

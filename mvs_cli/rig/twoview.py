@@ -69,7 +69,10 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
     Motorcycle, Piano, Pipes, Playtable, Recycle, Teddy) is held out, and tests score only its
     pairs. The pixels the left-right check rejects are filled from
     their farther row neighbour (mostly occlusions, which see the background), with
-    confidence 0.
+    confidence 0. The colour sigma was lowered from 0.1 to 0.05 later, by a sweep on fold A
+    alone with the rest fixed (0.03, 0.05, 0.07, 0.1 gave mean bad-2.0 0.198, 0.194, 0.195,
+    0.201); short gaps are not interpolated (``fill_gap_px`` 0: on fold A 7 px gave 0.195 and
+    15 px 0.194 against 0.194 without, the row fill and the median doing that job here).
     """
     return dataclasses.replace(
         cfg,
@@ -83,8 +86,9 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
         fine_iterations=2,
         window_radius_px=5,
         window_step_px=2,
-        sigma_color=0.1,
+        sigma_color=0.05,
         fill_holes=True,
+        fill_gap_px=0,
     )
 
 
