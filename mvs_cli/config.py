@@ -594,9 +594,12 @@ class DepthConfig(_Section):
         le=1,
     )
     widen_piled_bounds: bool = _f(
-        True,
+        False,
         "where the depths pile up against a bound of the search after the coarsest level, "
-        "widen it (the far one 4x, the near one 0.5x) and run that level again",
+        "widen it (the far one 4x, the near one 0.5x) and run that level again; off: the "
+        "bounds are the frusta's overlap, past which no source sees a point with measurable "
+        "parallax, and on a narrow baseline widening them sent the far half of every view "
+        "out of reach (within 2 % 0.54 -> 0.96 on the narrow sample without it)",
     )
     seed: int = _f(0, "random seed of PatchMatch (deterministic runs)", ge=0)
     num_workers: int | None = _f(
