@@ -59,8 +59,11 @@ import numpy as np
 from mvs_cli.config import CameraMode, load_config
 from mvs_cli.eval import stereo as stereo_eval
 from mvs_cli.eval.depth import evaluate_workspace, summarise
-from mvs_cli.eval.stereo import bad_pixels, read_calib, read_pfm
-from mvs_cli.pipeline import run_pipeline
+from mvs_cli.eval.stereo import bad_pixels
+from mvs_cli.io.middlebury import read_calib
+from mvs_cli.io.pfm import read_pfm
+from mvs_cli.pipeline.lifecycle import RunInputs
+from mvs_cli.pipeline.runner import run_pipeline
 from mvs_cli.sample import DEFAULT_SCENE, write_scene
 from mvs_cli.stages import depth
 from mvs_cli.workspace import Workspace
@@ -190,8 +193,7 @@ def _oriented(images: Path, gt_model: Path, root: Path):
     cfg = dataclasses.replace(
         cfg, features=dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE)
     )
-    params = {"sfm": {"known_poses": gt_model}}
-    run_pipeline(ws, cfg, images, until="undistort", params=params)
+    run_pipeline(ws, cfg, images, until="undistort", inputs=RunInputs(known_poses=gt_model))
     return ws, cfg
 
 
@@ -373,7 +375,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     '"ours s" is the whole `depth` stage for the pair (both views, PatchMatch '
                     "and filtering, worker start-up); the first pair's includes loading or "
                     "compiling the numba kernels. Two-view settings: "
-                    "`mvs_cli/eval/stereo.py: two_view_config`, the same for every pair, "
+                    "`mvs_cli/rig/twoview.py: two_view_config`, the same for every pair, "
                     "chosen on fold A of `benchmarks/cv_stereo.py` (`stereo.TUNED_ON`): "
                     "the pairs outside it are the held-out evidence.",
                     "",

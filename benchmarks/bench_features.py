@@ -40,7 +40,7 @@ import pycolmap
 
 from mvs_cli.config import load_config
 from mvs_cli.images import scan_images
-from mvs_cli.pipeline import run_pipeline
+from mvs_cli.pipeline.runner import run_pipeline
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger("bench_features")

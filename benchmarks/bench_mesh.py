@@ -47,7 +47,8 @@ import numpy as np
 from mvs_cli.config import CameraMode, load_config
 from mvs_cli.eval.ground_truth import write_ground_truth_views
 from mvs_cli.eval.mesh import evaluate_mesh
-from mvs_cli.pipeline import run_pipeline
+from mvs_cli.pipeline.lifecycle import RunInputs
+from mvs_cli.pipeline.runner import run_pipeline
 from mvs_cli.sample import DEFAULT_SCENE, write_scene
 from mvs_cli.workspace import Workspace
 
@@ -161,8 +162,8 @@ def bench_inside(name: str, folder: Path, work: Path) -> tuple[str, int, float, 
         cfg, features=dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE)
     )
     ws = Workspace(work / f"{name}_true_ws")
-    params = {"sfm": {"known_poses": folder / "gt_colmap"}}
-    results = run_pipeline(ws, cfg, folder, force=True, params=params)
+    known = RunInputs(known_poses=folder / "gt_colmap")
+    results = run_pipeline(ws, cfg, folder, force=True, inputs=known)
     mesh = trimesh.load(ws.mesh_path, process=False)
     lo, hi = readme_box(folder)
     grow = 0.05 * (hi - lo)

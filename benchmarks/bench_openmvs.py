@@ -62,10 +62,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mvs_cli import ply
 from mvs_cli.config import CameraMode, load_config
 from mvs_cli.eval.depth import DepthScore, load_gt_depth, score_depth
-from mvs_cli.pipeline import run_pipeline
+from mvs_cli.io import ply
+from mvs_cli.pipeline.lifecycle import RunInputs
+from mvs_cli.pipeline.runner import run_pipeline
 from mvs_cli.sample import DEFAULT_SCENE, write_scene
 from mvs_cli.stages import depth, fuse
 from mvs_cli.workspace import Workspace
@@ -273,7 +274,7 @@ def oriented(images: Path, gt_model: Path, root: Path, max_size_px: int | None):
             cfg, undistort=dataclasses.replace(cfg.undistort, max_image_size_px=max_size_px)
         )
     ws = Workspace(root)
-    run_pipeline(ws, cfg, images, until="undistort", params={"sfm": {"known_poses": gt_model}})
+    run_pipeline(ws, cfg, images, until="undistort", inputs=RunInputs(known_poses=gt_model))
     return ws, cfg
 
 

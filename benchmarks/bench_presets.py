@@ -19,7 +19,7 @@ Protocol, per preset, once each (the runs are long), in the order given by ``--p
    mark resets it too; on a smoke run it gave the last stage's peak.)
 3. Poses: ``mvs_cli.eval.sfm.compare_models(gt, model)`` with ``gt`` the dataset's
    ``gt_colmap`` and ``model`` the workspace's largest, ``WS/sparse/native/0`` (both read with
-   ``mvs_cli.colmap_model.load_model``): registered images, the relative rotation error over
+   ``mvs_cli.io.colmap_model.load_model``): registered images, the relative rotation error over
    image pairs (alignment-free; median and max, degrees) and the median camera position error
    after a robust similarity alignment, relative to the scene size.
 4. Ratios of each preset's total seconds and peak memory to ``default``'s, measured in the same
@@ -133,9 +133,9 @@ def read_info(ws: Path, res: Result, log_file: Path) -> None:
 
 
 def score_poses(ws: Path, res: Result) -> None:
-    from mvs_cli.colmap_model import load_model
     from mvs_cli.errors import UserInputError
     from mvs_cli.eval.sfm import compare_models
+    from mvs_cli.io.colmap_model import load_model
     from mvs_cli.workspace import Workspace
 
     try:

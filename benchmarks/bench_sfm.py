@@ -64,12 +64,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mvs_cli.colmap_model import load_model
 from mvs_cli.config import load_config
 from mvs_cli.errors import UserInputError
 from mvs_cli.eval.sfm import compare_models
 from mvs_cli.images import scan_images
-from mvs_cli.pipeline import run_pipeline
+from mvs_cli.io.colmap_model import load_model
+from mvs_cli.pipeline.runner import run_pipeline
 from mvs_cli.sample import DEFAULT_SCENE, write_scene
 from mvs_cli.stages import sfm
 from mvs_cli.workspace import Workspace

@@ -58,7 +58,8 @@ import numpy as np
 
 from mvs_cli.config import load_config
 from mvs_cli.eval import stereo as stereo_eval
-from mvs_cli.eval.stereo import bad_pixels, read_pfm
+from mvs_cli.eval.stereo import bad_pixels
+from mvs_cli.io.pfm import read_pfm
 from mvs_cli.rig.twoview import StereoOptions, run
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

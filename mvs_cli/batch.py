@@ -189,8 +189,8 @@ def _gt_metrics(ws: Any, gt: Path) -> dict[str, float]:
     gt_sparse = gt / "sparse"
     has_sparse = gt_sparse.is_dir()
     if has_sparse and ws.record("sfm") is not None:
-        from mvs_cli.colmap_model import load_model
         from mvs_cli.eval.sfm import compare_models
+        from mvs_cli.io.colmap_model import load_model
 
         cmp = compare_models(load_model(gt_sparse), load_model(ws.sfm_model_dir("batch"))).to_dict()
         for key in ("rotation_median_deg", "rotation_max_deg", "position_median", "position_max"):
@@ -348,7 +348,7 @@ def _fmt(v: Any) -> str:
 
 
 def format_table(results: Sequence[SceneResult]) -> str:
-    from mvs_cli.summary import _table
+    from mvs_cli.pipeline.summary import _table
 
     rows = []
     for r in results:

@@ -76,6 +76,28 @@ def cli(ctx: click.Context, verbose: int, quiet: bool) -> None:
     _setup_logging(verbose, quiet)
 
 
+class _SectionedCommand(click.Command):
+    """A command whose --help lists its own options first, then the generated settings of
+    each config section under that section's heading (``mvs run``, ``mvs batch``)."""
+
+    def format_options(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        own: list[tuple[str, str]] = []
+        by_section: dict[str, list[tuple[str, str]]] = {}
+        for param in self.get_params(ctx):
+            if not isinstance(param, click.Option):
+                continue
+            record = param.get_help_record(ctx)
+            if record is None:
+                continue
+            section = param.name.split("__")[0] if param.name and "__" in param.name else None
+            (own if section is None else by_section.setdefault(section, [])).append(record)
+        with formatter.section("Options"):
+            formatter.write_dl(own)
+        for section, records in by_section.items():
+            with formatter.section(f"{section} settings"):
+                formatter.write_dl(records)
+
+
 # ---- shared options ------------------------------------------------------------------------
 def _config_options(f):
     f = click.option(
@@ -348,8 +370,8 @@ def _comparison_command(
     comparison, or a list of them (with ``model``) for several; exit 1 when one exceeds."""
     import json
 
-    from mvs_cli.colmap_model import load_model
     from mvs_cli.eval.sfm import compare_models, exceeds, format_comparison
+    from mvs_cli.io.colmap_model import load_model
 
     reference = load_model(model_a)
     rows, failed = [], False
@@ -958,20 +980,43 @@ def mesh_eval(
         )
 
 
-RUN_STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")
-"""The stages of ``mvs run``, in order (the pipeline table's, :data:`mvs_cli.pipeline.PIPELINE`;
-a test checks that the two agree)."""
+RUN_SECTIONS: tuple[str, ...] = tuple(SECTIONS)
+"""The config sections whose settings ``mvs run`` and ``mvs batch`` take as options: all."""
 
 
-@cli.command(short_help="Run the whole pipeline on an image folder.")
+class _StepChoice(click.Choice):
+    """The steps of ``mvs run`` (:data:`mvs_cli.pipeline.runner.STAGE_NAMES`), read from the
+    table when first needed: importing the table imports every stage, which a command that
+    runs one stage or none (``mvs depth``, ``mvs --help``) should not wait for."""
+
+    def __init__(self) -> None:
+        super().__init__((), case_sensitive=True)
+
+    @property
+    def choices(self) -> tuple[str, ...]:  # type: ignore[override]
+        from mvs_cli.pipeline.runner import STAGE_NAMES
+
+        return STAGE_NAMES
+
+    @choices.setter
+    def choices(self, value: Any) -> None:  # click's __init__ sets it; the table decides
+        pass
+
+
+def _last_step() -> str:
+    from mvs_cli.pipeline.runner import STAGE_NAMES
+
+    return STAGE_NAMES[-1]
+
+
+@cli.command(cls=_SectionedCommand, short_help="Run the whole pipeline on an image folder.")
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("workspace", type=click.Path(path_type=Path))
 @click.option(
     "--until",
-    type=click.Choice(RUN_STAGES),
-    default=RUN_STAGES[-1],
-    show_default=True,
-    help="Last stage to run.",
+    type=_StepChoice(),
+    default=None,
+    help="Last stage to run  [default: the last stage]",
 )
 @click.option(
     "--report/--no-report",
@@ -983,13 +1028,13 @@ a test checks that the two agree)."""
 @click.option(
     "--json", "as_json", is_flag=True, help="Print the summary as JSON (stage lines to stderr)."
 )
-@_stage_options(*RUN_STAGES)
+@_stage_options(*RUN_SECTIONS)
 @_executor_options
 @_force_option
 def run(
     images: Path,
     workspace: Path,
-    until: str,
+    until: str | None,
     make_report: bool,
     as_json: bool,
     scheduler: str | None,
@@ -1006,11 +1051,12 @@ def run(
     import json
     import time
 
-    from mvs_cli.pipeline import run_pipeline
-    from mvs_cli.summary import RunSummary, WarningCollector
+    from mvs_cli.pipeline.runner import run_pipeline
+    from mvs_cli.pipeline.summary import RunSummary, WarningCollector
 
     t0 = time.perf_counter()
-    args = (workspace, preset, config_file, flags, RUN_STAGES)
+    until = until or _last_step()
+    args = (workspace, preset, config_file, flags, RUN_SECTIONS)
     collector = WarningCollector()
     logger = logging.getLogger("mvs_cli")
     summary = RunSummary(str(workspace))
@@ -1039,7 +1085,7 @@ def run(
     finally:
         logger.removeHandler(collector)
     summary.warnings = collector.unassigned()
-    if until == RUN_STAGES[-1]:
+    if until == _last_step():
         summary.mesh = str(ws.mesh_path)
     summary.total_s = time.perf_counter() - t0
     if as_json:
@@ -1054,7 +1100,9 @@ def _stdout_to_stderr() -> Iterator[None]:
         yield
 
 
-@cli.command(short_help="The pipeline over every scene of a folder, scored and gated.")
+@cli.command(
+    cls=_SectionedCommand, short_help="The pipeline over every scene of a folder, scored and gated."
+)
 @click.argument("scenes_dir", type=click.Path(path_type=Path))
 @click.argument("out_dir", type=click.Path(path_type=Path))
 @click.option(
@@ -1079,7 +1127,7 @@ def _stdout_to_stderr() -> Iterator[None]:
 )
 @click.option("--junit", type=click.Path(path_type=Path, dir_okay=False), help="JUnit XML here.")
 @click.option("--json", "as_json", is_flag=True, help="Print summary.json instead of the table.")
-@_stage_options(*RUN_STAGES)
+@_stage_options(*RUN_SECTIONS)
 def batch(
     scenes_dir: Path,
     out_dir: Path,
@@ -1107,7 +1155,7 @@ def batch(
     from mvs_cli.procs import available_cores
 
     thresholds = b.parse_thresholds(mins, maxs)
-    cfg = _resolve(preset, config_file, RUN_STAGES, flags)  # checked once, here
+    cfg = _resolve(preset, config_file, RUN_SECTIONS, flags)  # checked once, here
     scenes = b.find_scenes(scenes_dir)  # before anything is written
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -1157,8 +1205,8 @@ def info(workspace: Path, as_json: bool) -> None:
     (WS/config.yaml). Reads the workspace; changes nothing."""
     import json
 
-    from mvs_cli.pipeline import pipeline_status
-    from mvs_cli.summary import format_info, status_to_dict
+    from mvs_cli.pipeline.runner import pipeline_status
+    from mvs_cli.pipeline.summary import format_info, status_to_dict
 
     ws = _ws(workspace)
     if not ws.manifest_path.is_file():

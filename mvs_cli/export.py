@@ -230,7 +230,7 @@ def _nerfstudio(ws: Workspace, kind: ExportFormat) -> Writer:
     by_name = {im.name: im for im in model.images.values() if im.name in images}
 
     def write(root: Path) -> dict[str, int]:
-        from mvs_cli import ply
+        from mvs_cli.io import ply
 
         frames = []
         for name in images:

@@ -338,7 +338,7 @@ def _decode_pil(info: ImageInfo, stored_target: tuple[int, int], gray: bool) -> 
 
 
 _PIL_FIRST = frozenset({".jpg", ".jpeg"})  # reduced-size decoding
-# PNGs this large, shrunk at least this much, are decoded band by band (mvs_cli.pngstream)
+# PNGs this large, shrunk at least this much, are decoded band by band (mvs_cli.io.pngstream)
 _STREAM_MIN_PIXELS = 4_000_000
 _STREAM_MIN_SHRINK = 4.0
 
@@ -349,7 +349,7 @@ def _decode_png_reduced(
     """A large PNG decoded straight to ``stored_target`` (memory: the target's width times the
     image's height, not the whole image); None when not worth it or not handled."""
     from mvs_cli.errors import PngFormatError
-    from mvs_cli.pngstream import read_png_reduced
+    from mvs_cli.io.pngstream import read_png_reduced
 
     stored = info.width_px * info.height_px
     if stored < _STREAM_MIN_PIXELS or stored < _STREAM_MIN_SHRINK * np.prod(stored_target):

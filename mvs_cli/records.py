@@ -13,6 +13,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 
+class Details:
+    """The base of every stage's typed details. A record names its details' class (by its
+    name, so that moving the class to another module keeps old workspaces readable); a new
+    stage's details class derives from this one, in this module."""
+
+
 @dataclass(frozen=True)
 class CameraRecord:
     """A camera `mvs features` wrote (intrinsics in px of the original images)."""
@@ -28,7 +34,7 @@ class CameraRecord:
 
 
 @dataclass(frozen=True)
-class FeaturesRecord:
+class FeaturesRecord(Details):
     image_dir: str  # absolute path of the image folder read
     intrinsics_fixed: bool
     cameras: list[CameraRecord]
@@ -41,7 +47,7 @@ class FeaturesRecord:
 
 
 @dataclass(frozen=True)
-class MatchRecord:
+class MatchRecord(Details):
     strategy: str
     unmatched_images: list[str]
     vocab_words: int | None = None
@@ -49,7 +55,7 @@ class MatchRecord:
 
 
 @dataclass(frozen=True)
-class SfmRecord:
+class SfmRecord(Details):
     engine: str
     models: list[dict[str, Any]]  # per model (largest first): registered images, points, ...
     known_poses: str | None = None
@@ -58,12 +64,12 @@ class SfmRecord:
 
 
 @dataclass(frozen=True)
-class UndistortRecord:
+class UndistortRecord(Details):
     model: str  # the sparse model undistorted, relative to the workspace
 
 
 @dataclass(frozen=True)
-class DepthRecord:
+class DepthRecord(Details):
     skipped_views: dict[str, str]
     sources: dict[str, list[str]]
     depth_ranges: dict[str, list[float]]
@@ -71,26 +77,46 @@ class DepthRecord:
 
 
 @dataclass(frozen=True)
-class FuseRecord:
+class FuseRecord(Details):
     region: dict[str, Any]  # lo, hi (model units), source
     voxel_source: str
 
 
 @dataclass(frozen=True)
-class NoDetails:
+class NoDetails(Details):
     """A stage that records nothing beyond the common fields."""
 
 
-DETAILS: dict[str, type] = {
+_DETAILS_BEFORE_V3: dict[str, type] = {
     "features": FeaturesRecord,
     "match": MatchRecord,
     "sfm": SfmRecord,
     "undistort": UndistortRecord,
     "depth": DepthRecord,
     "fuse": FuseRecord,
-    "fuse-colmap": NoDetails,
-    "mesh": NoDetails,
 }
+"""Manifests before version 3 do not name their details' type: these stages' types then (a
+frozen list, for reading old workspaces; a stage's type is declared by its ``Stage``)."""
+
+
+def _details_classes() -> dict[str, type]:
+    out: dict[str, type] = {}
+    todo = [Details]
+    while todo:
+        cls = todo.pop()
+        out[cls.__name__] = cls
+        todo.extend(cls.__subclasses__())
+    return out
+
+
+def _details_type(stage: str, name: Any) -> type | None:
+    """The details class a record names (None: no such class), or, in an older manifest that
+    names none, the one ``stage`` had then."""
+    if name is None:
+        return _DETAILS_BEFORE_V3.get(stage, NoDetails)
+    cls = _details_classes().get(str(name))
+    return cls if cls is not None and dataclasses.is_dataclass(cls) else None
+
 
 COMMON = (
     "status",
@@ -104,6 +130,7 @@ COMMON = (
     "output_signature",
     "peak_memory_mb",
     "inputs",
+    "details_type",
 )
 
 
@@ -154,6 +181,7 @@ def record_to_json(rec: StageRecord) -> dict[str, Any]:
         "output_signature": rec.output_signature,
         "peak_memory_mb": rec.peak_memory_mb,
         "inputs": rec.inputs,
+        "details_type": type(rec.details).__name__,
         "details": dataclasses.asdict(rec.details),
     }
 
@@ -161,7 +189,9 @@ def record_to_json(rec: StageRecord) -> dict[str, Any]:
 def record_from_json(stage: str, entry: dict[str, Any]) -> StageRecord | None:
     """The record of ``stage``; None when it cannot be read as one (the stage then counts as
     not done)."""
-    cls = DETAILS.get(stage, NoDetails)
+    cls = _details_type(stage, entry.get("details_type"))
+    if cls is None:
+        return None
     details = entry.get("details")
     if details is None:  # manifest version 1: the details beside the common fields
         details = {k: v for k, v in entry.items() if k not in COMMON}

@@ -13,7 +13,7 @@ Layout (see README.md)::
     WS/dense/images/         undistorted images
     WS/dense/sparse/         their PINHOLE model
     WS/dense/stereo/         COLMAP's layout of our depth and normal maps (for its fusion)
-    WS/depth/<image>.npz     per-view filtered depth map (mvs_cli.depthmap) + preview PNG
+    WS/depth/<image>.npz     per-view filtered depth map (mvs_cli.io.depthmap) + preview PNG
     WS/depth_raw/            unfiltered PatchMatch results (same schema)
     WS/fused/                TSDF volume (volume.npz, volume.json), fused.ply, colmap_fused.ply
     WS/mesh/mesh.ply         the mesh (+ mesh.obj, mesh.glb on request)
@@ -41,7 +41,6 @@ from typing import Any
 import numpy as np
 import yaml
 
-from mvs_cli import depthmap
 from mvs_cli.atomic import (
     atomic_dir,
     atomic_path,
@@ -49,7 +48,6 @@ from mvs_cli.atomic import (
     free_bytes,
     storage_error,
 )
-from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import (
     DamagedFileError,
     MissingInputError,
@@ -58,11 +56,13 @@ from mvs_cli.errors import (
     WorkspaceBusyError,
     WorkspaceError,
 )
+from mvs_cli.io import depthmap
+from mvs_cli.io.depthmap import DepthMap
 from mvs_cli.records import StageRecord, record_from_json, record_to_json
 
 log = logging.getLogger(__name__)
 
-MANIFEST_VERSION = 2
+MANIFEST_VERSION = 3  # 3: records name their details type ("details_type")
 
 __all__ = ["Workspace", "atomic_dir", "atomic_path", "atomic_write_text", "depth_map_files"]
 
@@ -475,7 +475,7 @@ class Workspace:
 
     def _database_digest(self, path: Path) -> str | None:
         """:func:`database.database_digest`, kept while the file's size and time stay."""
-        from mvs_cli.database import database_digest
+        from mvs_cli.io.database import database_digest
 
         try:
             st = path.stat()
@@ -513,16 +513,17 @@ class Workspace:
         data["version"] = MANIFEST_VERSION
         atomic_write_text(self.manifest_path, json.dumps(data, indent=2, sort_keys=False) + "\n")
 
-    def save_record(self, record: StageRecord) -> None:
-        """Record a finished stage (and its settings in ``WS/config.yaml``)."""
+    def save_record(self, record: StageRecord, section: str | None = None) -> None:
+        """Record a finished stage (and, given its config ``section``, its settings in
+        ``WS/config.yaml``)."""
         if not record.finished_at:
             now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
             record = replace(record, finished_at=now)
         data = self.load_manifest()
         data["stages"][record.stage] = record_to_json(record)
         self.write_manifest(data)
-        if record.config:
-            self.save_config_section(record.stage, record.config)
+        if record.config and section is not None:
+            self.save_config_section(section, record.config)
 
     def update_details(self, stage: str, **changes: Any) -> None:
         """Change fields of a finished stage's details (``mvs sfm --check`` adds its result)."""
@@ -530,6 +531,21 @@ class Workspace:
         if rec is None:
             raise MissingInputError(f"no {stage} record in {self.root} to update")
         self.save_record(replace(rec, details=replace(rec.details, **changes)))
+
+    def forget_readers(self, stage: str) -> None:
+        """Forget the records that name ``stage`` among their inputs, and those that name
+        them, and so on: ``stage`` just ran again, so what they were made from is gone."""
+        data = self.load_manifest()
+        gone = {stage}
+        changed = True
+        while changed:
+            changed = False
+            for name, entry in list(data["stages"].items()):
+                inputs = entry.get("inputs") if isinstance(entry, dict) else None
+                if name not in gone and isinstance(inputs, dict) and gone & set(inputs):
+                    gone.add(name)
+                    changed = True
+        self.invalidate(*(gone - {stage}))
 
     def invalidate(self, *stages: str) -> None:
         """Forget stages whose inputs were just replaced (their outputs are now stale)."""
@@ -558,8 +574,7 @@ class Workspace:
         atomic_write_text(self.config_path, yaml.safe_dump(plain, sort_keys=False))
 
     def save_config_section(self, section: str, values: dict[str, Any]) -> None:
-        if section not in ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh"):
-            return
+        """The settings of one config section into ``WS/config.yaml``, the others kept."""
         cfg: dict[str, Any] = {}
         if self.config_path.is_file():
             with contextlib.suppress(yaml.YAMLError, OSError):
@@ -631,8 +646,8 @@ class Workspace:
     def _read_model(folder: Path, remade_by: str) -> Any:
         """A COLMAP model of the workspace (pycolmap.Reconstruction); DamagedFileError naming
         the folder and the command that writes it again when it cannot be used."""
-        from mvs_cli.colmap_model import load_model
         from mvs_cli.errors import ModelFileError
+        from mvs_cli.io.colmap_model import load_model
 
         try:
             return load_model(folder)
@@ -888,17 +903,17 @@ class Workspace:
     def save_fused_cloud(self, xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray) -> Path:
         """``fused.ply``: the surface points of the volume, (N, 3) positions, (N, 3) uint8
         colours and (N, 3) unit normals (the TSDF's gradient: pointing to free space, towards
-        the cameras), as binary PLY (:mod:`mvs_cli.ply`)."""
-        from mvs_cli import ply
+        the cameras), as binary PLY (:mod:`mvs_cli.io.ply`)."""
+        from mvs_cli.io import ply
 
         with atomic_path(self.fused_cloud_path, keep_suffix=True) as tmp:
             ply.write_points(tmp, xyz, rgb, normals)
         return self.fused_cloud_path
 
     def fused_cloud_header(self, for_command: str) -> Any:
-        """The header of ``fused.ply`` (:class:`mvs_cli.ply.PlyHeader`: point count, properties);
+        """The header of ``fused.ply`` (:class:`mvs_cli.io.ply.PlyHeader`: point count, properties);
         MissingInputError when there is none, DamagedFileError when it is not a PLY."""
-        from mvs_cli import ply
+        from mvs_cli.io import ply
 
         path = self.fused_cloud_path
         if not path.is_file():

@@ -84,7 +84,7 @@ def still_life_ws(still_life: Path, tmp_path_factory):
     """A workspace of the default sample scene with features and matches (default preset).
     Shared by the session: tests that run later stages in it use :func:`still_life_copy`."""
     from mvs_cli.config import load_config
-    from mvs_cli.pipeline import run_pipeline
+    from mvs_cli.pipeline.runner import run_pipeline
     from mvs_cli.workspace import Workspace
 
     ws = Workspace(tmp_path_factory.mktemp("still_life_ws") / "ws")
@@ -125,7 +125,7 @@ def small_finished_ws(still_life: Path, tmp_path_factory):
     (mesh included), shared by the session: read it, do not change it."""
     import shutil
 
-    from mvs_cli.pipeline import run_pipeline
+    from mvs_cli.pipeline.runner import run_pipeline
     from mvs_cli.workspace import Workspace
 
     base = tmp_path_factory.mktemp("small_finished")

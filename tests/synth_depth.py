@@ -97,7 +97,7 @@ def write_views(
     """Depth maps (confidence 1 where there is depth) and colour images written through the
     workspace, recorded as given depth maps; returns the names. ``colour``: one for every
     pixel, or a function of the world points (N, 3) giving their colours (N, 3) in 0..255."""
-    from mvs_cli.depthmap import DepthMap
+    from mvs_cli.io.depthmap import DepthMap
     from mvs_cli.stages.depth import record_given_maps
 
     ws.dense_images_dir.mkdir(parents=True, exist_ok=True)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mvs_cli.errors import StereoInputError, UserInputError
-from mvs_cli.eval.stereo import read_pfm
+from mvs_cli.io.pfm import read_pfm, write_pfm
 from mvs_cli.rig.block import (
     COSTS,
     BlockResult,
@@ -22,7 +22,6 @@ from mvs_cli.rig.block import (
     mirrored,
     sgbm_disparity,
     sgbm_disparity_right,
-    write_pfm,
 )
 
 H, W = 120, 160

@@ -137,7 +137,7 @@ def test_large_image_is_downscaled(tmp_path: Path, images: Path, monkeypatch):
     import numpy as np
 
     from mvs_cli import sift
-    from mvs_cli.database import open_database
+    from mvs_cli.io.database import open_database
 
     big = cv2.resize(planar_views(1, (400, 300))[0], (4000, 3000))
     cv2.imwrite(str(images / "big.jpg"), big)
@@ -231,7 +231,13 @@ def test_config_command(tmp_path: Path):
 
 
 def _option_names(command) -> set[str]:
-    opts = [o for p in command.params for o in [*p.opts, *getattr(p, "secondary_opts", [])]]
+    """The --options a command shows (hidden old spellings left out)."""
+    opts = [
+        o
+        for p in command.params
+        if not getattr(p, "hidden", False)
+        for o in [*p.opts, *getattr(p, "secondary_opts", [])]
+    ]
     return {o for o in opts if o.startswith("--")}
 
 
@@ -300,12 +306,14 @@ def _shown(value) -> str:
 
 
 def test_run_has_every_setting_of_every_stage():
-    from mvs_cli.cli import RUN_STAGES
     from mvs_cli.config import SECTIONS, settings_of
-    from mvs_cli.pipeline import STAGE_NAMES
+    from mvs_cli.pipeline.runner import STAGE_NAMES, STAGES
 
-    assert RUN_STAGES == STAGE_NAMES
-    keys = [s for st in RUN_STAGES for s in settings_of(SECTIONS[st])]
+    # every stage's section is a config section, and `--until` offers the table's steps
+    assert {s.section for s in STAGES} <= set(SECTIONS)
+    until = next(p for p in cli.commands["run"].params if p.name == "until")
+    assert tuple(until.type.choices) == STAGE_NAMES
+    keys = [s for st in SECTIONS for s in settings_of(SECTIONS[st])]
     shared = {s.key for s in keys if sum(t.key == s.key for t in keys) > 1}
     assert {"seed", "engine", "max_image_size_px", "num_threads"} <= shared
     want = set()
@@ -335,3 +343,104 @@ def test_a_rerun_without_options_keeps_the_workspace_settings(tmp_path: Path, im
     assert "max_image_size_px: 2000" in invoke("config", ws, "--preset", "default").output
     res = invoke("config", tmp_path / "new")
     assert res.exit_code == 2 and "has no settings yet" in error_line(res)
+
+
+# (command, its arguments, the old spelling's arguments, section, key, the resolved value)
+OLD_SPELLINGS = [
+    ("features", ["IMG", "WS"], ["--max-image-size", "800"], "features", "max_image_size_px", 800),
+    ("features", ["IMG", "WS"], ["--max-features", "500"], "features", "max_num_features", 500),
+    ("match", ["WS"], ["--overlap", "7"], "match", "sequential_overlap", 7),
+    ("match", ["WS"], ["--num-neighbors", "9"], "match", "retrieval_num_images", 9),
+    ("match", ["WS"], ["--no-guided"], "match", "guided_matching", False),
+    ("undistort", ["WS"], ["--max-image-size", "640"], "undistort", "max_image_size_px", 640),
+    ("depth", ["WS"], ["--workers", "1"], "depth", "num_workers", 1),
+    ("depth", ["WS"], ["--depth-seed", "3"], "depth", "seed", 3),
+    ("mesh", ["WS"], ["--smooth", "2"], "mesh", "smooth_iterations", 2),
+    ("mesh", ["WS"], ["--format", "obj", "--format", "glb"], "mesh", "formats", ("obj", "glb")),
+    ("run", ["IMG", "WS"], ["--max-image-size", "800"], "features", "max_image_size_px", 800),
+    ("run", ["IMG", "WS"], ["--overlap", "4"], "match", "sequential_overlap", 4),
+    ("run", ["IMG", "WS"], ["--smooth", "1"], "mesh", "smooth_iterations", 1),
+]  # fmt: skip
+
+
+def _resolved(command: str, args: list[str]):
+    """The settings a command resolves from ``args`` (parsed by click, not run)."""
+    from mvs_cli import options
+    from mvs_cli.cli import RUN_SECTIONS, _resolve
+
+    cmd = cli.commands[command]
+    ctx = cmd.make_context(command, list(args))
+    flags = {k: v for k, v in ctx.params.items() if "__" in k}
+    sections = RUN_SECTIONS if command == "run" else (command,)
+    left = dict(flags)
+    overrides, labels = options.overrides_from(left, sections)
+    return _resolve(None, None, sections, flags), labels
+
+
+def _plain(value):
+    import enum
+
+    if isinstance(value, tuple):
+        return tuple(_plain(v) for v in value)
+    return value.value if isinstance(value, enum.Enum) else value
+
+
+@pytest.mark.parametrize(("command", "args", "old", "section", "key", "value"), OLD_SPELLINGS)
+def test_an_old_spelling_still_works_and_warns_once(
+    command, args, old, section, key, value, monkeypatch, caplog
+):
+    from mvs_cli import options
+    from mvs_cli.cli import RUN_SECTIONS
+
+    monkeypatch.setattr(options, "_warned", set())
+    with caplog.at_level("WARNING", logger="mvs_cli.options"):
+        cfg, labels = _resolved(command, [*old, *args])
+        _resolved(command, [*old, *args])
+    assert _plain(getattr(getattr(cfg, section), key)) == value
+    assert labels[(section, key)] == old[0].replace("--no-", "--")  # messages name it
+    sections = RUN_SECTIONS if command == "run" else (command,)
+    new = next(o for o in options.section_options(sections) if o.param == f"{section}__{key}")
+    warned = [r.getMessage() for r in caplog.records]
+    assert len(warned) == 1  # once, though given twice
+    assert warned[0].startswith(f"{old[0].replace('--no-', '--')} is now {new.flag}:")
+    # hidden: the help shows the new spelling only
+    help_text = invoke(command, "--help").output
+    assert f"{old[0]} " not in help_text and f"{new.flag.split('/')[0]}" in help_text
+
+
+def test_an_old_and_a_new_spelling_together_are_refused():
+    from mvs_cli.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--max-image-size is the old spelling of"):
+        _resolved("features", ["--max-image-size", "800", "--max-image-size-px", "900", "I", "W"])
+
+
+def test_a_list_option_may_be_repeated_or_comma_separated():
+    for args in (["--formats", "obj", "--formats", "glb"], ["--formats", "obj,glb"]):
+        cfg, _ = _resolved("mesh", [*args, "WS"])
+        assert _plain(cfg.mesh.formats) == ("obj", "glb")
+    cfg, _ = _resolved("mesh", ["WS"])
+    assert _plain(cfg.mesh.formats) == ("ply",)
+
+
+def test_a_bad_value_under_an_old_spelling_is_one_line_naming_it(tmp_path):
+    res = invoke("undistort", str(tmp_path / "ws"), "--max-image-size", "5")
+    assert res.exit_code == 2, res.output
+    assert "--max-image-size" in res.output and "Traceback" not in res.output
+
+
+@pytest.mark.parametrize("command", ["run", "batch"])
+def test_run_help_gives_its_own_options_first_then_each_stage_s(command):
+    from mvs_cli.config import SECTIONS
+
+    lines = invoke(command, "--help").output.splitlines()
+    headings = [i for i, line in enumerate(lines) if line and not line.startswith(" ")]
+    names = [lines[i] for i in headings]
+    first = names.index("Options:")
+    assert names[first + 1 :] == [f"{s} settings:" for s in SECTIONS]
+    own = lines[headings[first] : headings[first + 1]]
+    assert len(own) <= 40  # one screen
+    assert any(line.lstrip().startswith("--preset") for line in own)
+    assert not any("--max-num-features" in line for line in own)
+    features = lines[headings[first + 1] : headings[first + 2]]
+    assert any(line.lstrip().startswith("--max-num-features") for line in features)

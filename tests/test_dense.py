@@ -20,7 +20,7 @@ from mvs_cli.dense.filtering import (
     warp_views,
 )
 from mvs_cli.dense.undistort import undistort_maps, undistort_points, undistorted_camera
-from mvs_cli.depthmap import DepthMap
+from mvs_cli.io.depthmap import DepthMap
 
 W, H = 160, 120
 K = np.array([[150.0, 0, W / 2], [0, 150.0, H / 2], [0, 0, 1]])

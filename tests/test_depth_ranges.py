@@ -14,7 +14,7 @@ import pytest
 
 from mvs_cli.config import load_config
 from mvs_cli.eval import stereo
-from mvs_cli.rig.block import write_pfm
+from mvs_cli.io.pfm import write_pfm
 
 from conftest import texture  # isort: skip
 
@@ -209,7 +209,8 @@ def test_the_ground_in_front_of_the_cameras_gets_its_depth(tmp_path: Path):
 
     from mvs_cli.eval.depth import evaluate_workspace, summarise
     from mvs_cli.eval.ground import score_near_ground
-    from mvs_cli.pipeline import run_pipeline
+    from mvs_cli.pipeline.lifecycle import RunInputs
+    from mvs_cli.pipeline.runner import run_pipeline
     from mvs_cli.sample import scenes, writer
     from mvs_cli.workspace import Workspace
 
@@ -224,8 +225,8 @@ def test_the_ground_in_front_of_the_cameras_gets_its_depth(tmp_path: Path):
     with mock.patch.object(writer, "get_scene", lambda name: spec):
         writer.write_scene("lawn", scene)
     ws = Workspace(tmp_path / "ws")
-    params = {"sfm": {"known_poses": scene / "gt" / "sparse"}}
-    run_pipeline(ws, load_config(), scene / "images", until="depth", params=params)
+    known = RunInputs(known_poses=scene / "gt" / "sparse")
+    run_pipeline(ws, load_config(), scene / "images", until="depth", inputs=known)
     near = score_near_ground(ws, scene / "gt" / "depth", scene / "gt" / "sparse")
     assert near.near_pixels > 0.08 * 5 * w * h  # the near lawn: the bottom fifth or so
     assert near.within >= 0.80, near.within

@@ -63,7 +63,7 @@ def test_dask_depth_maps_equal_the_local_ones(cluster, small_finished_ws, tmp_pa
 
 
 def _keypoints(db_path: Path) -> dict[str, bytes]:
-    from mvs_cli.database import open_database
+    from mvs_cli.io.database import open_database
 
     with open_database(db_path) as db:
         return {

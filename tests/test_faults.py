@@ -28,8 +28,8 @@ import pytest
 from click.testing import CliRunner
 
 from mvs_cli.cli import cli
-from mvs_cli.database import database_digest
-from mvs_cli.pipeline import STAGE_NAMES, run_pipeline
+from mvs_cli.io.database import database_digest
+from mvs_cli.pipeline.runner import STAGE_NAMES, run_pipeline
 from mvs_cli.workspace import Workspace
 
 from conftest import small_config

@@ -9,8 +9,8 @@ import pycolmap
 import pytest
 
 from mvs_cli.config import Extractor, MatchStrategy, load_config
-from mvs_cli.database import open_database, verified_pairs
 from mvs_cli.errors import ImageFolderError
+from mvs_cli.io.database import open_database, verified_pairs
 from mvs_cli.sift import descriptors_to_u8, root_sift
 from mvs_cli.stages import features, match
 from mvs_cli.workspace import Workspace

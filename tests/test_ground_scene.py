@@ -13,8 +13,6 @@ from unittest import mock
 import numpy as np
 import pytest
 
-from mvs_cli.colmap_model import load_model
-from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import GroundTruthError, MissingInputError, ToleranceError
 from mvs_cli.eval.ground import (
     GroundViewScore,
@@ -24,6 +22,8 @@ from mvs_cli.eval.ground import (
     score_view,
     summarise,
 )
+from mvs_cli.io.colmap_model import load_model
+from mvs_cli.io.depthmap import DepthMap
 from mvs_cli.sample import list_scenes, scenes, writer
 from mvs_cli.workspace import Workspace
 

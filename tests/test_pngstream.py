@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mvs_cli.errors import PngFormatError
-from mvs_cli.pngstream import read_png_reduced
+from mvs_cli.io.pngstream import read_png_reduced
 
 COLOUR_TYPE = {1: 0, 2: 4, 3: 2, 4: 6}  # channels -> PNG colour type
 

@@ -10,7 +10,7 @@ import pycolmap
 import pytest
 
 from mvs_cli.config import load_config
-from mvs_cli.database import match_summary
+from mvs_cli.io.database import match_summary
 from mvs_cli.stages import features, match, sfm
 from mvs_cli.workspace import Workspace
 

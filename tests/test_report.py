@@ -91,8 +91,8 @@ def test_colour_depth_is_black_where_there_is_no_depth_and_near_is_warm():
 
 
 def test_run_summary_table_recaps_warnings_and_json_agrees():
-    from mvs_cli.stages.lifecycle import StageResult
-    from mvs_cli.summary import RunSummary
+    from mvs_cli.pipeline.lifecycle import StageResult
+    from mvs_cli.pipeline.summary import RunSummary
 
     s = RunSummary("ws")
     s.add(StageResult("features", False, 2.5, {"images": 3, "keypoints_mean": 1234.5}, ("w1",)))
@@ -312,7 +312,7 @@ def test_info_says_done_stale_and_pending_with_the_reason(small_finished_ws: Wor
 def test_images_that_did_not_register_say_why(small_finished_ws: Workspace, tmp_path):
     """A noise image (no verified pair) and a file that is not an image among the sample's
     views: the report marks both, with their reasons."""
-    from mvs_cli.pipeline import run_pipeline
+    from mvs_cli.pipeline.runner import run_pipeline
     from mvs_cli.report.collect import collect
 
     from conftest import small_config

@@ -7,7 +7,7 @@ import pycolmap
 import pytest
 
 from mvs_cli.config import load_config
-from mvs_cli.database import open_database
+from mvs_cli.io.database import open_database
 from mvs_cli.stages import features, match
 from mvs_cli.workspace import Workspace
 

@@ -14,11 +14,11 @@ import pytest
 from click.testing import CliRunner
 
 from mvs_cli.cli import cli
-from mvs_cli.colmap_model import load_model
 from mvs_cli.config import SfmEngine, load_config
-from mvs_cli.database import open_database
 from mvs_cli.errors import ConfigError, MissingInputError, NoInitialPairError, UserInputError
 from mvs_cli.eval.sfm import compare_models
+from mvs_cli.io.colmap_model import load_model
+from mvs_cli.io.database import open_database
 from mvs_cli.sfm.data import load_match_graph
 from mvs_cli.sfm.export import mapper_reconstruction
 from mvs_cli.sfm.mapper import NativeMapper

@@ -11,7 +11,6 @@ import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvs_cli.colmap_model import load_model
 from mvs_cli.errors import ModelMismatchError, UserInputError
 from mvs_cli.eval.sfm import alignment as se
 from mvs_cli.eval.sfm import (
@@ -22,6 +21,7 @@ from mvs_cli.eval.sfm import (
     relative_pose_errors,
     rotation_angle_deg,
 )
+from mvs_cli.io.colmap_model import load_model
 
 from conftest import dataset
 

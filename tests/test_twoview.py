@@ -13,8 +13,8 @@ from click.testing import CliRunner
 
 from mvs_cli.cli import cli
 from mvs_cli.config import load_config
-from mvs_cli.eval.stereo import read_pfm
-from mvs_cli.ply import read_header
+from mvs_cli.io.pfm import read_pfm
+from mvs_cli.io.ply import read_header
 from mvs_cli.rig.twoview import StereoOptions, run
 
 from conftest import dataset, texture  # isort: skip

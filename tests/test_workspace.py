@@ -4,10 +4,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import DamagedFileError, MissingInputError, WorkspaceError
+from mvs_cli.io.depthmap import DepthMap
+from mvs_cli.pipeline.lifecycle import Needs, Outcome, Stage, run_stage
+from mvs_cli.pipeline.runner import downstream
 from mvs_cli.records import FeaturesRecord, StageRecord, record_from_json
-from mvs_cli.stages.lifecycle import Needs, Outcome, Stage, downstream, run_stage
 from mvs_cli.workspace import Workspace, atomic_path, atomic_write_text
 
 
@@ -88,14 +89,22 @@ def test_records_are_typed_and_read_version_1_manifests(tmp_path: Path):
     ws.ensure_writable()
     details = FeaturesRecord("/imgs", False, [], [], {"a.png": 10}, {"a.png": [4, 3, 1]})
     rec = StageRecord("features", {"a": 1}, "c1", "i1", ["out.bin"], 1.23, {"n": 3}, details)
-    ws.save_record(rec)
+    ws.save_record(rec, section="features")
     entry = json.loads(ws.manifest_path.read_text())["stages"]["features"]
     assert entry["details"]["image_dir"] == "/imgs" and entry["wall_time_s"] == 1.23
+    assert entry["details_type"] == "FeaturesRecord"
     back = ws.record("features")
     assert back.details == details and back.run_id == "i1:c1" and back.finished_at
     assert "features:" in ws.config_path.read_text()
+    # the record names its type, so any stage name reads back (a stage added later too)
+    assert record_from_json("texture", entry).details == details
+    for bad in ("PathLike", "Details", "mvs_cli.records.FeaturesRecord", "StageRecord"):
+        assert record_from_json("features", entry | {"details_type": bad}) is None
+    # version 2 named no type: the stage's type then
+    v2 = {k: v for k, v in entry.items() if k != "details_type"}
+    assert record_from_json("features", v2).details == details
     # version 1 kept the details beside the common fields
-    old = {k: v for k, v in entry.items() if k != "details"} | entry["details"]
+    old = {k: v for k, v in v2.items() if k != "details"} | entry["details"]
     assert record_from_json("features", old).details == details
     assert record_from_json("features", {"status": "done"}) is None  # unreadable: not done
 
@@ -111,18 +120,16 @@ def _toy_stages(calls: list[str]):
             return Outcome({"n": len(calls)}, [out])
 
         needs = tuple(Needs(a, f"{a} output", f"mvs {a} {{ws}}") for a in after)
-        return Stage(name, name, action, after=after, requires=needs)
+        return Stage(name, name, action, requires=needs)
 
     return make("a", ()), make("b", ("a",)), make("c", ("b",))
 
 
-def test_lifecycle_skips_reruns_and_invalidates_downstream(tmp_path: Path, monkeypatch):
-    import mvs_cli.pipeline as pipeline
+def test_lifecycle_skips_reruns_and_invalidates_downstream(tmp_path: Path):
     from mvs_cli.config import MeshConfig
 
     calls: list[str] = []
-    a, b, c = _toy_stages(calls)
-    monkeypatch.setattr(pipeline, "ALL_STAGES", (a, b, c))
+    a, b, c = _toy_stages(calls)  # in no table: the records alone say what reads what
     ws = Workspace(tmp_path / "ws")
     cfg = MeshConfig()
     with pytest.raises(

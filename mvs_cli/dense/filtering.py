@@ -20,7 +20,7 @@ import cv2
 import numba as nb
 import numpy as np
 
-from mvs_cli.depthmap import DepthMap
+from mvs_cli.io.depthmap import DepthMap
 
 # (rows, cols, depths, normals) -> matching costs of those planes at those pixels
 CostFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]

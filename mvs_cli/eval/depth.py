@@ -77,7 +77,7 @@ def load_gt_depth(path: Path) -> np.ndarray:
         if path.suffix == ".npy":
             return np.load(path).astype(np.float64)
         if path.suffix == ".pfm":
-            from mvs_cli.eval.stereo import read_pfm
+            from mvs_cli.io.pfm import read_pfm
 
             return read_pfm(path)
     except (OSError, KeyError, ValueError) as e:
@@ -106,9 +106,9 @@ def depth_scale(ws: Workspace, gt_cameras: Path | None) -> float:
                 "align its cameras first, or orient it with `mvs sfm --known-poses`"
             )
         return 1.0
-    from mvs_cli.colmap_model import load_model
     from mvs_cli.errors import ModelFileError
     from mvs_cli.eval.sfm import compare_models
+    from mvs_cli.io.colmap_model import load_model
 
     try:
         gt_rec = load_model(Path(gt_cameras))

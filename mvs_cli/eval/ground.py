@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mvs_cli.depthmap import backproject
 from mvs_cli.errors import GroundTruthError, MissingInputError, ModelFileError, ToleranceError
+from mvs_cli.io.depthmap import backproject
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -232,7 +232,7 @@ def summarise(views: list[GroundViewScore], tolerance: float, near_quantile: flo
 
 def _pinhole_cameras(gt_cameras: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Image name -> (K, cam_from_world) of the ground truth's posed PINHOLE images."""
-    from mvs_cli.colmap_model import load_model
+    from mvs_cli.io.colmap_model import load_model
 
     try:
         rec = load_model(Path(gt_cameras))

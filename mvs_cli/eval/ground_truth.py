@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import UserInputError
 from mvs_cli.eval.depth import load_gt_depth
+from mvs_cli.io.depthmap import DepthMap
 from mvs_cli.stages.depth import record_given_maps
 from mvs_cli.workspace import Workspace
 

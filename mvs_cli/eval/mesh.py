@@ -199,7 +199,7 @@ def evaluate_mesh(
 ) -> MeshScores:
     """Scores of the module docstring; writes the mesh coloured by its distance to the
     ground truth to ``error_ply`` (blue 0 .. red at the first tolerance) when given."""
-    from mvs_cli.colmap_model import load_model
+    from mvs_cli.io.colmap_model import load_model
 
     parsed = [(t, *parse_tau(t)) for t in taus]
     if align is not None and gt_cameras is None:

@@ -6,7 +6,7 @@ value counted as bad; over all pixels and over the non-occluded mask.
 
 For each scene folder (``im0.png``, ``im1.png``, ``calib.txt``, ``disp0GT.pfm``,
 ``mask0nocc.png``, ``gt_colmap/``) the workspace ``DIR/<scene>/`` is built with the pipeline
-(:func:`mvs_cli.pipeline.run_pipeline`): features and matching of the two images,
+(:func:`mvs_cli.pipeline.runner.run_pipeline`): features and matching of the two images,
 ``sfm --known-poses gt_colmap`` (so the cameras are the ground truth's), undistortion, and
 depth maps for both views (im1's map is what the left-right check of im0 compares against).
 
@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,10 @@ import numpy as np
 from mvs_cli.config import CameraMode, PipelineConfig
 from mvs_cli.errors import GroundTruthError
 from mvs_cli.eval.tables import align_columns
-from mvs_cli.pipeline import run_pipeline
+from mvs_cli.io.middlebury import StereoCalib, read_calib
+from mvs_cli.io.pfm import read_pfm
+from mvs_cli.pipeline.lifecycle import RunInputs
+from mvs_cli.pipeline.runner import run_pipeline
 from mvs_cli.rig.twoview import two_view_config
 from mvs_cli.workspace import Workspace
 
@@ -120,8 +122,8 @@ def evaluate_scene(
         features=dataclasses.replace(cfg.features, camera_mode=CameraMode.PER_IMAGE),
         depth=dataclasses.replace(two_view_config(cfg.depth), **(two_view or {})),
     )
-    params = {"sfm": {"known_poses": scene / "gt_colmap"}}
-    run_pipeline(ws, cfg, images, until="undistort", force=force, params=params)
+    known = RunInputs(known_poses=scene / "gt_colmap")
+    run_pipeline(ws, cfg, images, until="undistort", force=force, inputs=known)
     t1 = time.perf_counter()
     run_pipeline(ws, cfg, start="depth", until="depth", force=force)
     depth_s = time.perf_counter() - t1
@@ -215,57 +217,7 @@ def format_results(results: list[StereoResult]) -> str:
     return "\n".join([align_columns(rows), *failed])
 
 
-# ---- Middlebury 2014 files and scores ------------------------------------------------------
-def read_pfm(path: Path) -> np.ndarray:
-    """A PFM image as float64, top row first (PFM stores the bottom row first)."""
-    with open(path, "rb") as f:
-        kind = f.readline().strip()
-        if kind not in (b"Pf", b"PF"):
-            raise ValueError(f"{path} is not a PFM file")
-        w, h = (int(x) for x in f.readline().split())
-        scale = float(f.readline())
-        data = np.fromfile(f, dtype="<f4" if scale < 0 else ">f4")
-    channels = 3 if kind == b"PF" else 1
-    img = data.reshape(h, w, channels) if channels == 3 else data.reshape(h, w)
-    return np.flipud(img).astype(np.float64)
-
-
-@dataclass(frozen=True)
-class StereoCalib:
-    f_px: float
-    baseline: float
-    doffs: float
-    ndisp: int
-    width_px: int
-    height_px: int
-    K0: np.ndarray | None = None  # cam0 and cam1, 3x3 (the file's convention)
-    K1: np.ndarray | None = None
-
-
-def read_calib(path: Path) -> StereoCalib:
-    """Middlebury 2014 ``calib.txt``."""
-    text = Path(path).read_text()
-    values = dict(re.findall(r"(\w+)\s*=\s*([^\n]+)", text))
-
-    def matrix(key: str) -> np.ndarray:
-        return np.array(values[key].strip(" []").replace(";", " ").split(), float).reshape(3, 3)
-
-    try:
-        K0, K1 = matrix("cam0"), matrix("cam1")
-        return StereoCalib(
-            float(K0[0, 0]),
-            float(values["baseline"]),
-            float(values["doffs"]),
-            int(float(values["ndisp"])),
-            int(values["width"]),
-            int(values["height"]),
-            K0,
-            K1,
-        )
-    except (KeyError, ValueError, IndexError) as e:
-        raise GroundTruthError(f"{path}: not a Middlebury calib.txt ({e})") from None
-
-
+# ---- Middlebury 2014 scores ------------------------------------------------------------------
 def depth_to_disparity(depth: np.ndarray, calib: StereoCalib) -> np.ndarray:
     """d = f * baseline / Z - doffs; NaN where there is no depth."""
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -293,8 +245,8 @@ def scale_scene(scene: Path, out: Path, factor: float) -> Path:
     cameras with them (the baseline stays). Small pairs of small disparities, from real ones."""
     import cv2
 
-    from mvs_cli.colmap_model import load_model
-    from mvs_cli.rig.block import write_pfm
+    from mvs_cli.io.colmap_model import load_model
+    from mvs_cli.io.pfm import write_pfm
 
     if not 0 < factor <= 1:
         raise GroundTruthError(f"--scale {factor}: must be in (0, 1]")

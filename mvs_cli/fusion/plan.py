@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from mvs_cli.config import FuseConfig
-from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import MissingInputError, RegionError, VolumeTooLargeError
+from mvs_cli.io.depthmap import DepthMap
 
 # Bytes of one voxel: tsdf (float32), weight (float32), colour (3 x float32).
 VOXEL_BYTES = 20

@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from mvs_cli.atomic import atomic_path, atomic_write_text, check_free_space
-from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import VolumeFileError
 from mvs_cli.fusion.plan import BlockGrid, Region
+from mvs_cli.io.depthmap import DepthMap
 from mvs_cli.o3d import open3d
 
 VOLUME_FILE = "volume.npz"

@@ -53,10 +53,10 @@ def source_hash(ws: Workspace) -> str:
     """What the report is made from: the records' run ids and output signatures, the
     settings, the report format and mvs's version."""
     from mvs_cli import __version__
-    from mvs_cli.pipeline import ALL_STAGES
+    from mvs_cli.pipeline.runner import STAGES
 
     h = hashlib.sha256(f"{FORMAT}:{__version__}".encode())
-    for s in ALL_STAGES:
+    for s in STAGES:
         rec = ws.record(s.name)
         h.update(f"|{s.name}:{rec.run_id}:{rec.output_signature}".encode() if rec else b"|-")
     if ws.config_path.is_file():
@@ -136,8 +136,8 @@ def _summary(numbers: dict[str, Any]) -> str:
 
 
 def _stages(numbers: dict[str, Any]) -> str:
+    from mvs_cli.pipeline.summary import format_counts
     from mvs_cli.report import page
-    from mvs_cli.summary import format_counts
 
     rows = []
     for s in numbers["stages"]:

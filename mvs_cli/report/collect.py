@@ -20,7 +20,7 @@ import numpy as np
 
 from mvs_cli.config import PipelineConfig, load_config, settings_of, to_plain
 from mvs_cli.errors import UserInputError
-from mvs_cli.summary import key_counts
+from mvs_cli.pipeline.summary import key_counts
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -68,12 +68,12 @@ def _settings_changed(section: str, recorded: dict[str, Any], preset: Any) -> li
 
 
 def _stages(ws: Workspace, cfg: PipelineConfig) -> list[dict[str, Any]]:
-    from mvs_cli.pipeline import ALL_STAGES, pipeline_status
+    from mvs_cli.pipeline.runner import STAGES, pipeline_status
 
     preset = load_config(ws.preset() or "default")
     statuses = {st.stage: st for st in pipeline_status(ws, cfg)}
     out = []
-    for stage in ALL_STAGES:
+    for stage in STAGES:
         rec = ws.record(stage.name)
         st = statuses.get(stage.name)
         if rec is None and st is None:
@@ -131,7 +131,7 @@ def _correspondences(ws: Workspace, model: Any, names: set[str]) -> dict[str, in
     its verified matches reach: the 2D-3D correspondences its registration had."""
     import pycolmap
 
-    from mvs_cli.database import open_database
+    from mvs_cli.io.database import open_database
 
     if not names or not ws.database_path.is_file():
         return {}
@@ -290,7 +290,7 @@ def _sparse(model: Any, seed: int = 0) -> SparseData:
 
 
 def _matches(ws: Workspace, names: list[str]) -> np.ndarray | None:
-    from mvs_cli.database import verified_pairs
+    from mvs_cli.io.database import verified_pairs
 
     if not names or ws.details("match") is None:
         return None

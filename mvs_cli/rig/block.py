@@ -25,8 +25,8 @@ run on the mirrored pair, ``flip(right)`` as the left image and ``flip(left)`` a
 result flipped back (:func:`mirrored`, :func:`block_disparity_right`,
 :func:`sgbm_disparity_right`). :func:`left_right_check` keeps the left pixels whose disparity the
 right map confirms, which rejects occluded pixels and most mismatches. :func:`disparity_to_depth`
-turns disparity into depth ``Z = f b / (d + doffs)`` and :func:`write_pfm` writes a map the way
-Middlebury stores them.
+turns disparity into depth ``Z = f b / (d + doffs)`` (:func:`mvs_cli.io.pfm.write_pfm` writes a
+map the way Middlebury stores them).
 """
 
 from __future__ import annotations
@@ -38,13 +38,11 @@ import operator
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, TypeVar
 
 import cv2
 import numpy as np
 
-from mvs_cli.atomic import atomic_path
 from mvs_cli.errors import StereoInputError
 
 log = logging.getLogger(__name__)
@@ -450,20 +448,3 @@ def disparity_to_depth(
         positive = d > 0  # False for NaN
         depth = np.where(positive, f_px * baseline / np.where(positive, d, 1.0), 0.0)
     return depth.astype(np.float32)
-
-
-def write_pfm(path: Path | str, image: np.ndarray) -> None:
-    """Write a single-channel float32 PFM (``Pf``, little endian, bottom row first); NaN is
-    written as +inf, Middlebury's mark of an unknown value. Atomic: a failed write leaves the
-    previous file."""
-    a = np.asarray(image)
-    if a.ndim != 2 or a.size == 0 or a.dtype.kind not in "uif":
-        raise StereoInputError(
-            f"PFM image of shape {a.shape} and type {a.dtype}: must be one (H, W) channel"
-        )
-    data = np.flipud(a.astype("<f4"))
-    data = np.where(np.isnan(data), np.float32(np.inf), data).astype("<f4")
-    H, W = a.shape
-    with atomic_path(Path(path)) as tmp, open(tmp, "wb") as f:
-        f.write(f"Pf\n{W} {H}\n-1.0\n".encode("ascii"))
-        f.write(np.ascontiguousarray(data).tobytes())

@@ -43,6 +43,7 @@ from mvs_cli.atomic import atomic_path, atomic_write_text
 from mvs_cli.config import DepthConfig
 from mvs_cli.dense.filtering import MEDIAN_RADIUS_PX
 from mvs_cli.errors import GroundTruthError, StereoInputError
+from mvs_cli.io.pfm import write_pfm
 from mvs_cli.rig import block
 from mvs_cli.rig.cameras import Rig
 
@@ -186,7 +187,7 @@ def pair_from_calib(
     left_path: Path, right_path: Path, calib_path: Path, opts: StereoOptions
 ) -> RectifiedPair:
     """A Middlebury 2014 pair (rectified) with its ``calib.txt``."""
-    from mvs_cli.eval.stereo import read_calib
+    from mvs_cli.io.middlebury import read_calib
 
     if not Path(calib_path).is_file():
         raise StereoInputError(f"--calib {calib_path}: no such file")
@@ -329,7 +330,7 @@ def patchmatch_disparity(
     views and the depth stage's filter (its left-right check)."""
     from mvs_cli.dense.filtering import filter_depth
     from mvs_cli.dense.patchmatch import patchmatch
-    from mvs_cli.depthmap import DepthMap, backproject
+    from mvs_cli.io.depthmap import DepthMap, backproject
     from mvs_cli.stages.depth import filter_settings, patchmatch_params
 
     cfg = two_view_config(depth_cfg)
@@ -438,7 +439,7 @@ class StereoResult:
 
 def disparity_preview(disp: np.ndarray) -> np.ndarray:
     """RGB preview of a disparity map: near (large disparity) warm, black where unknown."""
-    from mvs_cli.depthmap import false_colour
+    from mvs_cli.io.depthmap import false_colour
 
     return false_colour(disp, np.isfinite(disp))
 
@@ -453,8 +454,8 @@ def write_outputs(
     out_dir: Path, pair: RectifiedPair, disp: np.ndarray, measured: np.ndarray
 ) -> dict[str, str]:
     """The files of OUT (see the module's doc); returns name -> path."""
-    from mvs_cli.depthmap import backproject
-    from mvs_cli.ply import write_points
+    from mvs_cli.io.depthmap import backproject
+    from mvs_cli.io.ply import write_points
 
     out_dir.mkdir(parents=True, exist_ok=True)
     depth = block.disparity_to_depth(disp, pair.f_px, pair.baseline, pair.doffs_px)
@@ -464,7 +465,7 @@ def write_outputs(
         "cloud": out_dir / "cloud.ply",
         "preview": out_dir / "preview.png",
     }
-    block.write_pfm(files["disparity"], disp)
+    write_pfm(files["disparity"], disp)
     with atomic_path(files["depth"], keep_suffix=True) as tmp:
         np.savez_compressed(
             tmp,

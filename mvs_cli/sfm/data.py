@@ -21,7 +21,7 @@ import pycolmap
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from mvs_cli.database import open_database
+from mvs_cli.io.database import open_database
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,7 @@ worker use the remaining cores):
 1. PatchMatch (:mod:`mvs_cli.dense.patchmatch`) per view with its source views
    (:mod:`mvs_cli.dense.views`) into ``WS/depth_raw/<name>.npz``;
 2. filtering (:mod:`mvs_cli.dense.filtering`) against the raw maps of the sources into the
-   view's depth map (:mod:`mvs_cli.depthmap`: depth, normal, confidence and camera), a preview
+   view's depth map (:mod:`mvs_cli.io.depthmap`: depth, normal, confidence and camera), a preview
    and COLMAP's layout of it, all through the workspace.
 
 Each file records a fingerprint of its inputs and settings: a rerun recomputes only the views
@@ -28,20 +28,20 @@ from mvs_cli.config import DepthConfig, pick
 from mvs_cli.dense.filtering import FilterSettings
 from mvs_cli.dense.patchmatch import PatchMatchParams, patchmatch, relative_poses
 from mvs_cli.dense.views import ViewCamera, ViewPlan, ViewSettings, plan_views
-from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import NoDepthViewsError, UserInputError
-from mvs_cli.records import DepthRecord, StageRecord
-from mvs_cli.stages.common import progress_options
-from mvs_cli.stages.lifecycle import (
+from mvs_cli.io.depthmap import DepthMap
+from mvs_cli.pipeline.lifecycle import (
     Context,
     Needs,
     Outcome,
+    RunInputs,
     Stage,
     StageResult,
-    downstream,
     hash_items,
     run_stage,
 )
+from mvs_cli.records import DepthRecord, StageRecord
+from mvs_cli.stages.common import progress_options
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ def compute_raw(task: RawTask) -> tuple[str, float, tuple[str, ...], tuple[float
 
 def preview_image(depth: np.ndarray) -> np.ndarray:
     """RGB preview: inverse depth colour-mapped (near = warm), black where there is none."""
-    from mvs_cli.depthmap import false_colour
+    from mvs_cli.io.depthmap import false_colour
 
     valid = depth > 0
     return false_colour(np.where(valid, 1.0 / np.where(valid, depth, 1), 0), valid)
@@ -298,9 +298,9 @@ def _raw_fingerprint(
 
 
 def action(ctx: Context) -> Outcome:
-    """Depth maps for the views of ``WS/dense`` (all, or those in ``ctx.params["names"]``)."""
+    """Depth maps for the views of ``WS/dense`` (all, or those in ``ctx.inputs.names``)."""
     ws, cfg, force = ctx.ws, ctx.cfg, ctx.force
-    names = ctx.params.get("names")
+    names = ctx.inputs.names
     rec = ws.load_dense_model(ctx.stage)
     known = {rec.images[i].name for i in rec.reg_image_ids()}
     if names:
@@ -454,17 +454,19 @@ def action(ctx: Context) -> Outcome:
 
 
 def prepare(ctx: Context) -> list[Any]:
-    return [sorted(ctx.params.get("names") or [])]
+    return [sorted(ctx.inputs.names or [])]
 
 
 STAGE = Stage(
     "depth",
     "depth",
     action,
-    after=("undistort",),
     requires=(Needs("undistort", "undistorted images", "mvs undistort {ws}"),),
     prepare=prepare,
     files="the views asked for",
+    details=DepthRecord,
+    key_counts=(("views", "views"), ("computed", "computed"), ("mean_valid_fraction", "valid")),
+    takes=("names",),
 )
 
 
@@ -486,13 +488,13 @@ def record_given_maps(ws: Workspace, source: str) -> None:
             output_signature=ws.output_signature(outputs),
         )
     )
-    from mvs_cli.pipeline import ALL_STAGES
-
-    ws.invalidate(*downstream(STAGE.name, ALL_STAGES))
+    ws.forget_readers(STAGE.name)
 
 
 def run(
     ws: Workspace, cfg: DepthConfig, force: bool = False, names: list[str] | None = None
 ) -> StageResult:
     """Depth maps for the views of ``WS/dense`` (all, or those in ``names``)."""
-    return run_stage(STAGE, ws, cfg, force, names=names)
+    return run_stage(
+        STAGE, ws, cfg, force, RunInputs(names=None if names is None else tuple(names))
+    )

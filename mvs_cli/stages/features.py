@@ -14,21 +14,28 @@ import numpy as np
 from tqdm import tqdm
 
 from mvs_cli.config import FeaturesConfig
-from mvs_cli.database import open_database, write_camera, write_image
 from mvs_cli.errors import ImageFolderError, MissingInputError, UnreadableImageError
 from mvs_cli.images import scan_images
 from mvs_cli.intrinsics import given_camera, group_cameras
+from mvs_cli.io.database import open_database, write_camera, write_image
+from mvs_cli.pipeline.lifecycle import (
+    Context,
+    Outcome,
+    RunInputs,
+    Stage,
+    StageResult,
+    run_stage,
+)
 from mvs_cli.records import CameraRecord, FeaturesRecord
 from mvs_cli.sift import extraction
 from mvs_cli.stages.common import colmap_log, progress_options
-from mvs_cli.stages.lifecycle import Context, Outcome, Stage, StageResult, run_stage
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
 
 
 def prepare(ctx: Context) -> list:
-    image_dir = ctx.params.get("image_dir")
+    image_dir = ctx.inputs.image_dir
     last = ctx.ws.details("features")
     if image_dir is None:  # a rerun: the folder the last run read
         if last is None:
@@ -145,9 +152,12 @@ STAGE = Stage(
     action,
     prepare=prepare,
     files="the images in its folder (added, removed, or their sizes or times) or the camera file",
+    details=FeaturesRecord,
+    key_counts=(("images", "images"), ("keypoints_mean", "keypoints/image")),
+    takes=("image_dir",),
 )
 
 
 def run(image_dir: Path, ws: Workspace, cfg: FeaturesConfig, force: bool = False) -> StageResult:
     """Extract tie points from every readable image under ``image_dir`` into ``ws``'s database."""
-    return run_stage(STAGE, ws, cfg, force, image_dir=image_dir)
+    return run_stage(STAGE, ws, cfg, force, RunInputs(image_dir=Path(image_dir)))

@@ -19,34 +19,35 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from mvs_cli.config import FuseConfig, FuseEngine
-from mvs_cli.depthmap import DepthMap
 from mvs_cli.errors import MissingInputError
 from mvs_cli.fusion.compare import cloud_distances, distance_stats
 from mvs_cli.fusion.plan import plan_volume
-from mvs_cli.records import FuseRecord, NoDetails
-from mvs_cli.stages.common import colmap_log, progress_options
-from mvs_cli.stages.lifecycle import (
+from mvs_cli.io.depthmap import DepthMap
+from mvs_cli.pipeline.lifecycle import (
     Context,
     Needs,
     Outcome,
+    RunInputs,
     Stage,
     StageResult,
     run_stage,
 )
+from mvs_cli.records import FuseRecord, NoDetails
+from mvs_cli.stages.common import colmap_log, progress_options
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
 
 
 def _view_names(ctx: Context) -> list[str]:
-    names = list(ctx.ws.depth_maps(ctx.params.get("names")))
+    names = list(ctx.ws.depth_maps(ctx.inputs.names))
     if not names:
         raise MissingInputError(
             f"no depth maps in {ctx.ws.depth_dir}: run `mvs depth {ctx.ws.root}` before `mvs fuse`"
@@ -57,7 +58,7 @@ def _view_names(ctx: Context) -> list[str]:
 def prepare(ctx: Context) -> list[Any]:
     names = _view_names(ctx)
     ctx.state = names
-    return [ctx.ws.depth_signature(names), sorted(ctx.params.get("names") or [])]
+    return [ctx.ws.depth_signature(names), sorted(ctx.inputs.names or [])]
 
 
 def _streamer(ws: Workspace, names: list[str], cfg: FuseConfig):
@@ -118,10 +119,12 @@ STAGE = Stage(
     "fuse",
     "fuse",
     action,
-    after=("depth",),
     requires=(Needs("depth", "depth maps", "mvs depth {ws}"),),
     prepare=prepare,
     files="the depth maps",
+    details=FuseRecord,
+    key_counts=(("views", "views"), ("voxels", "voxels"), ("points", "points")),
+    takes=("names",),
 )
 
 
@@ -166,8 +169,10 @@ COLMAP_STAGE = Stage(
     "fuse-colmap",
     "fuse",
     colmap_action,
-    after=("fuse",),
     requires=(Needs("fuse", "fused volume", "mvs fuse {ws}"),),
+    key_counts=(("points", "points"),),
+    enabled=lambda cfg: cfg.fuse.engine is FuseEngine.COLMAP,
+    part_of="fuse",
 )
 
 
@@ -178,12 +183,16 @@ def run(
     with ``cfg.engine`` colmap, also COLMAP's fusion (:func:`run_colmap`)."""
     if cfg.engine is FuseEngine.COLMAP:
         return run_colmap(ws, cfg, force=force, names=names)
-    return run_stage(STAGE, ws, cfg, force, names=names)
+    return run_stage(STAGE, ws, cfg, force, _names(names))
 
 
 def run_colmap(
     ws: Workspace, cfg: FuseConfig, force: bool = False, names: list[str] | None = None
 ) -> StageResult:
     """Our fusion (skipped when up to date), then COLMAP's of the same maps, compared."""
-    run_stage(STAGE, ws, cfg, force, names=names)
+    run_stage(STAGE, ws, cfg, force, _names(names))
     return run_stage(COLMAP_STAGE, ws, cfg, force)
+
+
+def _names(names: Iterable[str] | None) -> RunInputs:
+    return RunInputs(names=None if names is None else tuple(names))

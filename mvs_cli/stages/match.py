@@ -15,11 +15,11 @@ import numpy as np
 import pycolmap
 
 from mvs_cli.config import MatchConfig, MatchStrategy
-from mvs_cli.database import match_summary, open_database
 from mvs_cli.errors import UserInputError
+from mvs_cli.io.database import match_summary, open_database
+from mvs_cli.pipeline.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
 from mvs_cli.records import MatchRecord
 from mvs_cli.stages.common import colmap_log, threads
-from mvs_cli.stages.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -149,8 +149,12 @@ STAGE = Stage(
     "match",
     "match",
     action,
-    after=("features",),
     requires=(Needs("features", "feature database", "mvs features IMAGES {ws}"),),
+    details=MatchRecord,
+    key_counts=(
+        ("verified_pairs", "verified pairs"),
+        ("images_without_verified_pair", "unpaired"),
+    ),
 )
 
 

@@ -15,8 +15,8 @@ from typing import Any
 from mvs_cli.config import MeshConfig, MeshFormat
 from mvs_cli.errors import MissingInputError
 from mvs_cli.fusion.meshing import build_mesh, clean_mesh, mesh_stats
+from mvs_cli.pipeline.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
 from mvs_cli.records import NoDetails
-from mvs_cli.stages.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -61,10 +61,10 @@ STAGE = Stage(
     "mesh",
     "mesh",
     action,
-    after=("fuse",),
     requires=(Needs("fuse", "fused volume", "mvs fuse {ws}"),),
     prepare=prepare,
     files="the fused volume",
+    key_counts=(("vertices", "vertices"), ("faces", "faces")),
 )
 
 

@@ -21,25 +21,26 @@ from typing import Any
 import pycolmap
 from tqdm import tqdm
 
-from mvs_cli.colmap_model import load_model
 from mvs_cli.config import SfmConfig, SfmEngine
 from mvs_cli.errors import KnownPosesError, ModelFileError, UserInputError
 from mvs_cli.images import ImageInfo
+from mvs_cli.io.colmap_model import load_model
+from mvs_cli.pipeline.lifecycle import (
+    Context,
+    Needs,
+    Outcome,
+    RunInputs,
+    Stage,
+    StageResult,
+    hash_items,
+    run_stage,
+)
 from mvs_cli.records import SfmRecord
 from mvs_cli.sfm.data import MatchGraph, load_match_graph
 from mvs_cli.sfm.export import keypoint_colors, mapper_reconstruction, track_colors
 from mvs_cli.sfm.geometry import from_rigid
 from mvs_cli.sfm.mapper import NativeMapper
 from mvs_cli.stages.common import colmap_log, image_infos, progress_options, threads
-from mvs_cli.stages.lifecycle import (
-    Context,
-    Needs,
-    Outcome,
-    Stage,
-    StageResult,
-    hash_items,
-    run_stage,
-)
 from mvs_cli.workspace import SparseFolder, Workspace
 
 log = logging.getLogger(__name__)
@@ -263,7 +264,7 @@ def _known_hash(known: Path | None) -> str:
 
 
 def prepare(ctx: Context) -> list[Any]:
-    known = ctx.params.get("known_poses")
+    known = ctx.inputs.known_poses
     if known is not None:
         load_known_model(known)  # validate before touching anything
         if ctx.cfg.engine is not SfmEngine.NATIVE:
@@ -273,7 +274,7 @@ def prepare(ctx: Context) -> list[Any]:
 
 def action(ctx: Context) -> Outcome:
     ws, cfg = ctx.ws, ctx.cfg
-    known_poses = ctx.params.get("known_poses")
+    known_poses = ctx.inputs.known_poses
     engine = cfg.engine.value
     graph = None
     if known_poses is not None or cfg.engine is SfmEngine.NATIVE:
@@ -310,13 +311,21 @@ STAGE = Stage(
     "sfm",
     "sfm",
     action,
-    after=("match",),
     requires=(
         Needs("features", "feature database", "mvs features IMAGES {ws}"),
         Needs("match", "verified matches", "mvs match {ws}"),
     ),
     prepare=prepare,
     files="the known poses given",
+    details=SfmRecord,
+    key_counts=(
+        ("registered_images", "registered"),
+        ("images", "images"),
+        ("points3D", "points"),
+        ("mean_track_length", "track"),
+        ("mean_reprojection_error_px", "reproj px"),
+    ),
+    takes=("known_poses",),
 )
 
 
@@ -326,4 +335,10 @@ def run(
     """Orient the images of ``ws`` with ``cfg.engine``; or, with ``known_poses``, triangulate
     points for the given cameras. Returns the counts of the largest model (the config hash holds
     the engine, so each engine's run is its own)."""
-    return run_stage(STAGE, ws, cfg, force, known_poses=known_poses)
+    return run_stage(
+        STAGE,
+        ws,
+        cfg,
+        force,
+        RunInputs(known_poses=None if known_poses is None else Path(known_poses)),
+    )

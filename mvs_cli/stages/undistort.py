@@ -19,9 +19,9 @@ from tqdm import tqdm
 from mvs_cli.config import UndistortConfig
 from mvs_cli.dense.undistort import undistort_image, undistort_points, undistorted_camera
 from mvs_cli.errors import UndistortError, UnreadableImageError
+from mvs_cli.pipeline.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
 from mvs_cli.records import UndistortRecord
 from mvs_cli.stages.common import image_infos, progress_options
-from mvs_cli.stages.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -81,10 +81,11 @@ STAGE = Stage(
     "undistort",
     "undistort",
     action,
-    after=("sfm",),
     requires=(Needs("sfm", "oriented model", "mvs sfm {ws}"),),
     prepare=prepare,
     files="the sparse model's files",
+    details=UndistortRecord,
+    key_counts=(("images", "images"), ("max_width_px", "width px")),
 )
 
 

@@ -10,8 +10,8 @@ import logging
 from mvs_cli.config import SfmConfig, SfmEngine
 from mvs_cli.errors import ModelMismatchError, UserInputError
 from mvs_cli.eval.sfm.metrics import ModelComparison, compare_models
+from mvs_cli.pipeline.lifecycle import StageResult
 from mvs_cli.stages import sfm
-from mvs_cli.stages.lifecycle import StageResult
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)

@@ -1,8 +1,8 @@
 """What a user reads at the end of a command: the key counts of each stage, the summary table
 of ``mvs run`` and the state table of ``mvs info``, as text and as JSON-able data.
 
-One table of key counts per stage (:data:`KEY_COUNTS`) serves the summary, ``mvs info`` and
-the report, so the three name the same numbers.
+Each stage's key counts, declared with it (:attr:`Stage.key_counts`, read through the pipeline
+table), serve the summary, ``mvs info`` and the report, so the three name the same numbers.
 """
 
 from __future__ import annotations
@@ -12,25 +12,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from mvs_cli.stages.lifecycle import StageResult, StageStatus
-
-KEY_COUNTS: dict[str, tuple[tuple[str, str], ...]] = {
-    "features": (("images", "images"), ("keypoints_mean", "keypoints/image")),
-    "match": (("verified_pairs", "verified pairs"), ("images_without_verified_pair", "unpaired")),
-    "sfm": (
-        ("registered_images", "registered"),
-        ("images", "images"),
-        ("points3D", "points"),
-        ("mean_track_length", "track"),
-        ("mean_reprojection_error_px", "reproj px"),
-    ),
-    "undistort": (("images", "images"), ("max_width_px", "width px")),
-    "depth": (("views", "views"), ("computed", "computed"), ("mean_valid_fraction", "valid")),
-    "fuse": (("views", "views"), ("voxels", "voxels"), ("points", "points")),
-    "fuse-colmap": (("points", "points"),),
-    "mesh": (("vertices", "vertices"), ("faces", "faces")),
-}
-"""Per stage: (count key, label) of the counts a summary shows, in order."""
+from mvs_cli.pipeline.lifecycle import StageResult, StageStatus
 
 
 def _fmt(value: Any) -> str:
@@ -39,14 +21,21 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def _labels(stage: str) -> tuple[tuple[str, str], ...]:
+    from mvs_cli.pipeline.runner import stage_named
+
+    s = stage_named(stage)
+    return () if s is None else s.key_counts
+
+
 def key_counts(stage: str, counts: dict[str, Any]) -> dict[str, Any]:
     """The key counts of ``stage`` present in ``counts``, by count key."""
-    return {k: counts[k] for k, _ in KEY_COUNTS.get(stage, ()) if k in counts}
+    return {k: counts[k] for k, _ in _labels(stage) if k in counts}
 
 
 def format_counts(stage: str, counts: dict[str, Any]) -> str:
     """``registered 16, of 16, points 5210, ...``: the key counts of ``stage`` as text."""
-    labels = dict(KEY_COUNTS.get(stage, ()))
+    labels = dict(_labels(stage))
     return ", ".join(f"{labels[k]} {_fmt(v)}" for k, v in key_counts(stage, counts).items())
 
 

@@ -1,7 +1,8 @@
 """The one stage lifecycle: check inputs, fingerprint, skip, run, record, invalidate downstream.
 
 A stage is declared once as a :class:`Stage`: its name, its config section, the stages it reads
-(``after``), and two functions, ``prepare`` (check the inputs before anything is written, and
+(``requires``), its record's details type, its key counts, the run inputs it takes, and two
+functions, ``prepare`` (check the inputs before anything is written, and
 say what besides the upstream records the result depends on) and ``action`` (the work; it
 returns an :class:`Outcome`). :func:`run_stage` does the rest for every stage alike:
 
@@ -13,7 +14,9 @@ returns an :class:`Outcome`). :func:`run_stage` does the rest for every stage al
 4. skip when the stage's record has both hashes and its outputs are as it left them (every
    file there, with the size and time recorded), unless ``force``;
 5. otherwise ``action``, then the record (settings, hashes, outputs, wall time, counts,
-   details), and every stage downstream of it forgotten (their inputs just changed).
+   details), and every record that names it among its inputs forgotten, and those that name
+   them, and so on (their inputs just changed). The records say what they read, so this
+   module needs no table of the stages: that is :mod:`mvs_cli.pipeline.runner`'s.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from mvs_cli.atomic import free_bytes, storage_error
 from mvs_cli.config import config_hash, to_plain
 from mvs_cli.errors import MissingInputError, StorageError
 from mvs_cli.memory import peak_memory
-from mvs_cli.records import NoDetails, StageRecord
+from mvs_cli.records import Details, NoDetails, StageRecord
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -72,12 +75,12 @@ class StageResult:
 @dataclass
 class Context:
     """What a stage's ``prepare`` and ``action`` see: the workspace, the section's settings,
-    the run's parameters (``image_dir``, ``known_poses``, ``names``), and ``state``, what
+    the run's inputs the stage takes (:class:`RunInputs`), and ``state``, what
     ``prepare`` left for ``action``."""
 
     ws: Workspace
     cfg: Any
-    params: dict[str, Any]
+    inputs: RunInputs
     stage: str
     force: bool = False  # per-view stages redo every view too
     state: Any = None
@@ -106,31 +109,61 @@ class Needs:
 
 
 @dataclass(frozen=True)
+class RunInputs:
+    """What a run reads besides the workspace and the settings, typed. Each stage declares
+    the fields it takes (:attr:`Stage.takes`) and sees only those; the others are None."""
+
+    image_dir: Path | None = None  # features: the folder of photos (None: the one last read)
+    known_poses: Path | None = None  # sfm: a COLMAP model whose poses are kept
+    names: tuple[str, ...] | None = None  # depth, fuse: these views only (None: every view)
+
+    def only(self, fields: Iterable[str]) -> RunInputs:
+        """These inputs with every field but ``fields`` cleared."""
+        return RunInputs(**{f: getattr(self, f) for f in fields})
+
+
+def _always(cfg: Any) -> bool:
+    return True
+
+
+@dataclass(frozen=True)
 class Stage:
-    """One stage of the pipeline table."""
+    """One stage of the pipeline table (:mod:`mvs_cli.pipeline.runner`): everything the runner, the
+    manifest, the summary, ``mvs info`` and the report need to know about it, declared once,
+    beside its functions."""
 
     name: str
-    section: str  # its config section
+    section: str  # its config section (a field of PipelineConfig)
     action: Callable[[Context], Outcome]
-    after: tuple[str, ...] = ()  # stages whose outputs it uses: it is stale when they rerun
-    requires: tuple[Needs, ...] = ()  # of those, the ones whose record must exist
+    requires: tuple[Needs, ...] = ()  # the stages whose outputs it reads (record must exist)
     prepare: Callable[[Context], list[Any]] | None = None
     # what ``prepare`` fingerprints, for `mvs info`: "... changed since it ran"
     files: str = "its input files"
+    details: type = NoDetails  # the typed details its record holds
+    # (count key, label) of the counts a summary, `mvs info` and the report show, in order
+    key_counts: tuple[tuple[str, str], ...] = ()
+    takes: tuple[str, ...] = ()  # the RunInputs fields it reads
+    # given the whole PipelineConfig: whether `mvs run` runs it (fuse-colmap: engine colmap)
+    enabled: Callable[[Any], bool] = _always
+    # a step of `mvs run` it runs within, after that step's own stage (None: a step itself)
+    part_of: str | None = None
 
+    def __post_init__(self) -> None:
+        unknown = set(self.takes) - {f.name for f in dataclasses.fields(RunInputs)}
+        if unknown:
+            raise ValueError(f"stage {self.name}: no run input {sorted(unknown)[0]!r}")
+        if not (isinstance(self.details, type) and issubclass(self.details, Details)):
+            raise ValueError(f"stage {self.name}: details {self.details!r} is not a Details class")
 
-def downstream(stage: str, stages: Iterable[Stage]) -> list[str]:
-    """Every stage that reads ``stage``'s outputs, directly or not."""
-    stages = list(stages)
-    out: list[str] = []
-    frontier = [stage]
-    while frontier:
-        current = frontier.pop()
-        for s in stages:
-            if current in s.after and s.name not in out:
-                out.append(s.name)
-                frontier.append(s.name)
-    return out
+    @property
+    def after(self) -> tuple[str, ...]:
+        """The stages whose outputs it uses: it is stale when they run again."""
+        return tuple(n.stage for n in self.requires)
+
+    @property
+    def step(self) -> str:
+        """The step of `mvs run` (``--until``, ``--start``) that runs it."""
+        return self.part_of or self.name
 
 
 @dataclass(frozen=True)
@@ -177,14 +210,16 @@ def _fingerprint(stage: Stage, ws: Workspace, ctx: Context) -> Fingerprint:
 
 
 def run_stage(
-    stage: Stage, ws: Workspace, cfg: Any, force: bool = False, **params: Any
+    stage: Stage,
+    ws: Workspace,
+    cfg: Any,
+    force: bool = False,
+    inputs: RunInputs | None = None,
 ) -> StageResult:
-    """Run ``stage`` on ``ws`` with the settings ``cfg`` (its section), or skip it when its
-    record says it is up to date (see the module docstring)."""
-    from mvs_cli.pipeline import ALL_STAGES
-
+    """Run ``stage`` on ``ws`` with the settings ``cfg`` (its section) and the ``inputs`` it
+    takes, or skip it when its record says it is up to date (see the module docstring)."""
     t0 = time.perf_counter()
-    ctx = Context(ws, cfg, params, stage.name, force)
+    ctx = Context(ws, cfg, (inputs or RunInputs()).only(stage.takes), stage.name, force)
     fp = _fingerprint(stage, ws, ctx)
     ws.ensure_writable()
     h_in, h_cfg = fp.input_hash, fp.config_hash
@@ -209,6 +244,11 @@ def run_stage(
         raise StorageError(
             ws.root, f"no space left on the device ({str(e).strip()[:80]})", free_bytes(ws.root)
         ) from None
+    if not isinstance(outcome.details, stage.details):
+        raise TypeError(
+            f"stage {stage.name} returned details {type(outcome.details).__name__}, "
+            f"declared {stage.details.__name__}"
+        )
     wall = time.perf_counter() - t0
     outputs = [ws.relative(p) for p in outcome.outputs]
     ws.save_record(
@@ -224,10 +264,11 @@ def run_stage(
             output_signature=ws.output_signature(outputs),
             peak_memory_mb=meter.peak_mb,
             inputs=fp.inputs,
-        )
+        ),
+        section=stage.section,
     )
     ws.refresh_shared_outputs(stage.name)
-    ws.invalidate(*downstream(stage.name, ALL_STAGES))
+    ws.forget_readers(stage.name)  # their records name this stage's last run among their inputs
     return StageResult(
         stage.name, False, wall, outcome.counts, tuple(outcome.warnings), meter.peak_mb
     )
@@ -259,7 +300,9 @@ def _changed_settings(section: str, old: dict[str, Any], cfg: Any) -> list[str]:
     ]
 
 
-def stage_status(stage: Stage, ws: Workspace, cfg: Any, **params: Any) -> StageStatus:
+def stage_status(
+    stage: Stage, ws: Workspace, cfg: Any, inputs: RunInputs | None = None
+) -> StageStatus:
     """The check :func:`run_stage` makes before it runs ``stage``, reported instead of acted
     on. Reads the workspace; writes nothing."""
     from mvs_cli.errors import UserInputError
@@ -268,7 +311,11 @@ def stage_status(stage: Stage, ws: Workspace, cfg: Any, **params: Any) -> StageS
     if old is None:
         return StageStatus(stage.name, "pending")
     try:
-        fp = _fingerprint(stage, ws, Context(ws, cfg, params, stage.name, checking=True))
+        fp = _fingerprint(
+            stage,
+            ws,
+            Context(ws, cfg, (inputs or RunInputs()).only(stage.takes), stage.name, checking=True),
+        )
     except UserInputError as e:  # an input gone, a record damaged, the image folder moved
         return StageStatus(stage.name, "stale", (str(e),), old)
     reasons: list[str] = []
