@@ -108,7 +108,7 @@ class PatchMatchParams:
     depth_perturbation: float = 0.05
     normal_perturbation: float = 0.3
     init_wide_fraction: float = 0.25
-    widen_piled_bounds: bool = True
+    widen_piled_bounds: bool = False  # the frusta bound the search (see DepthConfig)
     seed: int = 0
 
 
