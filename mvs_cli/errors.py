@@ -1,5 +1,5 @@
-"""Every exception mvs raises on purpose. Only ``cli.py`` turns them into messages and exit
-codes.
+"""Every exception mvs raises on purpose. Only the CLI (:mod:`mvs_cli.cli.app`) turns them
+into messages and exit codes.
 
 Every subclass of :class:`UserInputError` is a user's mistake or a bad input file (bad path,
 bad option, bad image folder, damaged artifact): the CLI prints its one-line message and exits

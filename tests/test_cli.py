@@ -2,12 +2,20 @@
 
 from pathlib import Path
 
+import click
 import pytest
 from click.testing import CliRunner
 
 from mvs_cli.cli import cli
 
 from conftest import planar_views, write_views
+
+
+def _command(name: str) -> click.Command:
+    """The command ``mvs name`` (a stage's is made from the pipeline table when asked for)."""
+    found = cli.get_command(click.Context(cli), name)
+    assert found is not None, name
+    return found
 
 
 def invoke(*args: str):
@@ -248,7 +256,7 @@ EXTRA_OPTIONS = {
     "sfm": {"--known-poses", "--check"},
     "undistort": set(),
     "depth": {"--image", "--scheduler", "--dask-workers"},
-    "fuse": set(),
+    "fuse": {"--image"},
     "mesh": set(),
 }
 
@@ -262,7 +270,7 @@ def test_every_setting_has_an_option_and_every_option_a_setting(stage):
     settings = settings_of(SECTIONS[stage])
     want = {"--" + s.key.replace("_", "-") for s in settings}
     want |= {"--no-" + s.key.replace("_", "-") for s in settings if s.base is bool}
-    got = _option_names(cli.commands[stage]) - COMMON_OPTIONS - {"-h"}
+    got = _option_names(_command(stage)) - COMMON_OPTIONS - {"-h"}
     assert got == want | EXTRA_OPTIONS[stage]
     blocks = _help_blocks(invoke(stage, "--help").output)
     for s in settings:  # each option's help gives its doc, its unit and its default
@@ -311,7 +319,7 @@ def test_run_has_every_setting_of_every_stage():
 
     # every stage's section is a config section, and `--until` offers the table's steps
     assert {s.section for s in STAGES} <= set(SECTIONS)
-    until = next(p for p in cli.commands["run"].params if p.name == "until")
+    until = next(p for p in _command("run").params if p.name == "until")
     assert tuple(until.type.choices) == STAGE_NAMES
     keys = [s for st in SECTIONS for s in settings_of(SECTIONS[st])]
     shared = {s.key for s in keys if sum(t.key == s.key for t in keys) > 1}
@@ -323,7 +331,7 @@ def test_run_has_every_setting_of_every_stage():
         if s.base is bool:
             want.add("--no-" + name)
     own = {"-h", "--until", "--report", "--no-report", "--json", "--scheduler", "--dask-workers"}
-    got = _option_names(cli.commands["run"]) - COMMON_OPTIONS - own
+    got = _option_names(_command("run")) - COMMON_OPTIONS - own
     assert got == want
 
 
@@ -366,15 +374,15 @@ OLD_SPELLINGS = [
 def _resolved(command: str, args: list[str]):
     """The settings a command resolves from ``args`` (parsed by click, not run)."""
     from mvs_cli import options
-    from mvs_cli.cli import RUN_SECTIONS, _resolve
+    from mvs_cli.cli.common import RUN_SECTIONS, resolve
 
-    cmd = cli.commands[command]
+    cmd = _command(command)
     ctx = cmd.make_context(command, list(args))
     flags = {k: v for k, v in ctx.params.items() if "__" in k}
     sections = RUN_SECTIONS if command == "run" else (command,)
     left = dict(flags)
     overrides, labels = options.overrides_from(left, sections)
-    return _resolve(None, None, sections, flags), labels
+    return resolve(None, None, sections, flags), labels
 
 
 def _plain(value):
@@ -390,7 +398,7 @@ def test_an_old_spelling_still_works_and_warns_once(
     command, args, old, section, key, value, monkeypatch, caplog
 ):
     from mvs_cli import options
-    from mvs_cli.cli import RUN_SECTIONS
+    from mvs_cli.cli.common import RUN_SECTIONS
 
     monkeypatch.setattr(options, "_warned", set())
     with caplog.at_level("WARNING", logger="mvs_cli.options"):

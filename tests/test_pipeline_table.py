@@ -39,6 +39,8 @@ EXTRA = Stage(
     details=TallyRecord,
     key_counts=(("views", "views tallied"),),
     takes=("names",),
+    summary="Count the views asked for.",
+    help="Write WS/tally.txt: the number of views given with --image.",
 )
 
 
@@ -68,13 +70,27 @@ def test_a_stage_added_to_the_table_is_run_recorded_and_shown(table_with_extra, 
     # `mvs run --until` offers it (the choices are read from the table when needed)
     res = CliRunner().invoke(cli, ["run", "--help"])
     assert "|mesh|tally]" in res.output
+    # and it has its command, made from its declaration: help, run inputs, its section's settings
+    res = CliRunner().invoke(cli, ["--help"])
+    assert "tally" in res.output and "Count the views asked for." in res.output
+    res = CliRunner().invoke(cli, ["tally", "--help"])
+    assert "--image" in res.output and "--smooth-iterations" in res.output
+    assert "--known-poses" not in res.output and "--dask-workers" not in res.output
+    args = ["tally", str(ws.root), "--image", "c.png", "--smooth-iterations", "3"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    assert "tally: views 1, other 1" in res.output
+    assert (ws.root / "tally.txt").read_text() == "1 3\n"
 
 
 def test_a_stage_s_declaration_is_checked():
     with pytest.raises(ValueError, match="no run input 'image_folder'"):
-        Stage("x", "mesh", _tally, takes=("image_folder",))
+        Stage("x", "mesh", _tally, takes=("image_folder",), summary="s", help="h")
     with pytest.raises(ValueError, match="is not a Details class"):
-        Stage("x", "mesh", _tally, details=dict)
+        Stage("x", "mesh", _tally, details=dict, summary="s", help="h")
+    with pytest.raises(ValueError, match="a step needs a summary and a help text"):
+        Stage("x", "mesh", _tally)
+    Stage("x", "mesh", _tally, part_of="mesh")  # within a step: no command of its own
 
 
 def test_every_stage_of_the_table_is_declared_whole():

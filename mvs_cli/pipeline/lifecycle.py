@@ -147,6 +147,11 @@ class Stage:
     enabled: Callable[[Any], bool] = _always
     # a step of `mvs run` it runs within, after that step's own stage (None: a step itself)
     part_of: str | None = None
+    # a step's command (`mvs <name>`): its line in `mvs --help`, and its own --help text
+    summary: str = ""
+    help: str = ""
+    # its work per image runs on the executor --scheduler / --dask-workers choose
+    per_view: bool = False
 
     def __post_init__(self) -> None:
         unknown = set(self.takes) - {f.name for f in dataclasses.fields(RunInputs)}
@@ -154,6 +159,8 @@ class Stage:
             raise ValueError(f"stage {self.name}: no run input {sorted(unknown)[0]!r}")
         if not (isinstance(self.details, type) and issubclass(self.details, Details)):
             raise ValueError(f"stage {self.name}: details {self.details!r} is not a Details class")
+        if self.part_of is None and not (self.summary and self.help):
+            raise ValueError(f"stage {self.name}: a step needs a summary and a help text")
 
     @property
     def after(self) -> tuple[str, ...]:

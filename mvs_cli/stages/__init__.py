@@ -1,1 +1,2 @@
-"""Pipeline stages: each module has ``run(...) -> StageResult``; ``cli.py`` only adapts."""
+"""Pipeline stages: each module declares its stage (``STAGE``) and has ``run(...) ->
+StageResult``; the CLI (:mod:`mvs_cli.cli`) only adapts."""

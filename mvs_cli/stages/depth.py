@@ -467,6 +467,10 @@ STAGE = Stage(
     details=DepthRecord,
     key_counts=(("views", "views"), ("computed", "computed"), ("mean_valid_fraction", "valid")),
     takes=("names",),
+    summary="Depth, normal and confidence maps by multi-view PatchMatch.",
+    help="Per-view depth maps into WS/depth/<image>.npz (+ preview PNG, COLMAP layout); with "
+    "--image, those views only, and their sources too.",
+    per_view=True,
 )
 
 

@@ -155,6 +155,10 @@ STAGE = Stage(
     details=FeaturesRecord,
     key_counts=(("images", "images"), ("keypoints_mean", "keypoints/image")),
     takes=("image_dir",),
+    summary="Tie points: SIFT keypoints and camera priors into WS/database.db.",
+    help="Tie points: SIFT keypoints and camera priors of the images in IMAGES into "
+    "WS/database.db.",
+    per_view=True,
 )
 
 

@@ -125,6 +125,10 @@ STAGE = Stage(
     details=FuseRecord,
     key_counts=(("views", "views"), ("voxels", "voxels"), ("points", "points")),
     takes=("names",),
+    summary="Fuse the depth maps into a TSDF volume and a coloured point cloud.",
+    help="TSDF fusion of WS/depth (with --image, those views' maps only) into WS/fused/ "
+    "(volume.npz, fused.ply); with --engine colmap also pycolmap's fusion (colmap_fused.ply) "
+    "and the distances between the two.",
 )
 
 

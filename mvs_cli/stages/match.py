@@ -155,6 +155,8 @@ STAGE = Stage(
         ("verified_pairs", "verified pairs"),
         ("images_without_verified_pair", "unpaired"),
     ),
+    summary="Match tie points and verify pairs geometrically.",
+    help="Matching and geometric verification of the tie points in WS.",
 )
 
 

@@ -65,6 +65,8 @@ STAGE = Stage(
     prepare=prepare,
     files="the fused volume",
     key_counts=(("vertices", "vertices"), ("faces", "faces")),
+    summary="Marching-cubes mesh of the fused volume, cleaned and exported.",
+    help="Mesh WS/fused/ into WS/mesh/mesh.ply (vertex colours; --formats ply,obj,glb).",
 )
 
 

@@ -326,6 +326,8 @@ STAGE = Stage(
         ("mean_reprojection_error_px", "reproj px"),
     ),
     takes=("known_poses",),
+    summary="Orientation: camera poses, intrinsics and sparse points.",
+    help="Orientation by incremental structure from motion into WS/sparse/<engine>/<k>/.",
 )
 
 

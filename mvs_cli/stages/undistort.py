@@ -86,6 +86,8 @@ STAGE = Stage(
     files="the sparse model's files",
     details=UndistortRecord,
     key_counts=(("images", "images"), ("max_width_px", "width px")),
+    summary="Undistort the registered images into WS/dense/.",
+    help="Pinhole images of the largest model's views into WS/dense/ (images and model).",
 )
 
 
