@@ -85,12 +85,13 @@ def test_a_stage_added_to_the_table_is_run_recorded_and_shown(table_with_extra, 
 
 def test_a_stage_s_declaration_is_checked():
     with pytest.raises(ValueError, match="no run input 'image_folder'"):
-        Stage("x", "mesh", _tally, takes=("image_folder",), summary="s", help="h")
+        Stage("x", "mesh", _tally, takes=("image_folder",))
     with pytest.raises(ValueError, match="is not a Details class"):
-        Stage("x", "mesh", _tally, details=dict, summary="s", help="h")
-    with pytest.raises(ValueError, match="a step needs a summary and a help text"):
-        Stage("x", "mesh", _tally)
-    Stage("x", "mesh", _tally, part_of="mesh")  # within a step: no command of its own
+        Stage("x", "mesh", _tally, details=dict)
+    from mvs_cli.cli.stages import stage_command_for
+
+    with pytest.raises(ValueError, match="needs a summary and a help text"):
+        stage_command_for(Stage("x", "mesh", _tally))
 
 
 def test_every_stage_of_the_table_is_declared_whole():
@@ -103,4 +104,5 @@ def test_every_stage_of_the_table_is_declared_whole():
         assert s.key_counts, s.name  # the summary has something to show
         assert set(s.after) <= set(names[:i]), s.name  # it reads stages before it
         assert s.step in runner.STAGE_NAMES
+        assert s.part_of is not None or (s.summary and s.help), s.name  # its command's help
     assert tuple(s.name for s in runner.STAGES if s.part_of is None) == runner.STAGE_NAMES

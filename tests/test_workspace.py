@@ -4,12 +4,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mvs_cli.atomic import atomic_path, atomic_write_text
 from mvs_cli.errors import DamagedFileError, MissingInputError, WorkspaceError
 from mvs_cli.io.depthmap import DepthMap
 from mvs_cli.pipeline.lifecycle import Needs, Outcome, Stage, run_stage
 from mvs_cli.pipeline.runner import downstream
 from mvs_cli.records import FeaturesRecord, StageRecord, record_from_json
-from mvs_cli.workspace import Workspace, atomic_path, atomic_write_text
+from mvs_cli.workspace import Workspace
 
 
 def _depth_map(name: str, seed: int = 0, **extra) -> DepthMap:

@@ -110,6 +110,8 @@ def stage_command_for(stage: Stage) -> click.Command:
     unknown = set(stage.takes) - set(_INPUT_OPTIONS) - {"image_dir"}
     if unknown:  # a new RunInputs field needs its option here
         raise ValueError(f"stage {stage.name}: no option for the run input {sorted(unknown)[0]}")
+    if not (stage.summary and stage.help):
+        raise ValueError(f"stage {stage.name}: a step's command needs a summary and a help text")
 
     def callback(workspace: Path, preset: str | None, config_file: Path | None, force: bool,
                  **kw: Any) -> None:  # fmt: skip

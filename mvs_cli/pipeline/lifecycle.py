@@ -159,8 +159,6 @@ class Stage:
             raise ValueError(f"stage {self.name}: no run input {sorted(unknown)[0]!r}")
         if not (isinstance(self.details, type) and issubclass(self.details, Details)):
             raise ValueError(f"stage {self.name}: details {self.details!r} is not a Details class")
-        if self.part_of is None and not (self.summary and self.help):
-            raise ValueError(f"stage {self.name}: a step needs a summary and a help text")
 
     @property
     def after(self) -> tuple[str, ...]:

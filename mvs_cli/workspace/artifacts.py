@@ -1,5 +1,6 @@
-"""The workspace folder as a data set: every artifact's path, its typed loader and saver, the
-manifest of stage records, and the resolved configuration.
+"""The workspace folder as a data set: every artifact's path, its typed loader and saver;
+with its manifest and configuration (:mod:`~mvs_cli.workspace.manifest`) and its lock
+(:mod:`~mvs_cli.workspace.lock`).
 
 Layout (see README.md)::
 
@@ -25,46 +26,35 @@ code that knows where an artifact lives and how it is stored.
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
-import errno
 import hashlib
 import json
 import logging
-import os
 import shutil
-import tempfile
 from collections.abc import Iterable, Iterator
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from mvs_cli.atomic import (
     atomic_dir,
     atomic_path,
     atomic_write_text,
     free_bytes,
-    storage_error,
 )
 from mvs_cli.errors import (
     DamagedFileError,
     MissingInputError,
     StorageError,
     VolumeFileError,
-    WorkspaceBusyError,
     WorkspaceError,
 )
 from mvs_cli.io import depthmap
 from mvs_cli.io.depthmap import DepthMap
-from mvs_cli.records import StageRecord, record_from_json, record_to_json
+from mvs_cli.workspace.lock import WorkspaceLock
+from mvs_cli.workspace.manifest import Manifest, file_signature
 
 log = logging.getLogger(__name__)
-
-MANIFEST_VERSION = 3  # 3: records name their details type ("details_type")
-
-__all__ = ["Workspace", "atomic_dir", "atomic_path", "atomic_write_text", "depth_map_files"]
 
 
 def depth_map_files(depth_dir: Path) -> dict[str, Path]:
@@ -77,19 +67,6 @@ def depth_map_files(depth_dir: Path) -> dict[str, Path]:
         p.relative_to(depth_dir).as_posix()[: -len(".npz")]: p for p in depth_dir.rglob("*.npz")
     }
     return dict(sorted(files.items()))
-
-
-def file_signature(paths: Iterable[Path], root: Path) -> list[tuple[str, int, int] | None]:
-    """(path relative to ``root``, size, mtime) of each file; None for a missing one."""
-    out: list[tuple[str, int, int] | None] = []
-    for p in paths:
-        try:
-            st = Path(p).stat()
-        except FileNotFoundError:
-            out.append(None)
-            continue
-        out.append((Path(p).relative_to(root).as_posix(), st.st_size, st.st_mtime_ns))
-    return out
 
 
 class DenseFolder:
@@ -148,7 +125,7 @@ class SparseFolder:
         return path
 
 
-class Workspace:
+class Workspace(Manifest, WorkspaceLock):
     """Owns every path of a workspace folder, how each artifact is read and written, its
     manifest and its resolved configuration."""
 
@@ -306,283 +283,6 @@ class Workspace:
     def relative(self, path: Path) -> str:
         """``path`` relative to the workspace (as recorded in the manifest)."""
         return Path(path).relative_to(self.root).as_posix()
-
-    # ---- checks --------------------------------------------------------------------------
-    def ensure_writable(self) -> None:
-        """Create the folder if needed and prove that files can be written there.
-
-        Raises WorkspaceError naming the folder otherwise.
-        """
-        if self.root.exists() and not self.root.is_dir():
-            raise WorkspaceError(f"workspace {self.root} exists and is not a folder")
-        try:
-            self.root.mkdir(parents=True, exist_ok=True)
-            self.logs_dir.mkdir(exist_ok=True)
-            fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=self.root)
-            os.close(fd)
-            os.unlink(probe)
-        except OSError as e:
-            reason = e.strerror or str(e)
-            if e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
-                reason = "permission denied" if e.errno != errno.EROFS else "read-only file system"
-            raise WorkspaceError(f"workspace {self.root} is not writable: {reason}") from None
-
-    def require(self, stage: str, for_command: str, what: str, how: str) -> StageRecord:
-        """The record of ``stage``, or a MissingInputError: "no ``what`` in WS: run ``how``
-        before ``mvs for_command``"."""
-        rec = self.record(stage)
-        if rec is None:
-            raise MissingInputError(
-                f"no {what} in {self.root}: run `{how}` before `mvs {for_command}`"
-            )
-        return rec
-
-    # ---- one writer at a time ------------------------------------------------------------------
-    @property
-    def lock_path(self) -> Path:
-        return self.root / ".lock"
-
-    @contextlib.contextmanager
-    def locked(self, command: str, create: bool = False) -> Iterator[None]:
-        """Hold the workspace's lock while ``command`` runs: an exclusive ``flock`` of
-        ``WS/.lock``, which names the holder (process id, host, command). The system releases
-        it when the holder dies; a name left in the file by a dead holder is taken over with a
-        warning. A second process gets a WorkspaceBusyError naming the holder. ``create``:
-        make the folder first (commands that start a workspace); otherwise a folder that does
-        not exist is not locked (the command fails on its missing inputs)."""
-        import fcntl
-        import logging
-        import socket
-
-        if create:
-            self.ensure_writable()
-        elif not self.root.is_dir():
-            yield
-            return
-        try:
-            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666)
-        except OSError as e:
-            raise WorkspaceError(f"cannot lock {self.root}: {e.strerror or e}") from None
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
-                raise WorkspaceBusyError(
-                    f"workspace {self.root} is in use by {holder}; wait for it to finish "
-                    "(or use another workspace)"
-                ) from None
-            previous = os.pread(fd, 4096, 0).decode(errors="replace").strip()
-            if previous:
-                logging.getLogger(__name__).warning(
-                    "taking over the lock of %s in %s: that process is no longer running",
-                    previous,
-                    self.root,
-                )
-            me = f"process {os.getpid()} on {socket.gethostname()} (mvs {command})"
-            try:
-                os.ftruncate(fd, 0)
-                os.pwrite(fd, me.encode(), 0)
-            except OSError as e:  # a full disk: nothing else could be written either
-                raise (storage_error(e, self.lock_path) or e) from None
-            self._remove_stale_temporaries()
-            try:
-                yield
-            finally:
-                os.ftruncate(fd, 0)
-        finally:
-            os.close(fd)  # releases the flock
-
-    def _remove_stale_temporaries(self) -> None:
-        """Temporary files and folders of writes that never finished (a process killed with
-        -9, a power cut): with the lock held nobody else is writing them."""
-        import re
-        import shutil
-
-        pattern = re.compile(r"^\..+\.([a-z0-9_]{8}(\.[A-Za-z0-9]+)?(-wal|-shm|-journal)?|old)$")
-        for path in sorted(self.root.rglob(".*"), reverse=True):
-            if path == self.lock_path or not pattern.match(path.name):
-                continue
-            log.warning("removing %s, left by an interrupted write", self.relative(path))
-            if path.is_dir():
-                shutil.rmtree(path, ignore_errors=True)
-            else:
-                path.unlink(missing_ok=True)
-
-    # ---- manifest --------------------------------------------------------------------------
-    def load_manifest(self) -> dict[str, Any]:
-        if not self.manifest_path.is_file():
-            return {"version": MANIFEST_VERSION, "stages": {}}
-        try:
-            data = json.loads(self.manifest_path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise DamagedFileError(
-                self.manifest_path, f"is unreadable ({e})", f"mvs run IMAGES {self.root}"
-            ) from None
-        if not isinstance(data, dict) or not isinstance(data.get("stages", {}), dict):
-            raise DamagedFileError(
-                self.manifest_path, "is not a manifest", f"mvs run IMAGES {self.root}"
-            )
-        data.setdefault("stages", {})
-        return data
-
-    def recover_manifest(self) -> None:
-        """Set a damaged manifest aside (``workspace.json.damaged``) with a warning, so that
-        the stages run again instead of failing on it: what `mvs run` does."""
-        try:
-            self.load_manifest()
-        except DamagedFileError as e:
-            aside = self.manifest_path.with_name(self.manifest_path.name + ".damaged")
-            os.replace(self.manifest_path, aside)
-            log.warning(
-                "%s %s: set aside as %s; every stage runs again", e.path, e.problem, aside.name
-            )
-
-    def record(self, stage: str) -> StageRecord | None:
-        """The typed record of a finished stage, or None."""
-        entry = self.load_manifest()["stages"].get(stage)
-        if not isinstance(entry, dict) or entry.get("status") != "done":
-            return None
-        return record_from_json(stage, entry)
-
-    def details(self, stage: str) -> Any:
-        """The typed details of a finished stage's record, or None."""
-        rec = self.record(stage)
-        return None if rec is None else rec.details
-
-    def outputs_present(self, rec: StageRecord) -> bool:
-        return all((self.root / p).exists() for p in rec.outputs)
-
-    def output_signature(self, outputs: Iterable[str]) -> str:
-        """Size and modification time of every file of ``outputs`` (paths relative to the
-        workspace; folders with all the files below them), hashed: a deleted, truncated or
-        replaced output changes it."""
-        files: list[Path] = []
-        for rel in outputs:
-            path = self.root / rel
-            if path.is_dir():
-                files.extend(sorted(p for p in path.rglob("*") if p.is_file()))
-            else:
-                files.append(path)
-        # SQLite databases change (bytes and time) whenever pycolmap opens them, even to read:
-        # for them what they hold
-        dbs = [p for p in files if p.suffix == ".db"]
-        sig = [
-            file_signature([p for p in files if p.suffix != ".db"], self.root),
-            [(self.relative(p), self._database_digest(p)) for p in dbs],
-        ]
-        return hashlib.sha256(repr(sig).encode()).hexdigest()[:16]
-
-    def _database_digest(self, path: Path) -> str | None:
-        """:func:`database.database_digest`, kept while the file's size and time stay."""
-        from mvs_cli.io.database import database_digest
-
-        try:
-            st = path.stat()
-        except OSError:
-            return None
-        key = (str(path), st.st_ino, st.st_size, st.st_mtime_ns)
-        if key not in self._digests:
-            self._digests[key] = database_digest(path)
-        return self._digests[key]
-
-    def outputs_intact(self, rec: StageRecord) -> bool:
-        """The record's outputs are all there, as the stage left them."""
-        return self.outputs_present(rec) and (
-            rec.output_signature == self.output_signature(rec.outputs)
-        )
-
-    def refresh_shared_outputs(self, stage: str) -> None:
-        """Other stages' records that list an output ``stage`` just rewrote (the database
-        `mvs features` makes and `mvs match` adds to) take its new signature."""
-        rec = self.record(stage)
-        if rec is None:
-            return
-        data = self.load_manifest()
-        changed = False
-        for name, entry in data["stages"].items():
-            other = record_from_json(name, entry) if name != stage else None
-            if other is None or not set(other.outputs) & set(rec.outputs):
-                continue
-            entry["output_signature"] = self.output_signature(other.outputs)
-            changed = True
-        if changed:
-            self.write_manifest(data)
-
-    def write_manifest(self, data: dict[str, Any]) -> None:
-        data["version"] = MANIFEST_VERSION
-        atomic_write_text(self.manifest_path, json.dumps(data, indent=2, sort_keys=False) + "\n")
-
-    def save_record(self, record: StageRecord, section: str | None = None) -> None:
-        """Record a finished stage (and, given its config ``section``, its settings in
-        ``WS/config.yaml``)."""
-        if not record.finished_at:
-            now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-            record = replace(record, finished_at=now)
-        data = self.load_manifest()
-        data["stages"][record.stage] = record_to_json(record)
-        self.write_manifest(data)
-        if record.config and section is not None:
-            self.save_config_section(section, record.config)
-
-    def update_details(self, stage: str, **changes: Any) -> None:
-        """Change fields of a finished stage's details (``mvs sfm --check`` adds its result)."""
-        rec = self.record(stage)
-        if rec is None:
-            raise MissingInputError(f"no {stage} record in {self.root} to update")
-        self.save_record(replace(rec, details=replace(rec.details, **changes)))
-
-    def forget_readers(self, stage: str) -> None:
-        """Forget the records that name ``stage`` among their inputs, and those that name
-        them, and so on: ``stage`` just ran again, so what they were made from is gone."""
-        data = self.load_manifest()
-        gone = {stage}
-        changed = True
-        while changed:
-            changed = False
-            for name, entry in list(data["stages"].items()):
-                inputs = entry.get("inputs") if isinstance(entry, dict) else None
-                if name not in gone and isinstance(inputs, dict) and gone & set(inputs):
-                    gone.add(name)
-                    changed = True
-        self.invalidate(*(gone - {stage}))
-
-    def invalidate(self, *stages: str) -> None:
-        """Forget stages whose inputs were just replaced (their outputs are now stale)."""
-        data = self.load_manifest()
-        changed = False
-        for s in stages:
-            if data["stages"].pop(s, None) is not None:
-                changed = True
-        if changed:
-            self.write_manifest(data)
-
-    def preset(self) -> str | None:
-        """The preset the workspace's settings started from (None: not recorded)."""
-        value = self.load_manifest().get("preset")
-        return value if isinstance(value, str) else None
-
-    def save_preset(self, name: str) -> None:
-        data = self.load_manifest()
-        if data.get("preset") != name:
-            data["preset"] = name
-            self.write_manifest(data)
-
-    def save_settings(self, plain: dict[str, Any]) -> None:
-        """The whole resolved configuration (``config.to_plain``) as ``WS/config.yaml``: what a
-        rerun without options uses."""
-        atomic_write_text(self.config_path, yaml.safe_dump(plain, sort_keys=False))
-
-    def save_config_section(self, section: str, values: dict[str, Any]) -> None:
-        """The settings of one config section into ``WS/config.yaml``, the others kept."""
-        cfg: dict[str, Any] = {}
-        if self.config_path.is_file():
-            with contextlib.suppress(yaml.YAMLError, OSError):
-                cfg = yaml.safe_load(self.config_path.read_text()) or {}
-        if not isinstance(cfg, dict):
-            cfg = {}
-        cfg[section] = values
-        atomic_write_text(self.config_path, yaml.safe_dump(cfg, sort_keys=False))
 
     # ---- database --------------------------------------------------------------------------
     @contextlib.contextmanager
