@@ -283,12 +283,3 @@ def from_options(scheduler: str | None, dask_workers: int | None) -> Iterator[Ex
             yield ex
     finally:
         ex.close()
-
-
-def consume(results: Iterable[Any], on_each: Callable[[Any], None] | None = None) -> list[Any]:
-    out = []
-    for r in results:
-        out.append(r)
-        if on_each is not None:
-            on_each(r)
-    return out

@@ -37,6 +37,12 @@ def available_cores() -> int:
     return max(1, n)
 
 
+def cores(n: int | None) -> int:
+    """A setting's count of threads or processes, where None means all cores: ``n``, else
+    :func:`available_cores` (so ``$MVS_MAX_CORES`` bounds every stage's default alike)."""
+    return available_cores() if n is None else n
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM, handled as Ctrl-C: the command stops, finished artifacts are kept."""
 

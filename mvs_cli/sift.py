@@ -22,12 +22,7 @@ import pycolmap
 from mvs_cli.config import Extractor, FeaturesConfig
 from mvs_cli.errors import UnreadableImageError
 from mvs_cli.images import ImageInfo, load_image
-
-
-def _threads(n: int | None) -> int:
-    from mvs_cli.procs import available_cores
-
-    return available_cores() if n is None else n
+from mvs_cli.procs import cores
 
 
 def descriptors_to_u8(desc: np.ndarray) -> np.ndarray:
@@ -145,7 +140,7 @@ def extraction(
 
         yield on_cluster
         return
-    workers = min(_threads(cfg.num_threads), num_images)
+    workers = min(cores(cfg.num_threads), num_images)
     if workers <= 1:
         _init_worker(cfg)
         yield lambda images: map(_extract_one, images)

@@ -385,3 +385,31 @@ def test_dataclass_records_round_trip_peak_memory_and_inputs():
     rec = StageRecord("mesh", {}, "c", "i", [], 1.0, peak_memory_mb=12.5, inputs={"fuse": "a:b"})
     back = record_from_json("mesh", json.loads(json.dumps(record_to_json(rec))))
     assert dataclasses.replace(back, finished_at="") == rec
+
+
+def test_the_cameras_plot_is_scaled_to_the_scene_not_to_outliers():
+    from mvs_cli.report.collect import SparseData
+    from mvs_cli.report.figures import cameras_figure, plot_bounds
+
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(-1.0, 1.0, (2000, 3))
+    xyz[:5] = [[500.0, 0, 0], [0, -800.0, 0], [0, 0, 900.0], [300, 300, 300], [-400, 0, 0]]
+    K = [[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]]
+    views = [
+        {"name": f"v{i}.png", "K": K, "width_px": 100, "height_px": 80,
+         "cam_from_world": np.hstack([np.eye(3), [[x], [0.0], [4.0]]]).tolist()}
+        for i, x in enumerate((-0.5, 0.5))
+    ]  # fmt: skip
+    lo, hi = plot_bounds(xyz, np.array([[0.5, 0, -4.0], [-0.5, 0, -4.0]]))
+    # the unit cube and the cameras (z = -4), padded by 5 % of the largest side; no outlier
+    assert np.all(lo < [-0.9, -0.9, -4.0]) and np.all(hi > [0.9, 0.9, 0.9])
+    assert np.all(hi - lo < 6.0) and lo[2] > -4.5
+    sparse = SparseData(
+        xyz, np.full((2000, 3), 200, np.uint8), np.zeros(2000), np.zeros(2000), views
+    )
+    scene = cameras_figure(sparse).layout.scene
+    assert scene.xaxis.range == pytest.approx((lo[0], hi[0]))
+    assert scene.zaxis.range == pytest.approx((lo[2], hi[2]))
+    assert scene.aspectmode == "manual" and max(scene.aspectratio.z, scene.aspectratio.x) == 1.0
+    points = cameras_figure(sparse).data[0]
+    assert len(points.x) < 2000 and max(np.abs(points.x)) <= 1.0  # the outliers are left out

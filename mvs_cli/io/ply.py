@@ -28,10 +28,6 @@ class PlyHeader:
     def has_normals(self) -> bool:
         return {"nx", "ny", "nz"} <= set(self.vertex_properties)
 
-    @property
-    def has_colours(self) -> bool:
-        return {"red", "green", "blue"} <= set(self.vertex_properties)
-
 
 def write_points(
     path: Path, xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray | None = None

@@ -57,6 +57,25 @@ def _camera_for(up: np.ndarray, eye: np.ndarray | None = None) -> dict[str, Any]
     }
 
 
+def plot_bounds(
+    xyz: np.ndarray, centres: np.ndarray, pad: float = 0.05
+) -> tuple[np.ndarray, np.ndarray]:
+    """The box a 3D plot of points ``xyz`` and camera ``centres`` shows: the points' 1st to
+    99th percentiles on each axis and every centre, padded by ``pad`` of its largest side. A
+    few far outliers (a point triangulated at a tiny angle) would otherwise set the axes and
+    leave the scene a speck in a corner."""
+    parts = []
+    if len(xyz):
+        parts += list(np.percentile(np.asarray(xyz, np.float64), [1, 99], axis=0))
+    if len(centres):
+        parts += [centres.min(axis=0), centres.max(axis=0)]
+    if not parts:
+        return -np.ones(3), np.ones(3)
+    lo, hi = np.min(parts, axis=0), np.max(parts, axis=0)
+    margin = pad * max(float((hi - lo).max()), 1e-9)
+    return lo - margin, hi + margin
+
+
 def cameras_figure(sparse: SparseData):
     """The registered cameras as frusta, their centres (hover: image name) and the sparse
     points in their colours."""
@@ -69,8 +88,11 @@ def cameras_figure(sparse: SparseData):
             for v in sparse.views
         ]
     ).reshape(-1, 3)
-    extent = np.ptp(np.vstack([xyz, centres]), axis=0).max() if len(xyz) + len(centres) else 1.0
-    lines = _frustum_lines(sparse.views, 0.05 * float(extent))
+    lo, hi = plot_bounds(xyz, centres)
+    xyz_in = np.all((xyz >= lo) & (xyz <= hi), axis=1) if len(xyz) else np.zeros(0, bool)
+    rgb = sparse.rgb[xyz_in] if len(sparse.rgb) == len(xyz) else sparse.rgb
+    xyz = xyz[xyz_in]
+    lines = _frustum_lines(sparse.views, 0.05 * float((hi - lo).max()))
     fig = go.Figure()
     if len(xyz):
         fig.add_trace(
@@ -80,7 +102,7 @@ def cameras_figure(sparse: SparseData):
                 z=xyz[:, 2],
                 mode="markers",
                 name=f"{len(xyz)} points",
-                marker={"size": 1.5, "color": _rgb_strings(sparse.rgb)},
+                marker={"size": 1.5, "color": _rgb_strings(rgb)},
                 hoverinfo="skip",
             )
         )
@@ -110,7 +132,16 @@ def cameras_figure(sparse: SparseData):
     up = scene_up(sparse.views)
     fig.update_layout(
         **_LAYOUT_3D,
-        scene={"aspectmode": "data", "camera": _camera_for(up), "dragmode": "orbit"},
+        scene={
+            **{
+                axis: {"range": [float(lo[i]), float(hi[i])]}
+                for i, axis in enumerate(("xaxis", "yaxis", "zaxis"))
+            },
+            "aspectmode": "manual",  # one scale on every axis, over the bounds
+            "aspectratio": dict(zip("xyz", ((hi - lo) / (hi - lo).max()).tolist(), strict=True)),
+            "camera": _camera_for(up),
+            "dragmode": "orbit",
+        },
         title="cameras and sparse points",
     )
     return fig

@@ -88,15 +88,3 @@ def image_infos(ws: Workspace) -> dict[str, ImageInfo]:
         for name, (w, h, orientation) in geometry.items()
         if (folder / name).is_file()
     }
-
-
-def threads(n: int | None) -> int:
-    """pycolmap's thread count for a setting where None means all cores (pycolmap's -1, or
-    ``$MVS_MAX_CORES`` when that is set)."""
-    import os
-
-    from mvs_cli.procs import CORES_ENV, available_cores
-
-    if n is not None:
-        return n
-    return available_cores() if os.environ.get(CORES_ENV) else -1

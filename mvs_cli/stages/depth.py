@@ -264,12 +264,6 @@ def _run_pool(fn, tasks: list, workers: int, threads: int, desc: str) -> list:
     return results
 
 
-def _cores() -> int:
-    from mvs_cli.procs import available_cores
-
-    return available_cores()
-
-
 def _raw_fingerprint(
     ws: Workspace, plan: ViewPlan, params: PatchMatchParams, digests: dict[str, str]
 ) -> str:
@@ -338,8 +332,9 @@ def action(ctx: Context) -> Outcome:
             "check the orientation (`mvs sfm`) and the overlap of the photos"
         )
     params = patchmatch_params(cfg)
-    cores = _cores()
-    workers = cores if cfg.num_workers is None else cfg.num_workers
+    from mvs_cli.procs import available_cores, cores
+
+    all_cores, workers = available_cores(), cores(cfg.num_workers)
 
     # Pass 1: PatchMatch, for the views whose raw result is missing or stale. Every view's
     # fingerprint is known, so that a view computed alone (`--image`) is still checked against
@@ -358,7 +353,7 @@ def action(ctx: Context) -> Outcome:
         _warm_up()
         t1 = time.perf_counter()
         n = max(1, min(workers, len(raw_tasks)))
-        done = _run_pool(compute_raw, raw_tasks, n, max(1, cores // n), "depth")
+        done = _run_pool(compute_raw, raw_tasks, n, max(1, all_cores // n), "depth")
         pass1_s = time.perf_counter() - t1
         times = {name: s for name, s, _, _ in done}
         for name, _, widened, rng in done:
@@ -402,7 +397,7 @@ def action(ctx: Context) -> Outcome:
                 continue
         filter_tasks.append(FilterTask(ws, plan, tuple(srcs), settings, fp, params))
     n = max(1, min(workers, len(filter_tasks)))
-    _run_pool(compute_filtered, filter_tasks, n, max(1, cores // n), "filter")
+    _run_pool(compute_filtered, filter_tasks, n, max(1, all_cores // n), "filter")
     for name in relayout:  # the map is current: its file stays as it is
         dm = ws.load_depth_map(name, maps=("normal",))
         ws.save_colmap_depth(name, dm.depth, dm.normal)

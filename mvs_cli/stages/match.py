@@ -18,8 +18,9 @@ from mvs_cli.config import MatchConfig, MatchStrategy
 from mvs_cli.errors import UserInputError
 from mvs_cli.io.database import match_summary, open_database
 from mvs_cli.pipeline.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
+from mvs_cli.procs import cores
 from mvs_cli.records import MatchRecord
-from mvs_cli.stages.common import colmap_log, threads
+from mvs_cli.stages.common import colmap_log
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -30,7 +31,7 @@ STAGE = "match"
 def _matching_options(cfg: MatchConfig) -> pycolmap.FeatureMatchingOptions:
     o = pycolmap.FeatureMatchingOptions()
     o.use_gpu = False
-    o.num_threads = threads(cfg.num_threads)
+    o.num_threads = cores(cfg.num_threads)
     o.max_num_matches = cfg.max_num_matches
     o.guided_matching = cfg.guided_matching
     o.sift.max_ratio = cfg.max_ratio
@@ -70,7 +71,7 @@ def build_vocab_tree(ws: Workspace, db_path, cfg: MatchConfig) -> tuple[int, int
     index = pycolmap.VisualIndex.create(128, 64)
     opts = pycolmap.VisualIndex.BuildOptions()
     opts.num_visual_words = words
-    opts.num_threads = threads(cfg.num_threads)
+    opts.num_threads = cores(cfg.num_threads)
     pycolmap.set_random_seed(cfg.seed)
     index.build(opts, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, train))
     with ws.new_vocab_tree() as tmp:
@@ -112,7 +113,7 @@ def action(ctx: Context) -> Outcome:
             popts = pycolmap.VocabTreePairingOptions()
             popts.num_images = min(cfg.retrieval_num_images + 1, n_images)
             popts.vocab_tree_path = ws.vocab_tree_path
-            popts.num_threads = threads(cfg.num_threads)
+            popts.num_threads = cores(cfg.num_threads)
             pycolmap.match_vocabtree(str(tmp_db), mopts, popts, vopts, pycolmap.Device.cpu)
         summary = match_summary(tmp_db, cfg.min_num_inliers)
 

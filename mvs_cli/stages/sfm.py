@@ -35,12 +35,13 @@ from mvs_cli.pipeline.lifecycle import (
     hash_items,
     run_stage,
 )
+from mvs_cli.procs import cores
 from mvs_cli.records import SfmRecord
 from mvs_cli.sfm.data import MatchGraph, load_match_graph
 from mvs_cli.sfm.export import keypoint_colors, mapper_reconstruction, track_colors
 from mvs_cli.sfm.geometry import from_rigid
 from mvs_cli.sfm.mapper import NativeMapper
-from mvs_cli.stages.common import colmap_log, image_infos, progress_options, threads
+from mvs_cli.stages.common import colmap_log, image_infos, progress_options
 from mvs_cli.workspace import SparseFolder, Workspace
 
 log = logging.getLogger(__name__)
@@ -108,7 +109,7 @@ def _pycolmap_options(cfg: SfmConfig, fixed: set[int]) -> pycolmap.IncrementalPi
     o.multiple_models = cfg.multiple_models
     o.min_model_size = cfg.min_model_size
     o.random_seed = cfg.seed
-    o.num_threads = threads(cfg.num_threads)
+    o.num_threads = cores(cfg.num_threads)
     o.extract_colors = True
     o.ba_refine_focal_length = cfg.refine_focal_length
     o.ba_refine_principal_point = cfg.refine_principal_point
@@ -174,7 +175,7 @@ def _global_options(cfg: SfmConfig, fixed: set[int]) -> pycolmap.GlobalPipelineO
     o.multiple_models = cfg.multiple_models
     o.min_model_size = cfg.min_model_size
     o.random_seed = cfg.seed
-    o.num_threads = threads(cfg.num_threads)
+    o.num_threads = cores(cfg.num_threads)
     m = o.mapper
     m.random_seed = cfg.seed
     m.num_threads = o.num_threads
