@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,7 @@ import click
 from mvs_cli.cli.app import cli
 from mvs_cli.cli.common import config_options
 from mvs_cli.config import load_config
+from mvs_cli.rig.options import StereoOptions
 
 
 def _board_options(f):
@@ -205,6 +207,31 @@ def resection(points: Path, no_refine: bool, skew: bool, as_json: bool) -> None:
     )
 
 
+def stereo_options(f: Any) -> Any:
+    """The options of :class:`~mvs_cli.rig.options.StereoOptions`, one per field
+    (``--<field>``, booleans ``--<field>/--no-<field>``), with the help its metadata gives."""
+    for fld in reversed(dataclasses.fields(StereoOptions)):
+        flag = "--" + fld.name.replace("_", "-")
+        help_text, choices = fld.metadata["help"], fld.metadata["choices"]
+        if fld.default is True or fld.default is False:
+            decl = click.option(
+                f"{flag}/--no-{flag[2:]}", default=fld.default, show_default=True, help=help_text
+            )
+        elif choices:
+            decl = click.option(
+                flag, type=click.Choice(choices), default=fld.default, show_default=True,
+                help=help_text,
+            )  # fmt: skip
+        else:
+            kind = {"int | None": int, "float": float, "int": int}[str(fld.type)]
+            shown = fld.default is not None
+            decl = click.option(
+                flag, type=kind, default=fld.default, show_default=shown, help=help_text
+            )
+        f = decl(f)
+    return f
+
+
 @cli.command(short_help="Depth from one calibrated pair: rectify, disparity, depth, cloud.")
 @click.argument("left", type=click.Path(path_type=Path))
 @click.argument("right", type=click.Path(path_type=Path))
@@ -221,54 +248,7 @@ def resection(points: Path, no_refine: bool, skew: bool, as_json: bool) -> None:
     type=click.Path(path_type=Path, dir_okay=False),
     help="Middlebury's calib.txt of a rectified pair.",
 )
-@click.option(
-    "--method",
-    type=click.Choice(["patchmatch", "sgbm", "block"]),
-    default="patchmatch",
-    show_default=True,
-    help="Our PatchMatch (two-view), OpenCV's SGBM, or window matching along the rows.",
-)
-@click.option(
-    "--cost",
-    type=click.Choice(["ncc", "ssd", "sad"]),
-    default="ncc",
-    show_default=True,
-    help="block: the window cost.",
-)
-@click.option(
-    "--window-px",
-    type=int,
-    default=None,
-    help="block and sgbm: window side, odd [px]; default 9 (block), 5 (sgbm).",
-)
-@click.option("--min-disparity", type=int, default=None, help="Smallest disparity [px]; default 0.")
-@click.option(
-    "--num-disparities",
-    type=int,
-    default=None,
-    help="Disparities searched [px]; default calib.txt's ndisp, or a quarter of the width.",
-)
-@click.option(
-    "--max-diff-px",
-    type=float,
-    default=1.0,
-    show_default=True,
-    help="block and sgbm: left-right check tolerance [px].",
-)
-@click.option(
-    "--fill/--no-fill",
-    default=True,
-    show_default=True,
-    help="Fill the pixels the left-right check rejects from their farther row neighbour, "
-    "then give them the colour-weighted median of their 21x21 window.",
-)
-@click.option(
-    "--alpha",
-    type=float,
-    default=0.0,
-    show_default=True,
-    help="--rig: rectification crop, 0 only valid pixels, 1 every pixel.",
-)
+@stereo_options
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
 @config_options
 def stereo(
@@ -277,34 +257,18 @@ def stereo(
     out: Path,
     rig_file: Path | None,
     calib_file: Path | None,
-    method: str,
-    cost: str,
-    window_px: int | None,
-    min_disparity: int | None,
-    num_disparities: int | None,
-    max_diff_px: float,
-    fill: bool,
-    alpha: float,
     as_json: bool,
     preset: str | None,
     config_file: Path | None,
+    **options: Any,
 ) -> None:
     """Depth of the pair LEFT, RIGHT into the folder OUT: disparity.pfm, depth.npz, cloud.ply,
     preview.png, stereo.json (and the rectified images with --rig). patchmatch takes the depth
     settings of --preset/--config (their two-view form)."""
     from mvs_cli.rig.cameras import read_rig_file
-    from mvs_cli.rig.twoview import StereoOptions, run
+    from mvs_cli.rig.twoview import run
 
-    opts = StereoOptions(
-        method=method,
-        cost=cost,
-        window_px=window_px,
-        min_disparity=min_disparity,
-        num_disparities=num_disparities,
-        max_diff_px=max_diff_px,
-        fill=fill,
-        alpha=alpha,
-    )
+    opts = StereoOptions(**options)
     cfg = load_config(preset, config_file)
     rig = read_rig_file(rig_file) if rig_file is not None else None
     result = run(left, right, out, opts, cfg.depth, rig=rig, calib_path=calib_file)
@@ -312,7 +276,7 @@ def stereo(
         _echo_json(result.to_dict())
         return
     click.echo(
-        f"stereo: {method}, {100 * result.valid_fraction:.0f} % of pixels with a disparity "
+        f"stereo: {opts.method}, {100 * result.valid_fraction:.0f} % of pixels with a disparity "
         f"({100 * result.measured_fraction:.0f} % measured), {result.seconds:.1f} s; "
         f"written to {out}"
     )

@@ -44,11 +44,10 @@ import cv2
 import numpy as np
 
 from mvs_cli.errors import StereoInputError
+from mvs_cli.rig.options import COSTS  # the window costs of block_disparity
 
 log = logging.getLogger(__name__)
 
-COSTS = ("ncc", "ssd", "sad")
-"""Window costs of :func:`block_disparity`."""
 
 _MIN_VARIANCE = 1e-6  # of a window, for ncc, in units of the image's own variance
 _FLAT_REL = 1e-5  # all costs of a pixel within this fraction of its largest: flat, invalid

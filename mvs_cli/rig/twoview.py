@@ -46,6 +46,7 @@ from mvs_cli.errors import GroundTruthError, StereoInputError
 from mvs_cli.io.pfm import write_pfm
 from mvs_cli.rig import block
 from mvs_cli.rig.cameras import Rig
+from mvs_cli.rig.options import StereoOptions
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +55,6 @@ SEED_FEATURES = 4000  # SIFT features per image for the seeds
 # (filtering.MEDIAN_RADIUS_PX, 10 px), chosen on fold A (stereo.TUNED_ON; patchmatch's mean
 # bad-2.0 0.2062 unfiltered, 0.1997 / 0.1970 / 0.1961 with radius 5 / 10 / 17 px): within
 # 0.001 of 17 px at a third of its time
-METHODS = ("patchmatch", "sgbm", "block")
 
 
 def two_view_config(cfg: DepthConfig) -> DepthConfig:
@@ -91,49 +91,6 @@ def two_view_config(cfg: DepthConfig) -> DepthConfig:
         fill_holes=True,
         fill_gap_px=0,
     )
-
-
-@dataclass(frozen=True)
-class StereoOptions:
-    """How ``mvs stereo`` matches a pair.
-
-    ``method``: patchmatch, sgbm or block; ``cost``: block's window cost (ncc, ssd, sad);
-    ``window_px``: block's and sgbm's window side (odd, px; by default 9 and 5);
-    ``min_disparity`` and ``num_disparities`` (px): the range searched, by default
-    Middlebury's ``ndisp`` or a quarter of the image width from 0; ``max_diff_px``: the
-    left-right check's tolerance;
-    ``fill``: fill the pixels the check rejects along their rows, then replace them by the
-    colour-weighted median of their window; ``alpha``: the rectification's
-    crop (0 only valid pixels, 1 every pixel of the images)."""
-
-    method: str = "patchmatch"
-    cost: str = "ncc"
-    window_px: int | None = None
-    min_disparity: int | None = None
-    num_disparities: int | None = None
-    max_diff_px: float = 1.0
-    fill: bool = True
-    alpha: float = 0.0
-
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise StereoInputError(f"--method {self.method!r}: one of {', '.join(METHODS)}")
-        if self.cost not in block.COSTS:
-            raise StereoInputError(f"--cost {self.cost!r}: one of {', '.join(block.COSTS)}")
-        if self.window_px is not None and (self.window_px < 1 or self.window_px % 2 == 0):
-            raise StereoInputError(f"--window-px {self.window_px}: must be odd and positive")
-        if self.num_disparities is not None and self.num_disparities < 1:
-            raise StereoInputError(f"--num-disparities {self.num_disparities}: must be >= 1")
-        if not self.max_diff_px > 0:
-            raise StereoInputError(f"--max-diff-px {self.max_diff_px}: must be positive")
-        if not 0 <= self.alpha <= 1:
-            raise StereoInputError(f"--alpha {self.alpha}: must be in [0, 1]")
-
-    @property
-    def window(self) -> int:
-        if self.window_px is not None:
-            return self.window_px
-        return 5 if self.method == "sgbm" else 9
 
 
 # ---- the rectified pair -----------------------------------------------------------------------
