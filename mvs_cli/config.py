@@ -437,6 +437,12 @@ class SfmConfig(_Section):
     merge_max_shared_images: int = _f(
         3, "merge: a later model stops growing once it shares this many images", "count", ge=1
     )
+    upright: bool = _f(
+        True,
+        "rotate each model so that z is up: gravity from the mean of the cameras' up vectors, "
+        "or, where they agree on none, the normal of the points' dominant plane (a known-pose "
+        "run keeps the given frame)",
+    )
     num_threads: int | None = _f(
         1,
         "solver threads: 1 gives the same model on every run; more is faster on large models "

@@ -206,7 +206,10 @@ def test_mesh_exports_keep_vertices_faces_and_colours(
     counts = ws.record("mesh").counts
     assert len(got.vertices) == len(ref.vertices) == counts["vertices"] == res.counts["vertices"]
     assert len(got.faces) == len(ref.faces) == counts["faces"] == res.counts["faces"]
-    np.testing.assert_allclose(got.vertices, ref.vertices, atol=1e-6)
+    want = ref.vertices
+    if fmt == "glb":  # glTF is y up: the model's (x, y, z) is stored as (x, z, -y)
+        want = np.column_stack([want[:, 0], want[:, 2], -want[:, 1]])
+    np.testing.assert_allclose(got.vertices, want, atol=1e-6)
     np.testing.assert_array_equal(got.faces, ref.faces)
     assert got.visual.kind == "vertex"
     np.testing.assert_array_equal(got.visual.vertex_colors, ref.visual.vertex_colors)

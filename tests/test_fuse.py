@@ -98,12 +98,19 @@ def test_sphere_mesh_is_closed_and_coloured(sphere_ws: Workspace):
 
 
 def test_exports_read_back(sphere_ws: Workspace):
+    from mvs_cli.fusion.meshing import GLTF_FROM_MODEL, load_mesh
+
     ref = trimesh.load(sphere_ws.mesh_path)
     for fmt in ("obj", "glb"):
-        m = trimesh.load(sphere_ws.mesh_export_path(fmt), force="mesh")
+        m = load_mesh(sphere_ws.mesh_export_path(fmt))  # a glTF file back in the z-up frame
         assert len(m.faces) == len(ref.faces), fmt
         assert abs(m.area - ref.area) / ref.area < 1e-4, fmt
         assert colour_error(m) < COLOUR_TOLERANCE, fmt
+    # in the file, glTF's y is up: the model's (x, y, z) is stored as (x, z, -y)
+    raw = trimesh.load(sphere_ws.mesh_export_path("glb"), force="mesh", process=False)
+    lo, hi = ref.bounds
+    assert raw.bounds[0] == pytest.approx([lo[0], lo[2], -hi[1]], abs=1e-5)
+    assert GLTF_FROM_MODEL[:3, :3] @ [0, 0, 1.0] == pytest.approx([0, 1, 0])
 
 
 def test_fused_points_lie_on_the_sphere(sphere_ws: Workspace):

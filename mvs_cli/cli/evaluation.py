@@ -10,6 +10,7 @@ import click
 from mvs_cli.cli.app import cli
 from mvs_cli.cli.common import config_options, force_option, open_workspace
 from mvs_cli.config import load_config
+from mvs_cli.errors import UserInputError
 
 
 def _comparison_command(
@@ -244,3 +245,42 @@ def mesh_eval(
             f"error-coloured mesh: {error_ply} (blue 0 to red {scores.error_colour_max:.4g} "
             f"and more; legend {scores.error_legend})"
         )
+
+
+@cli.command("render-eval", short_help="Render the mesh into every photo: PSNR and coverage.")
+@click.argument("workspace", type=click.Path(path_type=Path))
+@click.option(
+    "--mesh",
+    "mesh_file",
+    type=click.Path(path_type=Path, dir_okay=False),
+    help="This mesh (PLY, OBJ with its textures, GLB) instead of WS/mesh/mesh.ply.",
+)
+@click.option(
+    "--max-size-px",
+    type=click.IntRange(min=16),
+    default=None,
+    help="Render and compare at this largest side [px]; default the photos' full size.",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+def render_eval(
+    workspace: Path, mesh_file: Path | None, max_size_px: int | None, as_json: bool
+) -> None:
+    """Render the mesh into every registered photo through its own camera (lens distortion
+    included) and report per view the PSNR over the pixels the mesh covers and the share it
+    covers; no ground truth needed. Kept in WS/render_eval.json, which the report shows."""
+    import json
+
+    from mvs_cli.eval.render import format_scores
+    from mvs_cli.eval.render import render_eval as run_render_eval
+
+    ws = open_workspace(workspace)
+    if not ws.manifest_path.is_file():
+        raise UserInputError(f"{workspace} is not an mvs workspace (no {ws.manifest_path.name})")
+    with ws.locked("render-eval"):
+        scores = run_render_eval(ws, mesh_file, max_size_px)
+        data = scores.to_dict()
+        ws.save_render_scores(data)
+    if as_json:
+        click.echo(json.dumps(data, indent=2))
+    else:
+        click.echo(format_scores(scores))

@@ -113,8 +113,16 @@ def mesh_stats(mesh, dropped: int = 0) -> MeshStats:
     return MeshStats(len(mesh.vertices), len(mesh.faces), comps, bool(mesh.is_watertight), dropped)
 
 
+GLTF_FROM_MODEL = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, -1.0, 0, 0], [0, 0, 0, 1.0]])
+"""glTF's frame from the model's: glTF puts +y up, the models are z up (``mvs sfm``'s upright
+models, the sample scenes): (x, y, z) -> (x, z, -y)."""
+
+GLTF_SUFFIXES = (".glb", ".gltf")
+
+
 def export_mesh(mesh, path: Path) -> None:
-    """Write ``mesh`` (format from the suffix: .ply binary, .obj, .glb) atomically."""
+    """Write ``mesh`` (format from the suffix: .ply binary, .obj, .glb) atomically; a glTF
+    file gets glTF's y-up frame (:data:`GLTF_FROM_MODEL`)."""
     from mvs_cli.atomic import atomic_path
 
     path = Path(path)
@@ -122,6 +130,10 @@ def export_mesh(mesh, path: Path) -> None:
     with atomic_path(path, keep_suffix=True) as tmp:
         if fmt == "obj":
             tmp.write_text(mesh.export(file_type="obj", include_color=True, include_normals=False))
+        elif path.suffix.lower() in GLTF_SUFFIXES:
+            turned = mesh.copy()
+            turned.apply_transform(GLTF_FROM_MODEL)
+            turned.export(tmp, file_type=fmt)
         else:
             mesh.export(tmp, file_type=fmt)
 
@@ -141,4 +153,6 @@ def load_mesh(path: Path, what: str = "mesh"):
         raise MeshReadError(f"cannot read {what} {path}: {first}") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise MeshReadError(f"{what} {path} holds no triangles")
+    if path.suffix.lower() in GLTF_SUFFIXES:  # back to the models' z-up frame
+        loaded.apply_transform(np.linalg.inv(GLTF_FROM_MODEL))
     return loaded

@@ -61,6 +61,8 @@ def source_hash(ws: Workspace) -> str:
         h.update(f"|{s.name}:{rec.run_id}:{rec.output_signature}".encode() if rec else b"|-")
     if ws.config_path.is_file():
         h.update(ws.config_path.read_bytes())
+    if ws.render_scores_path.is_file():  # `mvs render-eval` ran since
+        h.update(ws.render_scores_path.read_bytes())
     return h.hexdigest()[:20]
 
 
@@ -114,6 +116,7 @@ def _page(ws: Workspace, data: Any, numbers: dict[str, Any]) -> str:
     sections += _sparse(data, numbers)
     sections.append(("depth maps", _depth(ws, numbers)))
     sections.append(("mesh", _mesh(ws, data)))
+    sections.append(("photometric check", _render_scores(ws, numbers)))
     return page.page(f"mvs report: {ws.root.resolve().name}", sections, numbers)
 
 
@@ -342,3 +345,32 @@ def _mesh(ws: Workspace, data: Any) -> str:
     )
     fig = page.figure_html(figures.mesh_figure(sv, sf, sc, up), "mesh3d")
     return head + fig + "<div class='renders'>" + renders + "</div>"
+
+
+def _render_scores(ws: Workspace, numbers: dict[str, Any]) -> str:
+    from mvs_cli.report import page
+
+    scores = numbers.get("render")
+    if not scores:
+        return (
+            "<p class='muted'>not run: `mvs render-eval WS` renders the mesh into every photo "
+            "and gives the PSNR over the pixels it covers.</p>"
+        )
+
+    def db(x: Any) -> str:
+        return "-" if x is None else f"{x:.2f}"
+
+    stale = "" if scores.get("current") else " <b>(the mesh has changed since: run it again)</b>"
+    rows = "".join(
+        f"<tr><td>{page.esc(v['name'])}</td><td>{db(v['psnr_db'])}</td>"
+        f"<td>{100 * v['covered_fraction']:.1f} %</td>"
+        f"<td>{v['width_px']}x{v['height_px']}</td></tr>"
+        for v in scores["views"]
+    )
+    return (
+        f"<p>{page.esc(Path(scores['mesh']).name)} rendered into the photos through their "
+        f"cameras: mean PSNR {db(scores['mean_psnr_db'])} dB over the pixels it covers, "
+        f"{100 * scores['mean_covered_fraction']:.1f} % covered{stale}.</p>"
+        "<table><tr><th>view</th><th>PSNR dB</th><th>covered</th><th>size</th></tr>"
+        f"{rows}</table>"
+    )

@@ -329,6 +329,19 @@ def _depth(ws: Workspace) -> list[dict[str, Any]]:
     return out
 
 
+def _render_scores(ws: Workspace) -> dict[str, Any] | None:
+    """The last `mvs render-eval`'s scores, with whether the mesh it rendered is still the
+    one it scored (``current``)."""
+    scores = ws.render_scores()
+    if scores is None:
+        return None
+    from mvs_cli.eval.render import file_sha256
+
+    mesh = Path(scores.get("mesh", ""))
+    scores["current"] = mesh.is_file() and file_sha256(mesh) == scores.get("mesh_sha256")
+    return scores
+
+
 def collect(ws: Workspace) -> ReportData:
     """Everything the report shows that is a number or a name (see the module docstring)."""
     from mvs_cli import __version__
@@ -347,6 +360,7 @@ def collect(ws: Workspace) -> ReportData:
         "other_files": _other_files(ws),
         "cameras": _cameras(ws, models),
         "depth": _depth(ws),
+        "render": _render_scores(ws),
     }
     done = [s for s in numbers["stages"] if "wall_time_s" in s]
     numbers["totals"] = {

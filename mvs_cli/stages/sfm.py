@@ -98,9 +98,25 @@ def _run_native(
     stats = []
     for k, model in enumerate(models):
         rec = mapper_reconstruction(mapper, model, colors)
-        stats.append(model_stats(rec))  # also sets each point's error, which the files keep
+        stats.append(_finish(rec, cfg))
         out.save_model(k, rec)
     return stats
+
+
+def _finish(rec: pycolmap.Reconstruction, cfg: SfmConfig) -> dict[str, Any]:
+    """A self-calibrated model made upright (``cfg.upright``), and its statistics (which also
+    set each point's error, kept in the files)."""
+    upright: dict[str, Any] = {}
+    if cfg.upright:
+        from mvs_cli.sfm.upright import make_upright
+
+        est = make_upright(rec)
+        upright = {"up_from": est.source, "up_turned_deg": round(est.tilt_deg, 2)}
+        log.info(
+            "sfm: model of %d images turned %.1f deg to put z up (up from the %s)",
+            rec.num_reg_images(), est.tilt_deg, est.source,
+        )  # fmt: skip
+    return {**model_stats(rec), **upright}
 
 
 def _pycolmap_options(cfg: SfmConfig, fixed: set[int]) -> pycolmap.IncrementalPipelineOptions:
@@ -147,11 +163,15 @@ def _run_colmap_mapper(
             str(ws.database_path), image_dir, str(raw), options(cfg, _fixed_cameras(ws, cfg))
         )
     shutil.rmtree(raw)
-    return _save_models(ws, models, f"pycolmap's {what} mapper", out)
+    return _save_models(ws, models, f"pycolmap's {what} mapper", out, cfg)
 
 
 def _save_models(
-    ws: Workspace, models: dict[int, pycolmap.Reconstruction], what: str, out: SparseFolder
+    ws: Workspace,
+    models: dict[int, pycolmap.Reconstruction],
+    what: str,
+    out: SparseFolder,
+    cfg: SfmConfig,
 ) -> list[dict[str, Any]]:
     ordered = sorted(models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
     ordered = [r for r in ordered if r.num_reg_images() > 0]
@@ -162,7 +182,7 @@ def _save_models(
         )
     stats = []
     for k, rec in enumerate(ordered):
-        stats.append(model_stats(rec))
+        stats.append(_finish(rec, cfg))
         out.save_model(k, rec)
     return stats
 

@@ -18,6 +18,7 @@ Layout (see README.md)::
     WS/depth_raw/            unfiltered PatchMatch results (same schema)
     WS/fused/                TSDF volume (volume.npz, volume.json), fused.ply, colmap_fused.ply
     WS/mesh/mesh.ply         the mesh (+ mesh.obj, mesh.glb on request)
+    WS/render_eval.json      `mvs render-eval`: the mesh rendered into the photos, per view
 
 Stages never build paths or open files themselves: they ask the Workspace, which is the only
 code that knows where an artifact lives and how it is stored.
@@ -261,6 +262,24 @@ class Workspace(Manifest, WorkspaceLock):
     def mesh_export_path(self, fmt: str) -> Path:
         """``WS/mesh/mesh.<fmt>`` (ply, obj, glb)."""
         return self.mesh_dir / f"mesh.{fmt}"
+
+    @property
+    def render_scores_path(self) -> Path:
+        """`mvs render-eval`: the mesh rendered into the photos, PSNR and coverage per view."""
+        return self.root / "render_eval.json"
+
+    def save_render_scores(self, scores: dict[str, Any]) -> Path:
+        """Keep `mvs render-eval`'s result (JSON) for the report."""
+        atomic_write_text(self.render_scores_path, json.dumps(scores, indent=1) + "\n")
+        return self.render_scores_path
+
+    def render_scores(self) -> dict[str, Any] | None:
+        """The last `mvs render-eval`'s result, or None (none, or unreadable)."""
+        try:
+            data = json.loads(self.render_scores_path.read_text())
+        except (OSError, ValueError):
+            return None
+        return data if isinstance(data, dict) and isinstance(data.get("views"), list) else None
 
     @property
     def batch_scores_path(self) -> Path:
