@@ -25,9 +25,12 @@ def _maxrss_mb(who: int) -> float:
     return rss / (1 << 20) if sys.platform == "darwin" else rss / 1024.0
 
 
-def _high_water_mb() -> float | None:
+def high_water_mb(pid: int | None = None) -> float | None:
+    """The kernel's high-water mark of resident memory (``VmHWM``, MiB) of this process, or of
+    the process ``pid``; None where ``/proc`` does not say (not Linux, the process gone)."""
+    status = _STATUS if pid is None else Path(f"/proc/{pid}/status")
     try:
-        for line in _STATUS.read_text().splitlines():
+        for line in status.read_text().splitlines():
             if line.startswith("VmHWM:"):
                 return int(line.split()[1]) / 1024.0  # kB
     except (OSError, ValueError, IndexError):
@@ -61,7 +64,7 @@ def peak_memory() -> Iterator[PeakMemory]:
     try:
         yield meter
     finally:
-        own = _high_water_mb()
+        own = high_water_mb()
         if own is None:
             own, exact = _maxrss_mb(resource.RUSAGE_SELF), False
         children = _maxrss_mb(resource.RUSAGE_CHILDREN)
