@@ -53,14 +53,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import logging
-import shutil
 import statistics
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pycolmap
@@ -75,12 +74,10 @@ from mvs_cli.stages import features, match, sfm
 from mvs_cli.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # the sibling script: tables, machine info, COLMAP logs
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("bench_ba")
 
-REPO_ROOT = bf.REPO_ROOT
-DATASETS_ROOT = bf.DATASETS_ROOT
 SECTION_TITLE = "## Bundle adjustment solver"
 
 ROT_DEG = 0.3  # rotation of every camera about a random axis, degrees
@@ -110,7 +107,7 @@ CAMERA_MODELS: dict[str, Callable[[np.ndarray], tuple[float, ...]]] = {
 @dataclass(frozen=True)
 class ProblemSpec:
     key: str
-    image_rel: str | None  # image folder relative to DATASETS_ROOT; None = generated sample
+    image_rel: str | None  # image folder relative to harness.DATASETS_ROOT; None = generated sample
     description: str
 
 
@@ -318,10 +315,7 @@ def solve_pycolmap(
     function_tolerance: float = FUNCTION_TOLERANCE,
     max_iterations: int = MAX_ITERATIONS,
 ) -> SolveResult:
-    walls, cpus = [], []
-    for _ in range(repeats):
-        rec = pycolmap.Reconstruction(start)  # a copy: not timed
-        t0, c0 = time.perf_counter(), time.process_time()
+    def solve(rec: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, Any]:
         config = pycolmap.BundleAdjustmentConfig()
         for iid in a.image_ids:
             config.add_image(iid)
@@ -335,9 +329,11 @@ def solve_pycolmap(
         opts.ceres.solver_options.function_tolerance = function_tolerance
         opts.ceres.solver_options.max_num_iterations = max_iterations
         opts.ceres.solver_options.num_threads = threads
-        summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
+        return rec, pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+
+    # each run on a fresh copy of the start (the copy is not timed)
+    timing = bh.timed(solve, repeats, setup=lambda: pycolmap.Reconstruction(start))
+    rec, summary = timing.result
     out = to_arrays(rec)
     cs = summary.ceres_summary
     iterations = cs.num_successful_steps + cs.num_unsuccessful_steps
@@ -365,8 +361,8 @@ def solve_pycolmap(
         out.R,
         out.t,
         out.X,
-        walls,
-        cpus,
+        timing.seconds,
+        timing.cpu_seconds,
         iterations,
         cs.num_residual_evaluations,
         cs.num_jacobian_evaluations,
@@ -481,9 +477,7 @@ class ScipyProblem:
 
 
 def solve_scipy(a: BAArrays, gauge: Gauge, analytic: bool, repeats: int) -> SolveResult:
-    walls, cpus = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
+    def solve() -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
         prob = ScipyProblem(a, gauge)
         jac_args = (
             {"jac": prob.jac} if analytic else {"jac": "2-point", "jac_sparsity": prob.sparsity}
@@ -501,16 +495,18 @@ def solve_scipy(a: BAArrays, gauge: Gauge, analytic: bool, repeats: int) -> Solv
             max_nfev=SCIPY_MAX_NFEV,
         )
         _, R, t, X = prob.unpack(res.x)
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
+        return res, R, t, X
+
+    timing = bh.timed(solve, repeats)  # set-up (the sparsity pattern) timed with the solve
+    res, R, t, X = timing.result
     label = f"scipy least_squares, {'analytic' if analytic else 'finite-difference'} Jacobian"
     return SolveResult(
         label,
         R,
         t,
         X,
-        walls,
-        cpus,
+        timing.seconds,
+        timing.cpu_seconds,
         int(res.njev or 0),
         int(res.nfev),
         int(res.njev or 0),
@@ -575,9 +571,9 @@ def build_model(spec: ProblemSpec, work: Path) -> Path | str:
             return f"cannot generate the sample scene {DEFAULT_SCENE!r}: {e}"
         image_dir = scene / "images"
     else:
-        image_dir = DATASETS_ROOT / spec.image_rel
-        if not image_dir.is_dir():
-            return f"{image_dir} not found"
+        image_dir = bh.dataset(spec.image_rel)
+        if why := bh.not_found(image_dir):
+            return why
     cfg = load_config("default", None, None)
     ws = Workspace(work / "ws")
     features.run(image_dir, ws, cfg.features, force=True)
@@ -589,12 +585,11 @@ def build_model(spec: ProblemSpec, work: Path) -> Path | str:
 def bench_problem(
     spec: ProblemSpec, work: Path, repeats: int, scipy_repeats: int, seed: int
 ) -> ProblemResult | str:
-    t0 = time.perf_counter()
-    with bf.quiet_colmap(work / "logs"):
-        model_dir = build_model(spec, work)
+    with bh.quiet_colmap(work / "logs"):
+        build = bh.timed(lambda: build_model(spec, work))
+    model_dir, build_s = build.result, build.median
     if isinstance(model_dir, str):
         return model_dir
-    build_s = time.perf_counter() - t0
     rec = pycolmap.Reconstruction(model_dir)
     a0 = to_arrays(rec)
     a = perturb(a0, seed)
@@ -621,7 +616,7 @@ def bench_problem(
         log.info("  %s: %.3f s, RMS %.4f px; %s", r.label, r.wall_s, r.err.rms_px, r.message)
         return r
 
-    with bf.quiet_colmap(work / "logs"):
+    with bh.quiet_colmap(work / "logs"):
         ceres_1 = timed(solve_pycolmap(start, a, gauge, 1, repeats))
         ceres_all = timed(solve_pycolmap(start, a, gauge, -1, repeats))
         optimum = timed(
@@ -837,12 +832,12 @@ def markdown_section(
         "the row's poses and pycolmap 1 thread's / the optimum's; centres as a fraction of "
         "the scene size.",
         "",
-        f"Machine: {bf.machine_info()}, scipy {scipy.__version__}, numpy {np.__version__} "
+        f"Machine: {bh.machine_info()}, scipy {scipy.__version__}, numpy {np.__version__} "
         f"(OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}); 2 cores shared "
         "with other work, so compare rows of one run (ratios). Total benchmark "
         f"time {total_s / 60:.1f} min.",
         "",
-        bf.md_table(HEADER, table_rows(problems)),
+        bh.md_table(HEADER, table_rows(problems)),
         "",
         conclusion(problems),
         "",
@@ -855,7 +850,7 @@ def markdown_section(
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    bf.add_common_arguments(ap, [p.key for p in PROBLEMS], "problems")
+    bh.add_common_arguments(ap, [p.key for p in PROBLEMS], "problems")
     ap.add_argument(
         "--repeats", type=int, default=3, help="timed runs of each pycolmap solve (default 3)"
     )
@@ -867,7 +862,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument("--seed", type=int, default=0, help="seed of the perturbation (default 0)")
     args = ap.parse_args(argv)
-    args.problems = bf.chosen(ap, args.problems, PROBLEMS, "problem(s)")
+    args.problems = bh.chosen(ap, args.problems, PROBLEMS, "problem(s)")
     if args.repeats < 1 or args.scipy_repeats < 1:
         ap.error("--repeats and --scipy-repeats must be >= 1")
     return args
@@ -879,15 +874,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     args = parse_args(argv)
     cmd = "python benchmarks/bench_ba.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    log.info("machine: %s", bf.machine_info())
+    log.info("machine: %s", bh.machine_info())
     t0 = time.perf_counter()
-    if args.keep:
-        args.keep.mkdir(parents=True, exist_ok=True)
-        work_root = args.keep
-    else:
-        work_root = Path(tempfile.mkdtemp(prefix="bench_ba."))
     problems: list[ProblemResult] = []
-    try:
+    with bh.work_folder(args.keep, "bench_ba.") as work_root:
         for spec in args.problems:
             out = bench_problem(
                 spec, work_root / spec.key, args.repeats, args.scipy_repeats, args.seed
@@ -896,20 +886,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 log.warning("%s skipped: %s", spec.key, out)
             else:
                 problems.append(out)
-    finally:
-        if not args.keep:
-            shutil.rmtree(work_root, ignore_errors=True)
     if not problems:
         print("no problem could be built: nothing to report", file=sys.stderr)
         return 1
     log.info("total %.1f min", (time.perf_counter() - t0) / 60)
     print()
-    print(bf.text_table(HEADER, table_rows(problems)))
+    print(bh.text_table(HEADER, table_rows(problems)))
     print()
     text = conclusion(problems)
     print(text)
     section = markdown_section(problems, args, cmd.strip(), time.perf_counter() - t0)
-    bf.write_markdown(args.out, section, SECTION_TITLE)
+    bh.write_section(args.out, section, SECTION_TITLE)
     return 0
 
 

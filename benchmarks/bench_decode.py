@@ -4,8 +4,9 @@
 decoding the whole image with OpenCV and then downscaling it (what it did before), each in a
 fresh process, on: a 19000 x 19000 PNG of 1 MB (the decompression bomb of the robustness issue;
 over the default pixel limit, so it is given a higher one here), gray and RGB, and an
-8000 x 6000 RGB photo-like PNG. Peak memory is the process's maximum resident set, read in the
-process (VmHWM), minus what it held before the decode (the imports and, for ours, numba's compiled
+8000 x 6000 RGB photo-like PNG. Peak memory is the process's maximum resident set during the
+decode, read in the process (``mvs_cli.memory.peak_memory``: VmHWM, reset when the decode
+starts), minus what it held before the decode (the imports and, for ours, numba's compiled
 kernel, loaded on a tiny PNG first).
 
 Writes the section ``## Image decoding`` of ``BENCHMARKS.md``.
@@ -17,17 +18,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 SECTION_TITLE = "## Image decoding"
 TARGET_PX = 2000  # features.max_image_size_px of the default preset
@@ -38,29 +36,29 @@ from pathlib import Path
 import cv2
 import numpy as np
 from mvs_cli.images import _probe, load_image, processing_size
+from mvs_cli.memory import peak_memory  # VmHWM (ru_maxrss would carry the parent's over exec)
 
 path, how, gray, tiny = Path(sys.argv[1]), sys.argv[2], sys.argv[3] == "gray", Path(sys.argv[4])
 target = int(sys.argv[5])
-def rss_mb():  # VmHWM: this process's peak (ru_maxrss would carry the parent's over exec)
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
 if how == "ours":
     from mvs_cli import images
     images._STREAM_MIN_PIXELS = 0  # so that the tiny PNG goes through the band reader too
     load_image(_probe(tiny, tiny.name, 10**10), 16, gray=gray)  # numba's kernel, once
-before = rss_mb()
-t0 = time.perf_counter()
-info = _probe(path, path.name, 10**10)
-if how == "ours":
-    out = load_image(info, target, gray=gray)
-else:
-    flags = cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR
-    whole = cv2.imread(str(path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
-    size = processing_size(info.width_px, info.height_px, target)
-    out = cv2.resize(whole, size, interpolation=cv2.INTER_AREA)
-seconds = time.perf_counter() - t0
-print(json.dumps({"peak_mb": rss_mb() - before, "seconds": seconds, "shape": out.shape}))
+with peak_memory() as before:  # an empty block: what the process holds now
+    pass
+with peak_memory() as during:
+    t0 = time.perf_counter()
+    info = _probe(path, path.name, 10**10)
+    if how == "ours":
+        out = load_image(info, target, gray=gray)
+    else:
+        flags = cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR
+        whole = cv2.imread(str(path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
+        size = processing_size(info.width_px, info.height_px, target)
+        out = cv2.resize(whole, size, interpolation=cv2.INTER_AREA)
+    seconds = time.perf_counter() - t0
+peak = during.peak_mb - before.peak_mb
+print(json.dumps({"peak_mb": peak, "seconds": seconds, "shape": out.shape}))
 """
 
 
@@ -89,23 +87,20 @@ def make_images(folder: Path) -> dict[str, Path]:
 
 
 def measure(path: Path, how: str, gray: bool, tiny: Path) -> dict:
-    r = subprocess.run(
-        [sys.executable, "-c", CHILD, str(path), how, "gray" if gray else "rgb", str(tiny)]
-        + [str(TARGET_PX)],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
+    """One decode in a fresh process (its messages into ``decode.log`` beside ``tiny``)."""
+    log_file = tiny.parent / "decode.log"
+    cmd = [sys.executable, "-c", CHILD, path, how, "gray" if gray else "rgb", tiny, str(TARGET_PX)]
+    r = bh.run_command(cmd, log_file)
+    if r.returncode != 0:
+        raise SystemExit(f"{how} decode of {path} failed ({r.returncode}); see {log_file}")
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=bf.REPO_ROOT / "BENCHMARKS.md")
-    ap.add_argument("--keep", type=Path, help="keep the test images in this folder")
+    bh.add_common_arguments(ap, keep_help="keep the test images in this folder")
     args = ap.parse_args()
-    folder = args.keep or Path(tempfile.mkdtemp(prefix="bench-decode-"))
-    try:
+    with bh.work_folder(args.keep, "bench-decode-") as folder:
         files = make_images(folder)
         rows = []
         for label, path in files.items():
@@ -126,9 +121,6 @@ def main() -> None:
                     ]
                 )
                 print(rows[-1], flush=True)
-    finally:
-        if args.keep is None:
-            shutil.rmtree(folder, ignore_errors=True)
     header = [
         "image (file size)",
         "decoded as",
@@ -150,13 +142,13 @@ def main() -> None:
             "above what it held before the decode. Each figure from its own fresh process, "
             "measured in the same run.",
             "",
-            f"Machine: {bf.machine_info()}.",
+            f"Machine: {bh.machine_info()}.",
             "",
-            bf.md_table(header, rows),
+            bh.md_table(header, rows),
             "",
         ]
     )
-    bf.write_markdown(args.out, section, SECTION_TITLE)
+    bh.write_section(args.out, section, SECTION_TITLE)
 
 
 if __name__ == "__main__":

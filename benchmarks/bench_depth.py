@@ -45,12 +45,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import shutil
 import sys
-import tempfile
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -69,15 +67,13 @@ from mvs_cli.stages import depth
 from mvs_cli.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("bench_depth")
 
 SECTION_TITLE = "## Depth maps"
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DATASETS = REPO_ROOT.parent / "shared" / "datasets"
-STEREO = DATASETS / "middlebury_stereo_2014_trainingQ"
-TEMPLE = DATASETS / "middlebury_mview_templeSparseRing"
+STEREO = bh.dataset("middlebury_stereo_2014_trainingQ")
+TEMPLE = bh.dataset("middlebury_mview_templeSparseRing")
 
 
 @dataclass(frozen=True)
@@ -94,7 +90,7 @@ PARTS = [
     Part("speed"),
 ]
 SMALL_FACTORS = (0.5, 0.25)
-FOUNTAIN = DATASETS / "strecha_fountain-P11"
+FOUNTAIN = bh.dataset("strecha_fountain-P11")
 SPEED_SIZES = (640, 1000, 2000)
 SPEED_VIEW = "0005.jpg"
 PHASES = ("pyramid", "weights", "initialise", "upsample", "select_views", "sweep")
@@ -129,9 +125,8 @@ def sgbm(scene: Path) -> tuple[float, float, float]:
         speckleRange=2,
         mode=cv2.STEREO_SGBM_MODE_HH,
     )
-    t0 = time.perf_counter()
-    disp = matcher.compute(left, right).astype(np.float32) / 16.0
-    seconds = time.perf_counter() - t0
+    timing = bh.timed(lambda: matcher.compute(left, right).astype(np.float32) / 16.0)
+    disp, seconds = timing.result, timing.median
     disp[disp < 0] = np.nan  # SGBM's invalid pixels
     gt = read_pfm(scene / "disp0GT.pfm")
     mask = cv2.imread(str(scene / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE) == 255
@@ -226,9 +221,7 @@ def one_view_seconds(ws: Workspace, cfg) -> float:
     """One 640x480 view with 5 sources, all cores on it (its sources' raw maps exist)."""
     plan_cfg = dataclasses.replace(cfg.depth, num_sources=5)
     name = "view_003.png"
-    t0 = time.perf_counter()
-    depth.run(ws, plan_cfg, force=True, names=[name])
-    return time.perf_counter() - t0
+    return bh.timed(lambda: depth.run(ws, plan_cfg, force=True, names=[name])).median
 
 
 def bench_speed(work: Path) -> list[list[str]]:
@@ -252,9 +245,10 @@ def bench_speed(work: Path) -> list[list[str]]:
         args = (ref, plan.ref.K, srcs, [s.K for s in plan.sources], poses, plan.depth_range)
         patchmatch(*args, patchmatch_params(cfg.depth))  # kernels compiled or loaded once
         timings: dict[str, float] = {}
-        t0 = time.perf_counter()
-        patchmatch(*args, patchmatch_params(cfg.depth), plan.seeds_cam, timings=timings)
-        seconds = time.perf_counter() - t0
+        params = patchmatch_params(cfg.depth)
+        seconds = bh.timed(
+            partial(patchmatch, *args, params, plan.seeds_cam, timings=timings)
+        ).median
         mpix = ref.shape[0] * ref.shape[1] / 1e6
         shares = [f"{100 * timings.get(k, 0.0) / seconds:.0f} %" for k in PHASES]
         rows.append(
@@ -271,21 +265,15 @@ def bench_speed(work: Path) -> list[list[str]]:
     return rows
 
 
-def _f(x: float | None, digits: int = 3) -> str:
-    return "–" if x is None else f"{x:.{digits}f}"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    bf.add_common_arguments(p, [x.key for x in PARTS], "parts")
+    bh.add_common_arguments(p, [x.key for x in PARTS], "parts")
     p.add_argument("--scenes", help="comma-separated Middlebury scenes (default: all 15)")
     args = p.parse_args(argv)
-    parts = {x.key for x in bf.chosen(p, args.parts, PARTS, "part(s)")}
+    parts = {x.key for x in bh.chosen(p, args.parts, PARTS, "part(s)")}
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     for name in ("mvs_cli",):
         logging.getLogger(name).setLevel(logging.WARNING)
-    work = args.keep or Path(tempfile.mkdtemp(prefix="bench_depth."))
-    work.mkdir(parents=True, exist_ok=True)
     verdicts = []
     sections = [
         SECTION_TITLE,
@@ -293,263 +281,258 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"`{' '.join(['make bench-depth'] + (argv or sys.argv[1:]))}`"
         " — see `benchmarks/bench_depth.py` for the protocol.",
         "",
-        f"Machine: {bf.machine_info()}.",
+        f"Machine: {bh.machine_info()}.",
         "",
     ]
-    try:
-        with bf.quiet_colmap(work / "logs"):
-            if "stereo" in parts and STEREO.is_dir():
-                scenes = args.scenes.split(",") if args.scenes else None
-                rows = bench_stereo(work, scenes)
-                header = [
-                    "pair",
-                    "ours all",
-                    "ours nonocc",
-                    "ours s",
-                    "SGBM all",
-                    "SGBM nonocc",
-                    "SGBM s",
+    with bh.work_folder(args.keep, "bench_depth.") as work, bh.quiet_colmap(work / "logs"):
+        if "stereo" in parts and STEREO.is_dir():
+            scenes = args.scenes.split(",") if args.scenes else None
+            rows = bench_stereo(work, scenes)
+            header = [
+                "pair",
+                "ours all",
+                "ours nonocc",
+                "ours s",
+                "SGBM all",
+                "SGBM nonocc",
+                "SGBM s",
+            ]
+            table = [
+                [
+                    r.scene,
+                    bh.num(r.ours_all),
+                    bh.num(r.ours_nonocc),
+                    bh.num(r.ours_s, 1),
+                    bh.num(r.sgbm_all),
+                    bh.num(r.sgbm_nonocc),
+                    bh.num(r.sgbm_s, 2),
                 ]
-                table = [
-                    [
-                        r.scene,
-                        _f(r.ours_all),
-                        _f(r.ours_nonocc),
-                        _f(r.ours_s, 1),
-                        _f(r.sgbm_all),
-                        _f(r.sgbm_nonocc),
-                        _f(r.sgbm_s, 2),
-                    ]
+                for r in rows
+            ]
+            m = {
+                k: float(np.mean([getattr(r, k) for r in rows]))
+                for k in (
+                    "ours_all",
+                    "ours_nonocc",
+                    "ours_s",
+                    "sgbm_all",
+                    "sgbm_nonocc",
+                    "sgbm_s",
+                )
+            }
+            table.append(
+                [
+                    "**mean**",
+                    bh.num(m["ours_all"]),
+                    bh.num(m["ours_nonocc"]),
+                    bh.num(m["ours_s"], 1),
+                    bh.num(m["sgbm_all"]),
+                    bh.num(m["sgbm_nonocc"]),
+                    bh.num(m["sgbm_s"], 2),
+                ]
+            )
+            print(bh.text_table(header, table))
+            held = [r for r in rows if r.scene not in stereo_eval.TUNED_ON]
+            held_ratio = float(
+                np.mean([r.ours_all for r in held]) / np.mean([r.sgbm_all for r in held])
+            )
+            ratio = m["ours_all"] / m["sgbm_all"]
+            verdicts.append(
+                (
+                    "mean bad-2.0 (all) <= 0.50 x SGBM's",
+                    f"{m['ours_all']:.3f} vs {m['sgbm_all']:.3f} (x{ratio:.2f})",
+                    ratio <= 0.50,
+                )
+            )
+            worse = [r.scene for r in rows if r.ours_all > r.sgbm_all]
+            verdicts.append(("no pair worse than SGBM", ", ".join(worse) or "none", not worse))
+            if held:
+                verdicts.append(
+                    (
+                        "held-out pairs (not in two_view_config's fold): <= 0.65 x SGBM's",
+                        f"{len(held)} pairs: x{held_ratio:.2f}",
+                        held_ratio <= 0.65,
+                    )
+                )
+            sections += [
+                "### Middlebury 2014 pairs (bad-2.0, missing counted bad)",
+                "",
+                bh.md_table(header, table),
+                "",
+                '"ours s" is the whole `depth` stage for the pair (both views, PatchMatch '
+                "and filtering, worker start-up); the first pair's includes loading or "
+                "compiling the numba kernels. Two-view settings: "
+                "`mvs_cli/rig/twoview.py: two_view_config`, the same for every pair, "
+                "chosen on fold A of `benchmarks/cv_stereo.py` (`stereo.TUNED_ON`): "
+                "the pairs outside it are the held-out evidence.",
+                "",
+            ]
+        elif "stereo" in parts:
+            log.warning("skipping stereo: %s is absent", STEREO)
+        if "small" in parts and STEREO.is_dir():
+            scenes = args.scenes.split(",") if args.scenes else None
+            header = ["pair", "size", "ours all", "SGBM all", "ours s"]
+            table, verdict_rows = [], []
+            for factor in SMALL_FACTORS:
+                rows = bench_stereo(work, scenes, factor)
+                calib = [
+                    read_calib(
+                        work / f"stereo_x{factor:g}_pairs" / r.scene.split()[0] / "calib.txt"
+                    )
                     for r in rows
                 ]
-                m = {
-                    k: float(np.mean([getattr(r, k) for r in rows]))
-                    for k in (
-                        "ours_all",
-                        "ours_nonocc",
-                        "ours_s",
-                        "sgbm_all",
-                        "sgbm_nonocc",
-                        "sgbm_s",
+                for r, c in zip(rows, calib, strict=True):
+                    table.append(
+                        [
+                            r.scene,
+                            f"{c.width_px}x{c.height_px}",
+                            bh.num(r.ours_all),
+                            bh.num(r.sgbm_all),
+                            bh.num(r.ours_s, 1),
+                        ]
                     )
-                }
-                table.append(
-                    [
-                        "**mean**",
-                        _f(m["ours_all"]),
-                        _f(m["ours_nonocc"]),
-                        _f(m["ours_s"], 1),
-                        _f(m["sgbm_all"]),
-                        _f(m["sgbm_nonocc"]),
-                        _f(m["sgbm_s"], 2),
-                    ]
-                )
-                print(bf.text_table(header, table))
-                held = [r for r in rows if r.scene not in stereo_eval.TUNED_ON]
-                held_ratio = float(
-                    np.mean([r.ours_all for r in held]) / np.mean([r.sgbm_all for r in held])
-                )
-                ratio = m["ours_all"] / m["sgbm_all"]
-                verdicts.append(
-                    (
-                        "mean bad-2.0 (all) <= 0.50 x SGBM's",
-                        f"{m['ours_all']:.3f} vs {m['sgbm_all']:.3f} (x{ratio:.2f})",
-                        ratio <= 0.50,
-                    )
-                )
+                mean_o = float(np.mean([r.ours_all for r in rows]))
+                mean_s = float(np.mean([r.sgbm_all for r in rows]))
+                table.append([f"**mean x{factor:g}**", "", bh.num(mean_o), bh.num(mean_s), ""])
+                failed = [r.scene for r in rows if r.scene.endswith("(failed)")]
                 worse = [r.scene for r in rows if r.ours_all > r.sgbm_all]
-                verdicts.append(("no pair worse than SGBM", ", ".join(worse) or "none", not worse))
-                if held:
-                    verdicts.append(
-                        (
-                            "held-out pairs (not in two_view_config's fold): <= 0.65 x SGBM's",
-                            f"{len(held)} pairs: x{held_ratio:.2f}",
-                            held_ratio <= 0.65,
-                        )
-                    )
-                sections += [
-                    "### Middlebury 2014 pairs (bad-2.0, missing counted bad)",
-                    "",
-                    bf.md_table(header, table),
-                    "",
-                    '"ours s" is the whole `depth` stage for the pair (both views, PatchMatch '
-                    "and filtering, worker start-up); the first pair's includes loading or "
-                    "compiling the numba kernels. Two-view settings: "
-                    "`mvs_cli/rig/twoview.py: two_view_config`, the same for every pair, "
-                    "chosen on fold A of `benchmarks/cv_stereo.py` (`stereo.TUNED_ON`): "
-                    "the pairs outside it are the held-out evidence.",
-                    "",
-                ]
-            elif "stereo" in parts:
-                log.warning("skipping stereo: %s is absent", STEREO)
-            if "small" in parts and STEREO.is_dir():
-                scenes = args.scenes.split(",") if args.scenes else None
-                header = ["pair", "size", "ours all", "SGBM all", "ours s"]
-                table, verdict_rows = [], []
-                for factor in SMALL_FACTORS:
-                    rows = bench_stereo(work, scenes, factor)
-                    calib = [
-                        read_calib(
-                            work / f"stereo_x{factor:g}_pairs" / r.scene.split()[0] / "calib.txt"
-                        )
-                        for r in rows
-                    ]
-                    for r, c in zip(rows, calib, strict=True):
-                        table.append(
-                            [
-                                r.scene,
-                                f"{c.width_px}x{c.height_px}",
-                                _f(r.ours_all),
-                                _f(r.sgbm_all),
-                                _f(r.ours_s, 1),
-                            ]
-                        )
-                    mean_o = float(np.mean([r.ours_all for r in rows]))
-                    mean_s = float(np.mean([r.sgbm_all for r in rows]))
-                    table.append([f"**mean x{factor:g}**", "", _f(mean_o), _f(mean_s), ""])
-                    failed = [r.scene for r in rows if r.scene.endswith("(failed)")]
-                    worse = [r.scene for r in rows if r.ours_all > r.sgbm_all]
-                    verdict_rows += [
-                        (
-                            f"pairs at x{factor:g}: none fails",
-                            ", ".join(failed) or "none",
-                            not failed,
-                        ),
-                        (
-                            f"pairs at x{factor:g}: mean bad-2.0 below SGBM's, none worse",
-                            f"{mean_o:.3f} vs {mean_s:.3f}; worse: {', '.join(worse) or 'none'}",
-                            mean_o < mean_s and not worse,
-                        ),
-                    ]
-                verdicts += verdict_rows
-                print(bf.text_table(header, table))
-                sections += [
-                    "### Small pairs: Middlebury 2014 Q resized (bad-2.0, missing counted bad)",
-                    "",
-                    bf.md_table(header, table),
-                    "",
-                    "The same 15 pairs resized by "
-                    + " and ".join(f"{f:g}" for f in SMALL_FACTORS)
-                    + " (`mvs_cli.eval.stereo.scale_scene`: images area-averaged, the true "
-                    "disparity and `calib.txt` scaled): small images with small disparities "
-                    "and triangulation angles, where too few sparse points survive to choose "
-                    "sources or a depth range from. Ours: `stereo-eval` through the pipeline "
-                    "as above; SGBM as above on the resized pair (its `ndisp` scaled). No "
-                    "setting was chosen on these.",
-                    "",
-                ]
-            multi = []
-            one_view = None
-            if "sample" in parts:
-                scene = write_scene(DEFAULT_SCENE, work / "sample_scene")
-                ws, cfg = _oriented(
-                    scene.out_dir / "images", scene.out_dir / "gt" / "sparse", work / "sample_ws"
-                )
-                row = bench_multi("sample", ws, cfg, scene.out_dir / "gt" / "depth")
-                multi.append(row)
-                one_view = one_view_seconds(ws, cfg)
-                ok = row.accuracy_1 >= 0.99 and row.completeness >= 0.92
-                verdicts.append(
+                verdict_rows += [
                     (
-                        "sample (held out of cv_multi's choice): completeness >= 92 % with "
-                        ">= 99 % within 1 %",
-                        f"{row.completeness:.3f} at {row.accuracy_1:.3f}",
-                        ok,
-                    )
-                )
-                verdicts.append(
-                    ("one 640x480 view, 5 sources, < 10 s", f"{one_view:.1f} s", one_view < 10)
-                )
-            if "temple" in parts and TEMPLE.is_dir():
-                ws, cfg = _oriented(TEMPLE, TEMPLE / "gt_colmap", work / "temple_ws")
-                multi.append(bench_multi("temple", ws, cfg, None))
-            if "narrow" in parts:
-                scene = write_scene("narrow", work / "narrow_scene")
-                ws, cfg = _oriented(
-                    scene.out_dir / "images", scene.out_dir / "gt" / "sparse", work / "narrow_ws"
-                )
-                row = bench_multi("narrow (0.5-1.5 deg)", ws, cfg, scene.out_dir / "gt" / "depth")
-                multi.append(row)
-                every = row.views == scene.num_views
-                verdicts.append(
+                        f"pairs at x{factor:g}: none fails",
+                        ", ".join(failed) or "none",
+                        not failed,
+                    ),
                     (
-                        "narrow: a map for every view, >= 80 % within 2 %",
-                        f"{row.views}/{scene.num_views} views, {row.within_2:.3f}",
-                        every and row.within_2 >= 0.8,
-                    )
+                        f"pairs at x{factor:g}: mean bad-2.0 below SGBM's, none worse",
+                        f"{mean_o:.3f} vs {mean_s:.3f}; worse: {', '.join(worse) or 'none'}",
+                        mean_o < mean_s and not worse,
+                    ),
+                ]
+            verdicts += verdict_rows
+            print(bh.text_table(header, table))
+            sections += [
+                "### Small pairs: Middlebury 2014 Q resized (bad-2.0, missing counted bad)",
+                "",
+                bh.md_table(header, table),
+                "",
+                "The same 15 pairs resized by "
+                + " and ".join(f"{f:g}" for f in SMALL_FACTORS)
+                + " (`mvs_cli.eval.stereo.scale_scene`: images area-averaged, the true "
+                "disparity and `calib.txt` scaled): small images with small disparities "
+                "and triangulation angles, where too few sparse points survive to choose "
+                "sources or a depth range from. Ours: `stereo-eval` through the pipeline "
+                "as above; SGBM as above on the resized pair (its `ndisp` scaled). No "
+                "setting was chosen on these.",
+                "",
+            ]
+        multi = []
+        one_view = None
+        if "sample" in parts:
+            scene = write_scene(DEFAULT_SCENE, work / "sample_scene")
+            ws, cfg = _oriented(
+                scene.out_dir / "images", scene.out_dir / "gt" / "sparse", work / "sample_ws"
+            )
+            row = bench_multi("sample", ws, cfg, scene.out_dir / "gt" / "depth")
+            multi.append(row)
+            one_view = one_view_seconds(ws, cfg)
+            ok = row.accuracy_1 >= 0.99 and row.completeness >= 0.92
+            verdicts.append(
+                (
+                    "sample (held out of cv_multi's choice): completeness >= 92 % with "
+                    ">= 99 % within 1 %",
+                    f"{row.completeness:.3f} at {row.accuracy_1:.3f}",
+                    ok,
                 )
-            if multi:
-                header = [
-                    "dataset",
-                    "views",
-                    "size",
-                    "within 1 %",
-                    "within 2 %",
-                    "accuracy 1 %",
-                    "completeness",
-                    "valid px",
-                    "s / view",
-                    "s / view / MP",
-                ]
-                table = [
-                    [
-                        r.dataset,
-                        str(r.views),
-                        r.size,
-                        _f(r.within_1),
-                        _f(r.within_2),
-                        _f(r.accuracy_1),
-                        _f(r.completeness),
-                        _f(r.valid),
-                        _f(r.s_per_view, 1),
-                        _f(r.s_per_mpix, 1),
-                    ]
-                    for r in multi
-                ]
-                print(bf.text_table(header, table))
-                sections += [
-                    "### Multi-view, ground-truth cameras",
-                    "",
-                    bf.md_table(header, table),
-                    "",
-                ]
-                if one_view is not None:
-                    sections += [
-                        f"One sample view (640x480, 5 sources) alone on all cores: "
-                        f"{one_view:.1f} s.",
-                        "",
-                    ]
-            if "speed" in parts and FOUNTAIN.is_dir():
-                rows = bench_speed(work)
-                header = ["size", "MP", "sources", "s", "s / MP", *PHASES]
-                print(bf.text_table(header, rows))
-                per_mp = {int(r[0].split("x")[0]): float(r[4]) for r in rows}
-                small, large = per_mp[min(per_mp)], per_mp[max(per_mp)]
-                verdicts.append(
-                    (
-                        "speed: s / MP at 2000 px <= at 640 px",
-                        f"{large:.1f} vs {small:.1f} (x{large / small:.2f})",
-                        large <= small,
-                    )
+            )
+            verdicts.append(
+                ("one 640x480 view, 5 sources, < 10 s", f"{one_view:.1f} s", one_view < 10)
+            )
+        if "temple" in parts and TEMPLE.is_dir():
+            ws, cfg = _oriented(TEMPLE, TEMPLE / "gt_colmap", work / "temple_ws")
+            multi.append(bench_multi("temple", ws, cfg, None))
+        if "narrow" in parts:
+            scene = write_scene("narrow", work / "narrow_scene")
+            ws, cfg = _oriented(
+                scene.out_dir / "images", scene.out_dir / "gt" / "sparse", work / "narrow_ws"
+            )
+            row = bench_multi("narrow (0.5-1.5 deg)", ws, cfg, scene.out_dir / "gt" / "depth")
+            multi.append(row)
+            every = row.views == scene.num_views
+            verdicts.append(
+                (
+                    "narrow: a map for every view, >= 80 % within 2 %",
+                    f"{row.views}/{scene.num_views} views, {row.within_2:.3f}",
+                    every and row.within_2 >= 0.8,
                 )
+            )
+        if multi:
+            header = [
+                "dataset",
+                "views",
+                "size",
+                "within 1 %",
+                "within 2 %",
+                "accuracy 1 %",
+                "completeness",
+                "valid px",
+                "s / view",
+                "s / view / MP",
+            ]
+            table = [
+                [
+                    r.dataset,
+                    str(r.views),
+                    r.size,
+                    bh.num(r.within_1),
+                    bh.num(r.within_2),
+                    bh.num(r.accuracy_1),
+                    bh.num(r.completeness),
+                    bh.num(r.valid),
+                    bh.num(r.s_per_view, 1),
+                    bh.num(r.s_per_mpix, 1),
+                ]
+                for r in multi
+            ]
+            print(bh.text_table(header, table))
+            sections += [
+                "### Multi-view, ground-truth cameras",
+                "",
+                bh.md_table(header, table),
+                "",
+            ]
+            if one_view is not None:
                 sections += [
-                    "### One view at realistic sizes (fountain-P11, PatchMatch alone)",
-                    "",
-                    f"View {SPEED_VIEW}, the default depth settings, all cores on the one "
-                    "view, measured in the same run; the phases' shares of its time.",
-                    "",
-                    bf.md_table(header, rows),
+                    f"One sample view (640x480, 5 sources) alone on all cores: {one_view:.1f} s.",
                     "",
                 ]
-            elif "speed" in parts:
-                log.warning("skipping speed: %s is absent", FOUNTAIN)
-    finally:
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
-    vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in verdicts]
-    print(bf.text_table(["target", "measured", "verdict"], vt))
-    sections += ["Targets:", "", bf.md_table(["target", "measured", "verdict"], vt), ""]
-    bf.write_markdown(args.out, "\n".join(sections), SECTION_TITLE)
+        if "speed" in parts and FOUNTAIN.is_dir():
+            rows = bench_speed(work)
+            header = ["size", "MP", "sources", "s", "s / MP", *PHASES]
+            print(bh.text_table(header, rows))
+            per_mp = {int(r[0].split("x")[0]): float(r[4]) for r in rows}
+            small, large = per_mp[min(per_mp)], per_mp[max(per_mp)]
+            verdicts.append(
+                (
+                    "speed: s / MP at 2000 px <= at 640 px",
+                    f"{large:.1f} vs {small:.1f} (x{large / small:.2f})",
+                    large <= small,
+                )
+            )
+            sections += [
+                "### One view at realistic sizes (fountain-P11, PatchMatch alone)",
+                "",
+                f"View {SPEED_VIEW}, the default depth settings, all cores on the one "
+                "view, measured in the same run; the phases' shares of its time.",
+                "",
+                bh.md_table(header, rows),
+                "",
+            ]
+        elif "speed" in parts:
+            log.warning("skipping speed: %s is absent", FOUNTAIN)
+    vt = bh.target_rows(verdicts)
+    print(bh.text_table(bh.TARGET_HEADER, vt))
+    sections += bh.targets_block(vt)
+    bh.write_section(args.out, "\n".join(sections), SECTION_TITLE)
     return 0 if all(ok for _, _, ok in verdicts) else 1
 
 

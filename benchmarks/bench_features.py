@@ -22,17 +22,10 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import contextlib
-import datetime as dt
 import logging
-import os
-import platform
-import shutil
 import statistics
 import sys
-import tempfile
-import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,10 +36,11 @@ from mvs_cli.images import scan_images
 from mvs_cli.pipeline.runner import run_pipeline
 from mvs_cli.workspace import Workspace
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
+
 log = logging.getLogger("bench_features")
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DATASETS_ROOT = REPO_ROOT.parent / "shared" / "datasets"
 SECTION_TITLE = "## Tie points and matching (features + match)"
 MIN_INLIERS = 15
 PAIRS_TARGET_RATIO = 0.9
@@ -59,7 +53,7 @@ class DatasetSpec:
     """One benchmark dataset: where its images are and how it is run."""
 
     key: str  # short name used on the command line
-    rel_dir: str  # image folder, relative to DATASETS_ROOT
+    rel_dir: str  # image folder, relative to harness.DATASETS_ROOT
     description: str
     max_image_size_px: int | None  # largest side for both pipelines; None = project default
     mapping: bool  # run incremental mapping and check registered images
@@ -122,22 +116,6 @@ class DatasetResult:
 # ---- COLMAP plumbing ------------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def quiet_colmap(log_dir: Path) -> Iterator[None]:
-    """Send COLMAP's glog messages to files in ``log_dir``; only errors reach stderr."""
-    L = pycolmap.logging
-    old = (L.logtostderr, L.alsologtostderr, L.stderrthreshold)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    L.logtostderr = False
-    L.alsologtostderr = False
-    L.stderrthreshold = int(L.ERROR)
-    L.set_log_destination(L.INFO, str(log_dir / "colmap.log."))
-    try:
-        yield
-    finally:
-        L.logtostderr, L.alsologtostderr, L.stderrthreshold = old
-
-
 def pair_stats(db_path: Path, min_inliers: int = MIN_INLIERS) -> tuple[int, float]:
     """(verified pairs with >= ``min_inliers`` inliers, mean inliers per such pair)."""
     db = pycolmap.Database.open(str(db_path))
@@ -161,12 +139,12 @@ def keypoint_counts(db_path: Path) -> dict[str, int]:
 def map_once(db_path: Path, image_dir: Path, out_dir: Path) -> tuple[int, float]:
     """One incremental mapping run: (images registered in the largest model, seconds)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with quiet_colmap(out_dir / "logs"):
-        models = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(out_dir))
-    wall = time.perf_counter() - t0
-    best = max((m.num_reg_images() for m in models.values()), default=0)
-    return best, wall
+    with bh.quiet_colmap(out_dir / "logs"):
+        t = bh.timed(
+            lambda: pycolmap.incremental_mapping(str(db_path), str(image_dir), str(out_dir))
+        )
+    best = max((m.num_reg_images() for m in t.result.values()), default=0)
+    return best, t.median
 
 
 def map_runs(db_path: Path, image_dir: Path, out_root: Path, runs: int, label: str) -> PipelineRuns:
@@ -205,15 +183,14 @@ def run_colmap(
     opts = pycolmap.FeatureExtractionOptions()
     if spec.max_image_size_px:
         opts.max_image_size = spec.max_image_size_px
-    with quiet_colmap(work_dir / "logs"):
-        t0 = time.perf_counter()
-        pycolmap.extract_features(
-            str(db_path), str(image_dir), image_names=list(image_names), extraction_options=opts
+    with bh.quiet_colmap(work_dir / "logs"):
+        extract = bh.timed(
+            lambda: pycolmap.extract_features(
+                str(db_path), str(image_dir), image_names=list(image_names), extraction_options=opts
+            )
         )
-        t1 = time.perf_counter()
-        pycolmap.match_exhaustive(str(db_path))
-        t2 = time.perf_counter()
-    return db_path, t1 - t0, t2 - t1
+        match = bh.timed(lambda: pycolmap.match_exhaustive(str(db_path)))
+    return db_path, extract.median, match.median
 
 
 def evaluate(
@@ -243,9 +220,9 @@ def evaluate(
 
 
 def bench_dataset(spec: DatasetSpec, work_root: Path, runs: int) -> DatasetResult | None:
-    image_dir = DATASETS_ROOT / spec.rel_dir
-    if not image_dir.is_dir():
-        print(f"skipping {spec.key}: {image_dir} not found", file=sys.stderr)
+    image_dir = bh.dataset(spec.rel_dir)
+    if why := bh.not_found(image_dir):
+        print(f"skipping {spec.key}: {why}", file=sys.stderr)
         return None
     # Both pipelines get exactly the images our scanner accepts (temple: the PNGs only).
     names = [im.name for im in scan_images(image_dir).images]
@@ -272,14 +249,6 @@ def bench_dataset(spec: DatasetSpec, work_root: Path, runs: int) -> DatasetResul
 
 
 # ---- reporting ------------------------------------------------------------------------------
-
-
-def _ratio(a: float, b: float) -> str:
-    return f"{a / b:.2f}" if b > 0 else "n/a"
-
-
-def _verdict(ok: bool | None) -> str:
-    return "n/a" if ok is None else ("PASS" if ok else "FAIL")
 
 
 def _registered(p: PipelineResult, n: int) -> str:
@@ -324,22 +293,22 @@ def verdict_rows(results: Sequence[DatasetResult]) -> list[tuple[str, ...]]:
     for r in results:
         o, c = r.ours, r.colmap
         reg = (
-            f"{o.best_registered} vs {c.best_registered}: {_verdict(r.registered_ok)}"
+            f"{o.best_registered} vs {c.best_registered}: {bh.verdict(r.registered_ok)}"
             if r.spec.mapping and o.registered
             else "n/a"
         )
         pairs = (
             f"{o.verified_pairs} vs {PAIRS_TARGET_RATIO} x {c.verified_pairs}: "
-            f"{_verdict(r.pairs_ok)}"
+            f"{bh.verdict(r.pairs_ok)}"
         )
         rows.append(
             (
                 r.spec.key,
                 reg,
                 pairs,
-                _ratio(o.extract_s, c.extract_s),
-                _ratio(o.match_s, c.match_s),
-                "PASS" if r.passed else "FAIL",
+                bh.ratio(o.extract_s, c.extract_s, missing="n/a"),
+                bh.ratio(o.match_s, c.match_s, missing="n/a"),
+                bh.verdict(r.passed),
             )
         )
     return rows
@@ -355,28 +324,6 @@ VERDICT_HEADER = (
 )
 
 
-def text_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
-    lines = [fmt.format(*header), fmt.format(*("-" * w for w in widths))]
-    lines += [fmt.format(*r) for r in rows]
-    return "\n".join(lines)
-
-
-def md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def machine_info() -> str:
-    return (
-        f"{platform.platform()}, Python {platform.python_version()}, "
-        f"{os.cpu_count()} CPUs (os.cpu_count()), pycolmap {pycolmap.__version__}, "
-        f"{dt.date.today().isoformat()}"
-    )
-
-
 def markdown_section(results: Sequence[DatasetResult], runs: int, command: str) -> str:
     parts = [
         SECTION_TITLE,
@@ -388,76 +335,27 @@ def markdown_section(results: Sequence[DatasetResult], runs: int, command: str) 
         f"`pycolmap.incremental_mapping`, best of {runs} runs (the runs in brackets); not run on "
         "lund, where mapping is erratic. Times are wall seconds measured in the same run.",
         "",
-        f"Machine: {machine_info()}.",
+        f"Machine: {bh.machine_info()}.",
         "",
-        md_table(HEADER, table_rows(results)),
+        bh.md_table(HEADER, table_rows(results)),
         "",
         "Targets:",
         "",
-        md_table(VERDICT_HEADER, verdict_rows(results)),
+        bh.md_table(VERDICT_HEADER, verdict_rows(results)),
         "",
     ]
     return "\n".join(parts)
 
 
-def replace_section(text: str, section: str, title: str = SECTION_TITLE) -> str:
-    """``text`` with the section titled ``title`` replaced by ``section`` (or appended)."""
-    lines = text.splitlines(keepends=True)
-    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == title), None)
-    if start is None:
-        head = text.rstrip("\n")
-        return (head + "\n\n" if head else "# Benchmarks\n\n") + section
-    end = next(
-        (i for i in range(start + 1, len(lines)) if lines[i].startswith(("## ", "# "))),
-        len(lines),
-    )
-    tail = "".join(lines[end:])
-    return "".join(lines[:start]) + section + ("\n" + tail if tail else "")
-
-
-def write_markdown(path: Path, section: str, title: str = SECTION_TITLE) -> None:
-    """Write ``section`` (titled ``title``) into the markdown file ``path``, keeping the rest."""
-    old = path.read_text() if path.is_file() else ""
-    path.write_text(replace_section(old, section, title))
-    log.info("wrote section %r to %s", title, path)
-
-
 # ---- command line ---------------------------------------------------------------------------
-
-
-def add_common_arguments(p: argparse.ArgumentParser, keys: Sequence[str], what: str) -> None:
-    """``--<what>`` (a comma-separated subset of ``keys``), ``--out`` and ``--keep``: the
-    arguments every benchmark script takes."""
-    p.add_argument(
-        f"--{what}",
-        default=",".join(keys),
-        help=f"comma-separated subset of {', '.join(keys)} (default: all)",
-    )
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=REPO_ROOT / "BENCHMARKS.md",
-        help="markdown file whose section is written (default: BENCHMARKS.md)",
-    )
-    p.add_argument("--keep", type=Path, help="keep the work folders in DIR (default: temp)")
-
-
-def chosen(p: argparse.ArgumentParser, names: str, specs: Sequence, what: str) -> list:
-    """The specs (objects with a ``key``) named in the comma-separated ``names``."""
-    keys = [s.key for s in specs]
-    picked = [k.strip() for k in names.split(",") if k.strip()]
-    unknown = sorted(set(picked) - set(keys))
-    if unknown:
-        p.error(f"unknown {what} {', '.join(unknown)}; known: {', '.join(keys)}")
-    return [s for s in specs if s.key in picked]
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_common_arguments(p, [d.key for d in DATASETS], "datasets")
+    bh.add_common_arguments(p, [d.key for d in DATASETS], "datasets")
     p.add_argument("--runs", type=int, default=3, help="mapping runs per database (default 3)")
     args = p.parse_args(argv)
-    args.datasets = chosen(p, args.datasets, DATASETS, "dataset(s)")
+    args.datasets = bh.chosen(p, args.datasets, DATASETS, "dataset(s)")
     if args.runs < 0:
         p.error("--runs must be >= 0")
     return args
@@ -471,27 +369,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = "python benchmarks/bench_features.py " + " ".join(
         sys.argv[1:] if argv is None else argv
     )
-    log.info("machine: %s", machine_info())
+    log.info("machine: %s", bh.machine_info())
 
-    if args.keep:
-        args.keep.mkdir(parents=True, exist_ok=True)
-        work_root = args.keep
-    else:
-        work_root = Path(tempfile.mkdtemp(prefix="bench_features."))
-    try:
+    with bh.work_folder(args.keep, "bench_features.") as work_root:
         results = [r for spec in args.datasets if (r := bench_dataset(spec, work_root, args.runs))]
-    finally:
-        if not args.keep:
-            shutil.rmtree(work_root, ignore_errors=True)
 
     if not results:
         print("no dataset found: nothing to report", file=sys.stderr)
         return 1
     print()
-    print(text_table(HEADER, table_rows(results)))
+    print(bh.text_table(HEADER, table_rows(results)))
     print()
-    print(text_table(VERDICT_HEADER, verdict_rows(results)))
-    write_markdown(args.out, markdown_section(results, args.runs, command.strip()))
+    print(bh.text_table(VERDICT_HEADER, verdict_rows(results)))
+    bh.write_section(args.out, markdown_section(results, args.runs, command.strip()), SECTION_TITLE)
     return 0 if all(r.passed for r in results) else 1
 
 

@@ -5,8 +5,9 @@
 2. sample scene, the whole pipeline from the images (features, match, native sfm, undistort,
    depth, fuse, mesh, default preset); the mesh is moved into the ground truth's frame by the
    similarity aligning its cameras to the true ones (``mesh-eval --align``);
-3. peak memory of ``fuse`` (a fresh process per run, its ``ru_maxrss``) on the ground-truth
-   depth maps of the first 5, 10 and 20 views, at one voxel size and region;
+3. peak memory of ``fuse`` (a fresh process per run, the stage's own ``peak_memory_mb``:
+   ``mvs_cli.memory``, the process's high-water mark reset when the stage starts) on the
+   ground-truth depth maps of the first 5, 10 and 20 views, at one voxel size and region;
 4. the same chain on ``middlebury_mview_templeSparseRing`` and ``strecha_fountain-P11``
    (images at 1000 px, undistorted at 640 px): vertices, faces and times (no ground-truth mesh);
 5. ``templeSparseRing`` and ``dinoSparseRing`` on their true cameras (``sfm --known-poses``,
@@ -34,10 +35,7 @@ import argparse
 import dataclasses
 import json
 import logging
-import shutil
-import subprocess
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,15 +51,13 @@ from mvs_cli.sample import DEFAULT_SCENE, write_scene
 from mvs_cli.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("bench_mesh")
 
 SECTION_TITLE = "## Fusion and meshing"
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DATASETS = REPO_ROOT.parent / "shared" / "datasets"
-TEMPLE = DATASETS / "middlebury_mview_templeSparseRing"
-FOUNTAIN = DATASETS / "strecha_fountain-P11"
+TEMPLE = bh.dataset("middlebury_mview_templeSparseRing")
+FOUNTAIN = bh.dataset("strecha_fountain-P11")
 
 
 @dataclass(frozen=True)
@@ -77,7 +73,7 @@ PARTS = [
     Part("fountain"),
     Part("inside"),
 ]
-DINO = DATASETS / "middlebury_mview_dinoSparseRing"
+DINO = bh.dataset("middlebury_mview_dinoSparseRing")
 
 
 @dataclass
@@ -175,15 +171,14 @@ def bench_inside(name: str, folder: Path, work: Path) -> tuple[str, int, float, 
 
 
 CHILD = """
-import json, resource, sys
-import mvs_cli
+import json, sys
 from mvs_cli.config import load_config
 from mvs_cli.stages import fuse
 from mvs_cli.workspace import Workspace
 ws, names, bbox, voxel = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3], float(sys.argv[4])
 cfg = load_config(overrides={"fuse": {"bbox": bbox, "voxel_size": voxel}}).fuse
 res = fuse.run(Workspace(ws), cfg, force=True, names=names)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+peak = res.peak_memory_mb  # mvs_cli.memory (ru_maxrss would carry the parent's over exec)
 print(json.dumps({"peak_mb": peak, "volume_mb": res.counts["volume_mb"], "s": res.wall_time_s}))
 """
 
@@ -194,92 +189,81 @@ def bench_memory(scene: Path, work: Path) -> list[tuple[int, float, float, float
         ws, scene / "gt" / "sparse", scene / "gt" / "depth", scene / "images"
     )
     rows = []
+    log_file = work / "logs" / "fuse_memory.log"
+    log_file.parent.mkdir(parents=True, exist_ok=True)
     for n in (5, 10, 20):
-        out = subprocess.run(
-            [
-                sys.executable,
-                "-c",
-                CHILD,
-                str(ws.root),
-                json.dumps(names[:n]),
-                "-2.3,-2.3,-0.2,2.3,2.3,1.1",
-                "0.0075",
-            ],
-            capture_output=True,
-            text=True,
-            check=True,
+        box, voxel = "-2.3,-2.3,-0.2,2.3,2.3,1.1", "0.0075"
+        out = bh.run_command(
+            [sys.executable, "-c", CHILD, ws.root, json.dumps(names[:n]), box, voxel], log_file
         )
+        if out.returncode != 0:
+            raise SystemExit(f"fuse of {n} views failed ({out.returncode}); see {log_file}")
         r = json.loads(out.stdout.strip().splitlines()[-1])
         rows.append((n, r["peak_mb"], r["volume_mb"], r["s"]))
         log.info("memory: %d views: peak %.0f MB, volume %.0f MB", n, r["peak_mb"], r["volume_mb"])
     return rows
 
 
-def _f(x: float | None, digits: int = 3) -> str:
-    return "–" if x is None else f"{x:.{digits}f}"
-
-
-STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    bf.add_common_arguments(p, [x.key for x in PARTS], "parts")
+    bh.add_common_arguments(p, [x.key for x in PARTS], "parts")
     args = p.parse_args(argv)
-    parts = {x.key for x in bf.chosen(p, args.parts, PARTS, "part(s)")}
+    parts = {x.key for x in bh.chosen(p, args.parts, PARTS, "part(s)")}
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("mvs_cli").setLevel(logging.WARNING)
-    work = args.keep or Path(tempfile.mkdtemp(prefix="bench_mesh."))
-    work.mkdir(parents=True, exist_ok=True)
     verdicts = []
     rows: list[Row] = []
     memory = []
     inside_rows: list[tuple[str, int, float, float]] = []
-    try:
-        with bf.quiet_colmap(work / "logs"):
-            scene = None
-            if parts & {"gt", "ours", "memory"}:
-                scene = write_scene(DEFAULT_SCENE, work / "sample_scene").out_dir
-            if "gt" in parts:
-                r = bench_gt(scene, work)
-                rows.append(r)
-                verdicts.append(("ground-truth depth: F@0.5 % >= 0.97", _f(r.f05), r.f05 >= 0.97))
-            if "ours" in parts:
-                r = bench_ours(scene, work)
-                rows.append(r)
-                verdicts.append(("our SfM and depth: F@1 % >= 0.95", _f(r.f1), r.f1 >= 0.95))
+    with bh.work_folder(args.keep, "bench_mesh.") as work, bh.quiet_colmap(work / "logs"):
+        scene = None
+        if parts & {"gt", "ours", "memory"}:
+            scene = write_scene(DEFAULT_SCENE, work / "sample_scene").out_dir
+        if "gt" in parts:
+            r = bench_gt(scene, work)
+            rows.append(r)
+            verdicts.append(("ground-truth depth: F@0.5 % >= 0.97", bh.num(r.f05), r.f05 >= 0.97))
+        if "ours" in parts:
+            r = bench_ours(scene, work)
+            rows.append(r)
+            verdicts.append(("our SfM and depth: F@1 % >= 0.95", bh.num(r.f1), r.f1 >= 0.95))
+            verdicts.append(
+                ("our depth: accuracy <= 1 % of the diagonal", f"{r.acc:.3f} %", r.acc <= 1)
+            )
+        if "memory" in parts:
+            memory = bench_memory(scene, work)
+        for key, name, images in (
+            ("temple", "templeSparseRing", TEMPLE),
+            ("fountain", "fountain-P11", FOUNTAIN / "images"),
+        ):
+            if key in parts and images.is_dir():
+                rows.append(bench_real(name, images, work))
+            elif key in parts:
+                log.warning("skipping %s: %s is absent", key, images)
+        if "inside" in parts:
+            for name, folder in (("templeSparseRing", TEMPLE), ("dinoSparseRing", DINO)):
+                if not folder.is_dir():
+                    log.warning("skipping %s: %s is absent", name, folder)
+                    continue
+                r = bench_inside(name, folder, work)
+                inside_rows.append(r)
                 verdicts.append(
-                    ("our depth: accuracy <= 1 % of the diagonal", f"{r.acc:.3f} %", r.acc <= 1)
-                )
-            if "memory" in parts:
-                memory = bench_memory(scene, work)
-            for key, name, images in (
-                ("temple", "templeSparseRing", TEMPLE),
-                ("fountain", "fountain-P11", FOUNTAIN / "images"),
-            ):
-                if key in parts and images.is_dir():
-                    rows.append(bench_real(name, images, work))
-                elif key in parts:
-                    log.warning("skipping %s: %s is absent", key, images)
-            if "inside" in parts:
-                for name, folder in (("templeSparseRing", TEMPLE), ("dinoSparseRing", DINO)):
-                    if not folder.is_dir():
-                        log.warning("skipping %s: %s is absent", name, folder)
-                        continue
-                    r = bench_inside(name, folder, work)
-                    inside_rows.append(r)
-                    verdicts.append(
-                        (f"{name}: >= 98 % of the mesh area inside the box", f"{r[2]:.1f} %",
-                         r[2] >= 98.0)
-                    )  # fmt: skip
-    finally:
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
+                    (f"{name}: >= 98 % of the mesh area inside the box", f"{r[2]:.1f} %",
+                     r[2] >= 98.0)
+                )  # fmt: skip
     header = ["run", "F@0.5 %", "F@1 %", "accuracy % diag", "completeness % diag", "vertices"]
-    header += ["faces"] + [f"{s} s" for s in STAGES]
+    header += ["faces"] + [f"{s} s" for s in bh.STAGES]
     table = [
-        [r.name, _f(r.f05), _f(r.f1), _f(r.acc), _f(r.comp), str(r.vertices), str(r.faces)]
-        + [_f(r.times.get(s), 1) if s in r.times else "–" for s in STAGES]
+        [
+            r.name,
+            bh.num(r.f05),
+            bh.num(r.f1),
+            bh.num(r.acc),
+            bh.num(r.comp),
+            str(r.vertices),
+            str(r.faces),
+        ]
+        + [bh.num(r.times.get(s), 1) if s in r.times else "–" for s in bh.STAGES]
         for r in rows
     ]
     sections = [
@@ -288,39 +272,39 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"`{' '.join(['make bench-mesh'] + list(argv or sys.argv[1:]))}`"
         " — see `benchmarks/bench_mesh.py` for the protocol.",
         "",
-        f"Machine: {bf.machine_info()}.",
+        f"Machine: {bh.machine_info()}.",
         "",
     ]
     if table:
-        print(bf.text_table(header, table))
-        sections += [bf.md_table(header, table), ""]
+        print(bh.text_table(header, table))
+        sections += [bh.md_table(header, table), ""]
     if inside_rows:
         ih = ["dataset (true cameras)", "faces", "area inside the box + 5 %", "pipeline s"]
         it = [[n, str(f), f"{a:.1f} %", f"{t:.0f}"] for n, f, a, t in inside_rows]
-        print(bf.text_table(ih, it))
+        print(bh.text_table(ih, it))
         sections += [
             "The mesh on the true cameras against the object's bounding box (README.txt) grown "
             "by 5 % on every side: the share of its area inside.",
             "",
-            bf.md_table(ih, it),
+            bh.md_table(ih, it),
             "",
         ]
     if memory:
         mh = ["views", "peak RSS MB", "volume MB", "fuse s"]
         mt = [[str(n), f"{pk:.0f}", f"{vol:.0f}", f"{s:.1f}"] for n, pk, vol, s in memory]
-        print(bf.text_table(mh, mt))
+        print(bh.text_table(mh, mt))
         sections += [
             "Peak memory of `fuse` (fresh process; ground-truth depth, voxel 0.0075, fixed "
             "region) against the number of views:",
             "",
-            bf.md_table(mh, mt),
+            bh.md_table(mh, mt),
             "",
         ]
-    vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in verdicts]
+    vt = bh.target_rows(verdicts)
     if vt:
-        print(bf.text_table(["target", "measured", "verdict"], vt))
-        sections += ["Targets:", "", bf.md_table(["target", "measured", "verdict"], vt), ""]
-    bf.write_markdown(args.out, "\n".join(sections), SECTION_TITLE)
+        print(bh.text_table(bh.TARGET_HEADER, vt))
+        sections += bh.targets_block(vt)
+    bh.write_section(args.out, "\n".join(sections), SECTION_TITLE)
     return 0 if all(ok for _, _, ok in verdicts) else 1
 
 

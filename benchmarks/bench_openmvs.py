@@ -72,7 +72,7 @@ from mvs_cli.stages import depth, fuse
 from mvs_cli.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("bench_openmvs")
 
@@ -598,12 +598,12 @@ def verdicts(results: Sequence[Result]) -> list[tuple[str, str, bool]]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    bf.add_common_arguments(p, [x.key for x in PARTS], "parts")
+    bh.add_common_arguments(p, [x.key for x in PARTS], "parts")
     p.add_argument("--views", type=int, help="only the first N images of each dataset")
     p.add_argument("--max-image-size-px", type=int, help="undistorted largest side (default: 1000)")
     p.add_argument("--openmvs-bin", type=Path, default=OPENMVS_BIN, help="OpenMVS's bin/")
     args = p.parse_args(argv)
-    parts = {x.key for x in bf.chosen(p, args.parts, PARTS, "part(s)")}
+    parts = {x.key for x in bh.chosen(p, args.parts, PARTS, "part(s)")}
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("mvs_cli").setLevel(logging.WARNING)
     t_start = time.perf_counter()
@@ -619,19 +619,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if problem is not None:
         log.warning("skipping the OpenMVS comparison: %s", problem)
         sections += [
-            f"Machine: {bf.machine_info()}.",
+            f"Machine: {bh.machine_info()}.",
             "",
             f"**Skipped**: {problem}. Nothing was measured.",
             "",
         ]
-        bf.write_markdown(args.out, "\n".join(sections), SECTION_TITLE)
+        bh.write_section(args.out, "\n".join(sections), SECTION_TITLE)
         return 0
     work = args.keep or Path(tempfile.mkdtemp(prefix="bench_openmvs."))
     work.mkdir(parents=True, exist_ok=True)
     results: list[Result] = []
     skipped = []
     try:
-        with bf.quiet_colmap(work / "logs"):
+        with bh.quiet_colmap(work / "logs"):
             if "sample" in parts:
                 scene = write_scene(DEFAULT_SCENE, work / "sample_scene")
                 results.append(
@@ -663,7 +663,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             shutil.rmtree(work, ignore_errors=True)
     minutes = (time.perf_counter() - t_start) / 60
     sections += [
-        f"Machine: {bf.machine_info()}; load average {load_start:.1f} at the start, "
+        f"Machine: {bh.machine_info()}; load average {load_start:.1f} at the start, "
         f"{os.getloadavg()[0]:.1f} at the end; {code_version()}; OpenMVS: "
         f"`{os.path.relpath(args.openmvs_bin, REPO_ROOT)}`. "
         f"Total benchmark time {minutes:.1f} min.",
@@ -672,9 +672,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ]
     if results:
         rows = main_rows(results)
-        print(bf.text_table(MAIN_HEADER, rows))
+        print(bh.text_table(MAIN_HEADER, rows))
         trows = time_rows(results)
-        print(bf.text_table(TIME_HEADER, trows))
+        print(bh.text_table(TIME_HEADER, trows))
         notes = [f"{r.dataset}: {r.openmvs.note}" for r in results if r.openmvs.note]
         sections += [
             "Both engines on the same undistorted images and cameras (`WS/dense`, ground-truth "
@@ -689,13 +689,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             "(missing counted wrong). Fused points: our `fused.ply` (TSDF surface) against "
             "`scene_dense.ply`; reported, not a target.",
             "",
-            bf.md_table(MAIN_HEADER, rows),
+            bh.md_table(MAIN_HEADER, rows),
             "",
             "Times (wall seconds unless said; CPU s: user + system of the engine's processes; "
             "others' CPU s: what the machine's other processes used meanwhile, the contention "
             "each side suffered):",
             "",
-            bf.md_table(TIME_HEADER, trows),
+            bh.md_table(TIME_HEADER, trows),
             "",
             "Niceness: " + "; ".join(f"{r.dataset}: {r.nice}" for r in results) + ".",
             "",
@@ -711,9 +711,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if notes:
             sections += ["Notes: " + "; ".join(notes) + ".", ""]
     vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in verdicts(results)]
-    print(bf.text_table(["target", "measured", "verdict"], vt))
-    sections += ["Targets:", "", bf.md_table(["target", "measured", "verdict"], vt), ""]
-    bf.write_markdown(args.out, "\n".join(sections), SECTION_TITLE)
+    print(bh.text_table(["target", "measured", "verdict"], vt))
+    sections += ["Targets:", "", bh.md_table(["target", "measured", "verdict"], vt), ""]
+    bh.write_section(args.out, "\n".join(sections), SECTION_TITLE)
     log.info("total %.1f min", minutes)
     return 0 if all(r[2] == "PASS" for r in vt) else 1
 

@@ -59,7 +59,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("bench_presets")
 
@@ -315,19 +315,19 @@ def write_section(path: Path, section: str) -> None:
         path.write_text("".join(lines[:i]) + section.rstrip("\n") + "\n\n" + "".join(lines[i:]))
         log.info("wrote section %r to %s", SECTION_TITLE, path)
     else:
-        bf.write_markdown(path, section, SECTION_TITLE)
+        bh.write_section(path, section, SECTION_TITLE)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    bf.add_common_arguments(p, [x.key for x in PRESETS], "presets")
+    bh.add_common_arguments(p, [x.key for x in PRESETS], "presets")
     args = p.parse_args(argv)
-    presets = [x.key for x in bf.chosen(p, args.presets, PRESETS, "preset(s)")]
+    presets = [x.key for x in bh.chosen(p, args.presets, PRESETS, "preset(s)")]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     if not IMAGES.is_dir() or not GT.is_dir():
         print(f"{FOUNTAIN} (images/, gt_colmap/) not found: nothing to measure", file=sys.stderr)
         return 1
-    log.info("machine: %s", bf.machine_info())
+    log.info("machine: %s", bh.machine_info())
     work = args.keep or Path(tempfile.mkdtemp(prefix="bench_presets."))
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -354,9 +354,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     vs = verdicts(by)
     vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in vs]
     for title, (header, rows) in tables:
-        print(f"\n{title}:\n{bf.text_table(header, rows)}")
+        print(f"\n{title}:\n{bh.text_table(header, rows)}")
     if vt:
-        print("\n" + bf.text_table(["target", "measured", "verdict"], vt))
+        print("\n" + bh.text_table(["target", "measured", "verdict"], vt))
     for name, value, ok in vs:
         print(f"{'PASS' if ok else 'FAIL'}: {name}: {value}")
     command = " ".join(["python benchmarks/bench_presets.py", *(argv or sys.argv[1:])])
@@ -370,11 +370,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "peak: the largest stage peak. Ratios are to `default` in the same run. See "
         "`benchmarks/bench_presets.py` for the protocol.",
         "",
-        f"Machine: {bf.machine_info()}. Total benchmark time {minutes:.1f} min.",
+        f"Machine: {bh.machine_info()}. Total benchmark time {minutes:.1f} min.",
         "",
     ]
     for title, (header, rows) in tables:
-        sections += [f"{title}:", "", bf.md_table(header, rows), ""]
+        sections += [f"{title}:", "", bh.md_table(header, rows), ""]
     sections += [
         "Poses: `compare_models(gt, WS/sparse/native/0)`; rotation: relative rotation error "
         "over image pairs (alignment-free); position: median camera position error after a "
@@ -384,7 +384,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
     ]
     if vt:
-        sections += ["Targets:", "", bf.md_table(["target", "measured", "verdict"], vt), ""]
+        sections += ["Targets:", "", bh.md_table(["target", "measured", "verdict"], vt), ""]
     write_section(args.out, "\n".join(sections))
     none_failed = all(r.error is None for r in results)
     return 0 if none_failed and all(ok for _, _, ok in vs) else 1

@@ -54,7 +54,7 @@ from typing import Any
 from unittest import mock
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 SECTION_TITLE = "## Report and reruns"
 SCENE = "still_life"
@@ -204,7 +204,7 @@ def mb(n: float) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=bf.REPO_ROOT / "BENCHMARKS.md")
+    ap.add_argument("--out", type=Path, default=bh.BENCHMARKS_MD)
     ap.add_argument("--keep", type=Path, help="keep the scene and workspaces in this folder")
     args = ap.parse_args()
     t_start = time.perf_counter()
@@ -215,7 +215,7 @@ def main() -> int:
         shutil.rmtree(ws, ignore_errors=True)
     logs = root / "logs"
     logs.mkdir(exist_ok=True)
-    log(f"machine: {bf.machine_info()}; work in {root}")
+    log(f"machine: {bh.machine_info()}; work in {root}")
     try:
         images, scene_s, reused = make_scene(root / "scene")
         log(f"scene: {NUM_VIEWS} views in {images} ({'reused' if reused else f'{scene_s:.0f} s'})")
@@ -380,23 +380,23 @@ def main() -> int:
             "start-up included) on a shared 2-core machine, measured in the same run; ratios "
             "are of times of that run.",
             "",
-            f"Machine: {bf.machine_info()}. Total benchmark time {total_min:.1f} min.",
+            f"Machine: {bh.machine_info()}. Total benchmark time {total_min:.1f} min.",
             "",
-            bf.md_table(["measured", "value"], measured),
+            bh.md_table(["measured", "value"], measured),
             "",
             "What takes the page's room:",
             "",
-            bf.md_table(["part", "MB", "share"], breakdown),
+            bh.md_table(["part", "MB", "share"], breakdown),
             "",
             "Targets:",
             "",
-            bf.md_table(["target", "measured", "result"], targets),
+            bh.md_table(["target", "measured", "result"], targets),
             "",
         ]
     )
     print()
-    print(bf.text_table(["target", "measured", "result"], targets))
-    bf.write_markdown(args.out, section, SECTION_TITLE)
+    print(bh.text_table(["target", "measured", "result"], targets))
+    bh.write_section(args.out, section, SECTION_TITLE)
     return 0 if page_ok and rerun_ok and resume_ok else 1
 
 

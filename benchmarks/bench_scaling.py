@@ -51,14 +51,14 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 SECTION_TITLE = "## Scaling and memory"
 SCENE = "still_life"
 PRESET = "fast"
 EXTRA = ["--undistort-max-image-size-px", "480"]  # depth maps at 480x360 (see the docstring)
 SIZES = (5, 10, 20)
-LUND = bf.REPO_ROOT.parent / "shared" / "datasets" / "opensfm_lund" / "images"
+LUND = bh.REPO_ROOT.parent / "shared" / "datasets" / "opensfm_lund" / "images"
 STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")
 RUNS = (  # label, options of `mvs depth WS --force`
     ("local pool, 1 worker", ["--num-workers", "1"]),
@@ -318,7 +318,7 @@ def scaling_runs(ws: Path, log_dir: Path, repeats: int) -> list[dict[str, Any]]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=bf.REPO_ROOT / "BENCHMARKS.md")
+    ap.add_argument("--out", type=Path, default=bh.BENCHMARKS_MD)
     ap.add_argument("--keep", type=Path, help="keep the scene and workspaces in this folder")
     ap.add_argument(
         "--sizes",
@@ -338,7 +338,7 @@ def main() -> int:
     root.mkdir(parents=True, exist_ok=True)
     logs = root / "logs"
     logs.mkdir(exist_ok=True)
-    log(f"machine: {bf.machine_info()}; load {load_start}; work in {root}")
+    log(f"machine: {bh.machine_info()}; load {load_start}; work in {root}")
     try:
         base = baseline_mb()
         log(f"baseline resident set: {base}")
@@ -504,7 +504,7 @@ def main() -> int:
         f"it: load average {load_start[0]:.1f} at the start, {load_end[0]:.1f} at the end), "
         "measured in the same run; compare ratios, not absolute times.",
         "",
-        f"Machine: {bf.machine_info()}. Total benchmark time {total_min:.1f} min.",
+        f"Machine: {bh.machine_info()}. Total benchmark time {total_min:.1f} min.",
         "",
     ]
     if scaling:
@@ -533,7 +533,7 @@ def main() -> int:
             "stage ends, so "
             "`RUSAGE_CHILDREN` does not see them).",
             "",
-            bf.md_table(
+            bh.md_table(
                 [
                     "executor",
                     "command",
@@ -588,15 +588,15 @@ def main() -> int:
     parts += [
         "Peak MB:",
         "",
-        bf.md_table(["stage", *head, f"grows with views ({sizes[0]} -> {sizes[-1]})?"], mem_rows),
+        bh.md_table(["stage", *head, f"grows with views ({sizes[0]} -> {sizes[-1]})?"], mem_rows),
         "",
         "Wall seconds of each stage (`wall_time_s`):",
         "",
-        bf.md_table(["stage", *head], time_rows),
+        bh.md_table(["stage", *head], time_rows),
         "",
         "What each run held:",
         "",
-        bf.md_table(["", *head], count_rows),
+        bh.md_table(["", *head], count_rows),
         "",
     ]
     if failures:
@@ -604,11 +604,11 @@ def main() -> int:
         parts += [f"- {f}" for f in failures] + [""]
     section = "\n".join(parts)
     print()
-    print(bf.text_table(["stage", *head, "grows?"], mem_rows))
+    print(bh.text_table(["stage", *head, "grows?"], mem_rows))
     if scale_rows:
         print()
         print(
-            bf.text_table(
+            bh.text_table(
                 [
                     "executor",
                     "cmd",
@@ -624,7 +624,7 @@ def main() -> int:
                 scale_rows,
             )
         )
-    bf.write_markdown(args.out, section, SECTION_TITLE)
+    bh.write_section(args.out, section, SECTION_TITLE)
     return 0
 
 

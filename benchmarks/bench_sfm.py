@@ -58,7 +58,6 @@ import math
 import shutil
 import statistics
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -75,12 +74,10 @@ from mvs_cli.stages import sfm
 from mvs_cli.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("bench_sfm")
 
-REPO_ROOT = bf.REPO_ROOT
-DATASETS_ROOT = bf.DATASETS_ROOT
 SECTION_TITLE = "## Orientation (sfm)"
 ENGINES = ("native", "pycolmap", "global")
 REFERENCES = ENGINES[1:]  # the engines native is measured against
@@ -96,8 +93,8 @@ class DatasetSpec:
     """One benchmark dataset: where its images and ground truth are and how it is run."""
 
     key: str  # short name used on the command line
-    image_rel: str | None  # image folder relative to DATASETS_ROOT; None = generated sample
-    gt_rel: str | None  # ground-truth COLMAP model relative to DATASETS_ROOT; None = none
+    image_rel: str | None  # image folder relative to harness.DATASETS_ROOT; None = generated sample
+    gt_rel: str | None  # ground-truth COLMAP model relative to harness.DATASETS_ROOT; None = none
     max_image_size_px: int | None = None  # features' largest side; None = preset default
     known: bool = False  # also run with the ground-truth intrinsics
     min_registered: int | None = None  # target 5: native registers >= this in every run
@@ -410,10 +407,10 @@ def dataset_dirs(spec: DatasetSpec, work: Path) -> tuple[Path, Path | None] | st
             "sample: scene %r written to %s (%.1f s)", DEFAULT_SCENE, scene, summary.wall_time_s
         )
         return scene / "images", scene / "gt" / "sparse"
-    image_dir = DATASETS_ROOT / spec.image_rel
-    if not image_dir.is_dir():
-        return f"{image_dir} not found"
-    gt_dir = DATASETS_ROOT / spec.gt_rel if spec.gt_rel else None
+    image_dir = bh.dataset(spec.image_rel)
+    if why := bh.not_found(image_dir):
+        return why
+    gt_dir = bh.dataset(spec.gt_rel) if spec.gt_rel else None
     if gt_dir is not None and not gt_dir.is_dir():
         log.warning("%s: ground truth %s not found: no errors measured", spec.key, gt_dir)
         gt_dir = None
@@ -568,10 +565,6 @@ def targets(results: Sequence[VariantResult]) -> list[Target]:
 # ---- reporting ------------------------------------------------------------------------------
 
 
-def _num(x: float, fmt: str) -> str:
-    return "-" if math.isnan(x) else format(x, fmt)
-
-
 HEADER = (
     "dataset",
     "intrinsics",
@@ -599,13 +592,13 @@ def table_rows(results: Sequence[VariantResult]) -> list[tuple[str, ...]]:
                     v.intrinsics,
                     engine,
                     f"{min(regs)}/{v.num_images} ({', '.join(map(str, regs))})",
-                    _num(e.median("rot_median_deg"), ".3f"),
-                    _num(e.median("rot_max_deg"), ".3f"),
-                    _num(e.median("auc5"), ".3f"),
-                    _num(e.median("reproj_px"), ".3f"),
-                    _num(e.median("wall_s"), ".1f"),
-                    _num(v.time_ratio("pycolmap"), ".2f") if engine == "native" else "",
-                    _num(v.time_ratio("global"), ".2f") if engine == "native" else "",
+                    bh.num(e.median("rot_median_deg"), 3, "-"),
+                    bh.num(e.median("rot_max_deg"), 3, "-"),
+                    bh.num(e.median("auc5"), 3, "-"),
+                    bh.num(e.median("reproj_px"), 3, "-"),
+                    bh.num(e.median("wall_s"), 1, "-"),
+                    bh.num(v.time_ratio("pycolmap"), 2, "-") if engine == "native" else "",
+                    bh.num(v.time_ratio("global"), 2, "-") if engine == "native" else "",
                 )
             )
     return rows
@@ -642,11 +635,11 @@ def runs_rows(results: Sequence[VariantResult]) -> list[tuple[str, ...]]:
                         f"{r.registered}/{v.num_images}",
                         str(r.models),
                         str(r.points),
-                        _num(r.rot_median_deg, ".3f"),
-                        _num(r.rot_max_deg, ".3f"),
-                        _num(r.auc5, ".3f"),
-                        _num(r.reproj_px, ".3f"),
-                        _num(r.wall_s, ".1f"),
+                        bh.num(r.rot_median_deg, 3, "-"),
+                        bh.num(r.rot_max_deg, 3, "-"),
+                        bh.num(r.auc5, 3, "-"),
+                        bh.num(r.reproj_px, 3, "-"),
+                        bh.num(r.wall_s, 1, "-"),
                         (r.error or "").replace("|", "/").splitlines()[0] if r.error else "",
                     )
                 )
@@ -677,9 +670,9 @@ def like_rows(results: Sequence[VariantResult]) -> list[tuple[str, ...]]:
                         f"{lf.num_images} ({lf.reference}'s)",
                         engine,
                         f"{r.registered}/{lf.num_images}",
-                        _num(r.rot_median_deg, ".3f"),
-                        _num(r.rot_max_deg, ".3f"),
-                        _num(r.reproj_px, ".3f"),
+                        bh.num(r.rot_median_deg, 3, "-"),
+                        bh.num(r.rot_max_deg, 3, "-"),
+                        bh.num(r.reproj_px, 3, "-"),
                     )
                 )
     return rows
@@ -689,7 +682,7 @@ TARGET_HEADER = ("#", "target", "dataset", "measured", "result")
 
 
 def target_rows(ts: Sequence[Target]) -> list[tuple[str, ...]]:
-    return [(str(t.number), t.text, t.where, t.measured, "PASS" if t.ok else "FAIL") for t in ts]
+    return [(str(t.number), t.text, t.where, t.measured, bh.verdict(t.ok)) for t in ts]
 
 
 def runs_text(results: Sequence[VariantResult]) -> str:
@@ -708,7 +701,7 @@ def markdown_section(
     command: str,
     total_s: float,
 ) -> str:
-    overall = "PASS" if all(t.ok for t in ts) else "FAIL"
+    overall = bh.verdict(all(t.ok for t in ts))
     parts = [
         SECTION_TITLE,
         "",
@@ -747,13 +740,13 @@ def markdown_section(
         f"(5) lund: native registers all {LUND_MIN_REGISTERED} images in one model in every "
         "run.",
         "",
-        f"Machine: {bf.machine_info()}. Total benchmark time {total_s / 60:.1f} min.",
+        f"Machine: {bh.machine_info()}. Total benchmark time {total_s / 60:.1f} min.",
         "",
-        bf.md_table(HEADER, table_rows(results)),
+        bh.md_table(HEADER, table_rows(results)),
         "",
         f"Targets ({overall}):",
         "",
-        bf.md_table(TARGET_HEADER, target_rows(ts)),
+        bh.md_table(TARGET_HEADER, target_rows(ts)),
         "",
     ]
     lfl = like_rows(results)
@@ -765,7 +758,7 @@ def markdown_section(
             "`features` + `match` made again for it; the rotation errors of the two on the "
             "same images.",
             "",
-            bf.md_table(LIKE_HEADER, lfl),
+            bh.md_table(LIKE_HEADER, lfl),
             "",
         ]
     if skipped:
@@ -773,7 +766,7 @@ def markdown_section(
     parts += [
         "Every run:",
         "",
-        bf.md_table(RUNS_HEADER, runs_rows(results)),
+        bh.md_table(RUNS_HEADER, runs_rows(results)),
         "",
     ]
     return "\n".join(parts)
@@ -784,7 +777,7 @@ def markdown_section(
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    bf.add_common_arguments(p, [d.key for d in DATASETS], "datasets")
+    bh.add_common_arguments(p, [d.key for d in DATASETS], "datasets")
     p.add_argument(
         "--runs",
         type=int,
@@ -798,7 +791,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="sfm runs per engine with the ground-truth intrinsics (default: as --runs; 0 = skip)",
     )
     args = p.parse_args(argv)
-    args.datasets = bf.chosen(p, args.datasets, DATASETS, "dataset(s)")
+    args.datasets = bh.chosen(p, args.datasets, DATASETS, "dataset(s)")
     if args.runs is not None and args.runs < 1:
         p.error("--runs must be >= 1")
     if args.runs_known is not None and args.runs_known < 0:
@@ -813,22 +806,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.getLogger("mvs_cli").setLevel(logging.WARNING)  # our progress lines only
     args = parse_args(argv)
     command = "python benchmarks/bench_sfm.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    log.info("machine: %s", bf.machine_info())
+    log.info("machine: %s", bh.machine_info())
 
-    if args.keep:
-        args.keep.mkdir(parents=True, exist_ok=True)
-        work_root = args.keep
-    else:
-        work_root = Path(tempfile.mkdtemp(prefix="bench_sfm."))
     t0 = time.perf_counter()
     skipped: list[str] = []
     results: list[VariantResult] = []
-    try:
+    with bh.work_folder(args.keep, "bench_sfm.") as work_root:
         for spec in args.datasets:
             results += bench_dataset(spec, work_root, args.runs, args.runs_known, skipped)
-    finally:
-        if not args.keep:
-            shutil.rmtree(work_root, ignore_errors=True)
     total_s = time.perf_counter() - t0
 
     if not results:
@@ -836,19 +821,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     ts = targets(results)
     print()
-    print(bf.text_table(HEADER, table_rows(results)))
+    print(bh.text_table(HEADER, table_rows(results)))
     print()
-    print(bf.text_table(TARGET_HEADER, target_rows(ts)))
+    print(bh.text_table(TARGET_HEADER, target_rows(ts)))
     print()
     lfl = like_rows(results)
     if lfl:
-        print(bf.text_table(LIKE_HEADER, lfl))
+        print(bh.text_table(LIKE_HEADER, lfl))
         print()
-    print(bf.text_table(RUNS_HEADER, runs_rows(results)))
+    print(bh.text_table(RUNS_HEADER, runs_rows(results)))
     if skipped:
         print("\nskipped:\n" + "\n".join(f"  {s}" for s in skipped))
     section = markdown_section(results, ts, skipped, command.strip(), total_s)
-    bf.write_markdown(args.out, section, SECTION_TITLE)
+    bh.write_section(args.out, section, SECTION_TITLE)
     failed = [t for t in ts if not t.ok]
     for t in failed:
         log.error("target %d FAILED on %s: %s (%s)", t.number, t.where, t.text, t.measured)

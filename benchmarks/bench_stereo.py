@@ -63,7 +63,7 @@ from mvs_cli.io.pfm import read_pfm
 from mvs_cli.rig.twoview import StereoOptions, run
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_features as bf  # noqa: E402  (the sibling script: tables, machine info, sections)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("bench_stereo")
 
@@ -215,11 +215,11 @@ def write_section(path: Path, section: str) -> None:
     old = path.read_text() if path.is_file() else ""
     lines = old.splitlines(keepends=True)
     if any(ln.rstrip() == SECTION_TITLE for ln in lines):
-        new = bf.replace_section(old, section, SECTION_TITLE)
+        new = bh.replace_section(old, section, SECTION_TITLE)
     else:
         at = next((i for i, ln in enumerate(lines) if ln.rstrip() == NEXT_SECTION), None)
         if at is None:
-            new = bf.replace_section(old, section, SECTION_TITLE)
+            new = bh.replace_section(old, section, SECTION_TITLE)
         else:
             new = "".join(lines[:at]) + section.rstrip("\n") + "\n\n" + "".join(lines[at:])
     path.write_text(new)
@@ -248,7 +248,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = load_config()
     t_start = time.perf_counter()
     try:
-        with bf.quiet_colmap(work / "logs"):
+        with bh.quiet_colmap(work / "logs"):
             warm_s = warm_up(scenes[0], work, cfg)
             log.info("warm-up on %s: %.1f s", scenes[0].name, warm_s)
             rows = [bench_pair(scene, work, cfg) for scene in scenes]
@@ -258,9 +258,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     total_min = (time.perf_counter() - t_start) / 60
 
     header, table = main_table(rows)
-    print(bf.text_table(header, table))
+    print(bh.text_table(header, table))
     n_header, n_table = nonocc_table(rows)
-    print(bf.text_table(n_header, n_table))
+    print(bh.text_table(n_header, n_table))
 
     pm, sg, ncc = (_mean(rows, k, "all") for k in ("patchmatch", "sgbm", "block-ncc"))
     verdicts = [
@@ -269,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("block-ncc mean bad-2.0 (all) < 0.5 (sanity)", f"{ncc:.3f}", ncc < 0.5),
     ]
     vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in verdicts]
-    print(bf.text_table(["target", "measured", "verdict"], vt))
+    print(bh.text_table(["target", "measured", "verdict"], vt))
 
     worse = [r for r in rows if not _no_worse(r.scores["patchmatch"].all, r.scores[EVAL].all)]
     if worse:
@@ -311,15 +311,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
         f"`{cmd}` — see `benchmarks/bench_stereo.py` for the protocol.",
         "",
-        f"Machine: {bf.machine_info()}. Total benchmark time {total_min:.1f} min.",
+        f"Machine: {bh.machine_info()}. Total benchmark time {total_min:.1f} min.",
         "",
         "### Middlebury 2014 Q pairs (bad-2.0 over all pixels, missing counted bad; seconds)",
         "",
-        bf.md_table(header, table),
+        bh.md_table(header, table),
         "",
         "### Non-occluded pixels (bad-2.0 over `mask0nocc.png`)",
         "",
-        bf.md_table(n_header, n_table),
+        bh.md_table(n_header, n_table),
         "",
         "How each method runs: `block-ncc`, `block-ssd`, `sgbm` and `patchmatch` are "
         "`mvs_cli.rig.twoview.run` (the `mvs stereo` command) on `im0.png`, `im1.png` with "
@@ -348,7 +348,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ]
     if failed:
         sections += ["Failures:", "", *(f"- {line}" for line in failed), ""]
-    sections += ["Targets:", "", bf.md_table(["target", "measured", "verdict"], vt), ""]
+    sections += ["Targets:", "", bh.md_table(["target", "measured", "verdict"], vt), ""]
     write_section(args.out, "\n".join(sections))
     return 0 if all(ok for _, _, ok in verdicts) else 1
 

@@ -41,7 +41,7 @@ from mvs_cli.stages import depth
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_depth as bd  # noqa: E402  (workspaces on true cameras)
-import bench_features as bf  # noqa: E402  (tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("cv_multi")
 SECTION_TITLE = "## Multi-view settings, cross-validated"
@@ -99,7 +99,7 @@ def shipped() -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=bf.REPO_ROOT / "BENCHMARKS.md")
+    p.add_argument("--out", type=Path, default=bh.BENCHMARKS_MD)
     p.add_argument("--keep", type=Path, help="keep the scenes and workspaces in this folder")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     scored = (*FOLDS, EXTRA)
     res = np.full((len(cands), len(scored), 4), np.nan)
     try:
-        with bf.quiet_colmap(work / "logs"):
+        with bh.quiet_colmap(work / "logs"):
             for j, name in enumerate(scored):
                 scene = write_scene(name, work / f"{name}_scene")
                 out = scene.out_dir
@@ -152,8 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         + [f"{res[i, j, 0]:.3f} / {res[i, j, 1]:.3f}" for j in range(len(FOLDS))]
         for i, c in enumerate(cands)
     ]
-    print(bf.text_table(fig_header, figures))
-    print(bf.text_table(grid_header, grid))
+    print(bh.text_table(fig_header, figures))
+    print(bh.text_table(grid_header, grid))
     section = "\n".join(
         [
             SECTION_TITLE,
@@ -164,19 +164,19 @@ def main(argv: list[str] | None = None) -> int:
             "ground-truth depth (a missing estimate is a miss); accuracy: of those with an "
             f"estimate; a candidate must be {MIN_ACCURACY:.0%} accurate to be chosen.",
             "",
-            f"Machine: {bf.machine_info()}.",
+            f"Machine: {bh.machine_info()}.",
             "",
             f"The shipped defaults are the candidate chosen on {TUNED_ON}: {label(cands[i_ship])}.",
             "",
-            bf.md_table(fig_header, figures),
+            bh.md_table(fig_header, figures),
             "",
             "Every candidate:",
             "",
-            bf.md_table(grid_header, grid),
+            bh.md_table(grid_header, grid),
             "",
         ]
     )
-    bf.write_markdown(args.out, section, SECTION_TITLE)
+    bh.write_section(args.out, section, SECTION_TITLE)
     return 0
 
 

@@ -36,7 +36,7 @@ from mvs_cli.eval import stereo as stereo_eval
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_depth as bd  # noqa: E402  (SGBM and the dataset's path)
-import bench_features as bf  # noqa: E402  (tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("cv_stereo")
 SECTION_TITLE = "## Two-view settings, cross-validated"
@@ -73,7 +73,7 @@ def folds(names: list[str]) -> dict[str, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenes", help="comma-separated Middlebury scenes (default: all 15)")
-    p.add_argument("--out", type=Path, default=bf.REPO_ROOT / "BENCHMARKS.md")
+    p.add_argument("--out", type=Path, default=bh.BENCHMARKS_MD)
     p.add_argument("--keep", type=Path, help="keep the workspaces in this folder")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     cands = candidates()
     bad = np.zeros((len(cands), len(scenes)))  # bad-2.0 (all pixels) per candidate and pair
     try:
-        with bf.quiet_colmap(work / "logs"):
+        with bh.quiet_colmap(work / "logs"):
             sgbm = {s.name: bd.sgbm(s)[0] for s in scenes}
             for i, c in enumerate(cands):
                 for j, scene in enumerate(scenes):
@@ -149,9 +149,9 @@ def main(argv: list[str] | None = None) -> int:
          f"{bad[shipped].mean() / ref.mean():.2f}"],
         ["SGBM", f"{ref.mean():.3f}", "1.00"],
     ]  # fmt: skip
-    print(bf.text_table(header, rows))
-    print(bf.text_table(per_pair_header, per_pair))
-    print(bf.text_table(["scores", "mean bad-2.0", "x SGBM"], summary))
+    print(bh.text_table(header, rows))
+    print(bh.text_table(per_pair_header, per_pair))
+    print(bh.text_table(["scores", "mean bad-2.0", "x SGBM"], summary))
     section = "\n".join(
         [
             SECTION_TITLE,
@@ -161,24 +161,24 @@ def main(argv: list[str] | None = None) -> int:
             f"name, {len(split['A'])} pairs; fold B: the other {len(split['B'])}); see the "
             "script for the protocol. bad-2.0 over all pixels, missing counted bad.",
             "",
-            f"Machine: {bf.machine_info()}.",
+            f"Machine: {bh.machine_info()}.",
             "",
             f"Chosen on fold B, scored on A: {label(cands[chosen['A']])}. Chosen on fold A, "
             f"scored on B: {label(cands[chosen['B']])}.",
             "",
-            bf.md_table(["scores", "mean bad-2.0", "x SGBM"], summary),
+            bh.md_table(["scores", "mean bad-2.0", "x SGBM"], summary),
             "",
             f"Pairs worse than SGBM with held-out settings: {', '.join(worse) or 'none'}.",
             "",
-            bf.md_table(per_pair_header, per_pair),
+            bh.md_table(per_pair_header, per_pair),
             "",
             "Every candidate:",
             "",
-            bf.md_table(header, rows),
+            bh.md_table(header, rows),
             "",
         ]
     )
-    bf.write_markdown(args.out, section, SECTION_TITLE)
+    bh.write_section(args.out, section, SECTION_TITLE)
     return 0
 
 
