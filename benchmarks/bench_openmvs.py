@@ -49,7 +49,6 @@ import dataclasses
 import logging
 import os
 import re
-import resource
 import shutil
 import struct
 import subprocess
@@ -77,10 +76,8 @@ import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tab
 log = logging.getLogger("bench_openmvs")
 
 SECTION_TITLE = "## Depth maps beside OpenMVS"
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DATASETS = REPO_ROOT.parent / "shared" / "datasets"
-FOUNTAIN = DATASETS / "strecha_fountain-P11"
-OPENMVS_BIN = REPO_ROOT.parent / "shared" / "tools" / "openmvs" / "bin"
+FOUNTAIN = bh.dataset("strecha_fountain-P11")
+OPENMVS_BIN = bh.TOOLS_ROOT / "openmvs" / "bin"
 TOOLS = ("InterfaceCOLMAP", "DensifyPointCloud")
 TIME_RATIO_TARGET = 0.6
 TOLERANCE = "1%"  # the key of mvs_cli.eval.depth's 1 % tolerance
@@ -205,19 +202,6 @@ def read_dmap(path: Path) -> Dmap:
 # ---- the two sides ---------------------------------------------------------------------------
 
 
-def cpu_s() -> float:
-    """User + system seconds of this process and its waited-for children."""
-    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
-
-
-def machine_busy_s() -> float:
-    """Busy CPU seconds of the whole machine since boot (``/proc/stat``)."""
-    with open("/proc/stat") as f:
-        v = [int(x) for x in f.readline().split()[1:]]
-    return (v[0] + v[1] + v[2] + v[5] + v[6] + v[7]) / os.sysconf("SC_CLK_TCK")
-
-
 @dataclass
 class Timed:
     wall_s: float
@@ -227,12 +211,12 @@ class Timed:
 
 class Clock:
     def __enter__(self) -> Clock:
-        self.t, self.c, self.m = time.perf_counter(), cpu_s(), machine_busy_s()
+        self.t, self.c, self.m = time.perf_counter(), bh.cpu_s(), bh.machine_busy_s()
         return self
 
     def __exit__(self, *exc) -> None:
-        wall, cpu = time.perf_counter() - self.t, cpu_s() - self.c
-        self.timed = Timed(wall, cpu, max(0.0, machine_busy_s() - self.m - cpu))
+        wall, cpu = time.perf_counter() - self.t, bh.cpu_s() - self.c
+        self.timed = Timed(wall, cpu, max(0.0, bh.machine_busy_s() - self.m - cpu))
 
 
 @dataclass
@@ -311,15 +295,12 @@ _WARM: list[bool] = []
 
 def run_ours(ws: Workspace, cfg, names: list[str], gt_dir: Path | None) -> Side:
     if not _WARM:  # numba's kernels compiled (a fresh checkout) or loaded, untimed, once
-        t0 = time.perf_counter()
-        depth.run(ws, cfg.depth, force=True, names=names[:WARM_UP_VIEWS])
-        log.info("warm-up (%d views, untimed): %.1f s", WARM_UP_VIEWS, time.perf_counter() - t0)
+        warm = bh.timed(lambda: depth.run(ws, cfg.depth, force=True, names=names[:WARM_UP_VIEWS]))
+        log.info("warm-up (%d views, untimed): %.1f s", WARM_UP_VIEWS, warm.median)
         _WARM.append(True)
     with Clock() as clock:
         depth.run(ws, cfg.depth, force=True)
-    t0 = time.perf_counter()
-    fuse.run(ws, cfg.fuse, force=True)
-    fuse_s = time.perf_counter() - t0
+    fuse_s = bh.timed(lambda: fuse.run(ws, cfg.fuse, force=True)).median
     files = ws.depth_maps()
     depths = {n: ws.load_depth_map(n, maps=()).depth for n in names if n in files}
     coverage = {n: float((depths[n] > 0).mean()) if n in depths else 0.0 for n in names}
@@ -437,13 +418,13 @@ def code_version() -> str:
     held uncommitted changes (untracked files aside)."""
     try:
         head = subprocess.run(
-            ["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"],
+            ["git", "-C", str(bh.REPO_ROOT), "rev-parse", "--short", "HEAD"],
             capture_output=True,
             text=True,
             check=True,
         ).stdout.strip()
         status = subprocess.run(
-            ["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--", "mvs_cli", "configs"],
+            ["git", "-C", str(bh.REPO_ROOT), "status", "--porcelain", "--", "mvs_cli", "configs"],
             capture_output=True,
             text=True,
             check=True,
@@ -456,10 +437,6 @@ def code_version() -> str:
 
 
 # ---- tables ----------------------------------------------------------------------------------
-
-
-def _f(x: float | None, digits: int = 3) -> str:
-    return "–" if x is None else f"{x:.{digits}f}"
 
 
 def _mean(scores: list[DepthScore] | None, what: str) -> float | None:
@@ -496,15 +473,15 @@ def main_rows(results: Sequence[Result]) -> list[list[str]]:
                 r.dataset,
                 str(r.views),
                 r.size,
-                _f(o_pv, 1),
-                _f(t_pv, 1),
-                _f(o_pv / t_pv, 2),
-                _f(o.mean_coverage()),
-                _f(t.mean_coverage()),
-                _f(_mean(o.scores, "accuracy")),
-                _f(_mean(t.scores, "accuracy")),
-                _f(_mean(o.scores, "within")),
-                _f(_mean(t.scores, "within")),
+                bh.num(o_pv, 1),
+                bh.num(t_pv, 1),
+                bh.num(o_pv / t_pv, 2),
+                bh.num(o.mean_coverage()),
+                bh.num(t.mean_coverage()),
+                bh.num(_mean(o.scores, "accuracy")),
+                bh.num(_mean(t.scores, "accuracy")),
+                bh.num(_mean(o.scores, "within")),
+                bh.num(_mean(t.scores, "within")),
                 str(o.points),
                 str(t.points),
             ]
@@ -536,13 +513,13 @@ def time_rows(results: Sequence[Result]) -> list[list[str]]:
     return [
         [
             r.dataset,
-            _f(r.ours.depth.wall_s, 1),
-            _f(r.ours.depth.cpu_s, 0),
-            _f(r.ours.fusion_s, 1),
-            _f(r.openmvs.depth_maps_s, 1),
-            _f(r.openmvs.fusion_s, 1),
-            _f(r.openmvs.depth.wall_s, 1),
-            _f(r.openmvs.depth.cpu_s, 0),
+            bh.num(r.ours.depth.wall_s, 1),
+            bh.num(r.ours.depth.cpu_s, 0),
+            bh.num(r.ours.fusion_s, 1),
+            bh.num(r.openmvs.depth_maps_s, 1),
+            bh.num(r.openmvs.fusion_s, 1),
+            bh.num(r.openmvs.depth.wall_s, 1),
+            bh.num(r.openmvs.depth.cpu_s, 0),
             f"{r.ours.depth.others_cpu_s:.0f} / {r.openmvs.depth.others_cpu_s:.0f}",
             _spread(r.ours.coverage),
             _spread(r.openmvs.coverage),
@@ -626,46 +603,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         ]
         bh.write_section(args.out, "\n".join(sections), SECTION_TITLE)
         return 0
-    work = args.keep or Path(tempfile.mkdtemp(prefix="bench_openmvs."))
-    work.mkdir(parents=True, exist_ok=True)
     results: list[Result] = []
     skipped = []
-    try:
-        with bh.quiet_colmap(work / "logs"):
-            if "sample" in parts:
-                scene = write_scene(DEFAULT_SCENE, work / "sample_scene")
-                results.append(
-                    bench_dataset(
-                        DEFAULT_SCENE,
-                        scene.out_dir / "images",
-                        scene.out_dir / "gt" / "sparse",
-                        scene.out_dir / "gt" / "depth",
-                        work,
-                        args,
-                    )
+    with bh.work_folder(args.keep, "bench_openmvs.") as work, bh.quiet_colmap(work / "logs"):
+        if "sample" in parts:
+            scene = write_scene(DEFAULT_SCENE, work / "sample_scene")
+            results.append(
+                bench_dataset(
+                    DEFAULT_SCENE,
+                    scene.out_dir / "images",
+                    scene.out_dir / "gt" / "sparse",
+                    scene.out_dir / "gt" / "depth",
+                    work,
+                    args,
                 )
-            if "fountain" in parts and FOUNTAIN.is_dir():
-                results.append(
-                    bench_dataset(
-                        "fountain-P11",
-                        FOUNTAIN / "images",
-                        FOUNTAIN / "gt_colmap",
-                        None,
-                        work,
-                        args,
-                    )
+            )
+        if "fountain" in parts and FOUNTAIN.is_dir():
+            results.append(
+                bench_dataset(
+                    "fountain-P11",
+                    FOUNTAIN / "images",
+                    FOUNTAIN / "gt_colmap",
+                    None,
+                    work,
+                    args,
                 )
-            elif "fountain" in parts:
-                log.warning("skipping fountain: %s is absent", FOUNTAIN)
-                skipped.append(f"fountain-P11 skipped: {FOUNTAIN} is absent.")
-    finally:
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
+            )
+        elif "fountain" in parts:
+            log.warning("skipping fountain: %s is absent", FOUNTAIN)
+            skipped.append(f"fountain-P11 skipped: {FOUNTAIN} is absent.")
     minutes = (time.perf_counter() - t_start) / 60
     sections += [
         f"Machine: {bh.machine_info()}; load average {load_start:.1f} at the start, "
         f"{os.getloadavg()[0]:.1f} at the end; {code_version()}; OpenMVS: "
-        f"`{os.path.relpath(args.openmvs_bin, REPO_ROOT)}`. "
+        f"`{os.path.relpath(args.openmvs_bin, bh.REPO_ROOT)}`. "
         f"Total benchmark time {minutes:.1f} min.",
         "",
         *[s + "\n" for s in skipped],
@@ -710,9 +681,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             ]
         if notes:
             sections += ["Notes: " + "; ".join(notes) + ".", ""]
-    vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in verdicts(results)]
-    print(bh.text_table(["target", "measured", "verdict"], vt))
-    sections += ["Targets:", "", bh.md_table(["target", "measured", "verdict"], vt), ""]
+    vt = bh.target_rows(verdicts(results))
+    print(bh.text_table(bh.TARGET_HEADER, vt))
+    sections += bh.targets_block(vt)
     bh.write_section(args.out, "\n".join(sections), SECTION_TITLE)
     log.info("total %.1f min", minutes)
     return 0 if all(r[2] == "PASS" for r in vt) else 1

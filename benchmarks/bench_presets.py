@@ -47,11 +47,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import shutil
-import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -65,12 +62,10 @@ log = logging.getLogger("bench_presets")
 
 SECTION_TITLE = "## Presets (fast, default, high)"
 BEFORE_SECTION = "## Report and reruns"  # where a new section goes
-REPO_ROOT = Path(__file__).resolve().parent.parent
-FOUNTAIN = REPO_ROOT.parent / "shared" / "datasets" / "strecha_fountain-P11"
+FOUNTAIN = bh.dataset("strecha_fountain-P11")
 IMAGES = FOUNTAIN / "images"
 GT = FOUNTAIN / "gt_colmap"
-MVS = Path(sys.executable).with_name("mvs")
-STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")
+STAGES = bh.STAGES
 HIGH_MAX_RATIO = 4.0
 
 
@@ -103,13 +98,6 @@ class Result:
         return self.counts.get(stage, {}).get(key)
 
 
-def run_mvs(args: list[str], log_file: Path) -> tuple[int, str]:
-    """``mvs ARGS``: (exit status, stdout); stderr goes to ``log_file``."""
-    with log_file.open("a") as err:
-        r = subprocess.run([str(MVS), *args], stdout=subprocess.PIPE, stderr=err, text=True)
-    return r.returncode, r.stdout
-
-
 def last_error(log_file: Path) -> str:
     """The last line of ``log_file`` that reads like an error (else its last line)."""
     lines = [ln.strip() for ln in log_file.read_text(errors="replace").splitlines() if ln.strip()]
@@ -121,10 +109,10 @@ def last_error(log_file: Path) -> str:
 
 def read_info(ws: Path, res: Result, log_file: Path) -> None:
     """Per stage seconds, peak memory and key counts from ``mvs info WS --json``."""
-    rc, out = run_mvs(["info", str(ws), "--json"], log_file)
-    if rc != 0:
+    r = bh.run_mvs(["info", ws, "--json"], log_file)  # stderr into the log
+    if r.returncode != 0:
         return
-    for st in json.loads(out)["stages"]:
+    for st in json.loads(r.stdout)["stages"]:
         if st.get("state") != "done" or "wall_time_s" not in st:
             continue
         res.stage_s[st["stage"]] = float(st["wall_time_s"])
@@ -157,13 +145,12 @@ def bench_preset(preset: str, work: Path) -> Result:
     shutil.rmtree(ws, ignore_errors=True)  # a fresh workspace, also with --keep
     res = Result(preset)
     log.info("%s: mvs run (log: %s)", preset, log_file)
-    args = ["run", str(IMAGES), str(ws), "--preset", preset, "--no-report", "--json"]
-    rc, out = run_mvs(args, log_file)
-    if rc != 0:
-        res.error = f"mvs run exited {rc}: {last_error(log_file)}"
+    run = bh.run_mvs(["run", IMAGES, ws, "--preset", preset, "--no-report", "--json"], log_file)
+    if run.returncode != 0:
+        res.error = f"mvs run exited {run.returncode}: {last_error(log_file)}"
         log.warning("%s: %s", preset, res.error)
     else:
-        res.total_s = float(json.loads(out)["total_s"])
+        res.total_s = float(json.loads(run.stdout)["total_s"])
     if (ws / "workspace.json").is_file():
         read_info(ws, res, log_file)
     if "sfm" in res.stage_s:
@@ -171,22 +158,14 @@ def bench_preset(preset: str, work: Path) -> Result:
     log.info(
         "%s: total %s s, peak %s MB, rotation median %s deg",
         preset,
-        _f(res.total_s, 1),
-        _f(res.peak_mb, 0),
-        _f(res.rot_median_deg),
+        bh.num(res.total_s, 1),
+        bh.num(res.peak_mb, 0),
+        bh.num(res.rot_median_deg),
     )
     return res
 
 
 # ---- tables ---------------------------------------------------------------------------------
-
-
-def _f(x: float | None, digits: int = 3) -> str:
-    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
-
-
-def _ratio(a: float | None, b: float | None) -> str:
-    return "–" if a is None or not b else f"{a / b:.2f}"
 
 
 def _name(r: Result) -> str:
@@ -198,9 +177,9 @@ def time_table(results: Sequence[Result], ref: Result | None) -> tuple[list[str]
     rows = [
         [
             _name(r),
-            *(_f(r.stage_s.get(s), 1) for s in STAGES),
-            _f(r.total_s, 1),
-            _ratio(r.total_s, ref.total_s if ref else None),
+            *(bh.num(r.stage_s.get(s), 1) for s in STAGES),
+            bh.num(r.total_s, 1),
+            bh.ratio(r.total_s, ref.total_s if ref else None),
         ]
         for r in results
     ]
@@ -212,9 +191,9 @@ def memory_table(results: Sequence[Result], ref: Result | None) -> tuple[list[st
     rows = [
         [
             r.preset,
-            *(_f(r.stage_mb.get(s), 0) for s in STAGES),
-            _f(r.peak_mb, 0),
-            _ratio(r.peak_mb, ref.peak_mb if ref else None),
+            *(bh.num(r.stage_mb.get(s), 0) for s in STAGES),
+            bh.num(r.peak_mb, 0),
+            bh.ratio(r.peak_mb, ref.peak_mb if ref else None),
         ]
         for r in results
     ]
@@ -240,16 +219,16 @@ def quality_table(results: Sequence[Result]) -> tuple[list[str], list[list]]:
         v = r.count(stage, key)
         if v is None:
             return "–"
-        return _f(float(v), digits) if digits is not None else str(v)
+        return bh.num(float(v), digits) if digits is not None else str(v)
 
     rows = [
         [
             r.preset,
             c(r, "features", "keypoints_mean", 0),
             "–" if r.registered is None else f"{r.registered} / {c(r, 'sfm', 'images')}",
-            _f(r.rot_median_deg),
-            _f(r.rot_max_deg),
-            _f(r.pos_median_rel, 4),
+            bh.num(r.rot_median_deg),
+            bh.num(r.rot_max_deg),
+            bh.num(r.pos_median_rel, 4),
             c(r, "undistort", "max_width_px"),
             c(r, "depth", "mean_valid_fraction", 3),
             c(r, "fuse", "points"),
@@ -268,13 +247,16 @@ def verdicts(by: dict[str, Result]) -> list[tuple[str, str, bool]]:
     def need(*names: str) -> bool:
         return all(n in by for n in names)
 
+    def versus(a: float | None, b: float | None) -> str:
+        return f"{bh.num(a, 1)} vs {bh.num(b, 1)} s (x{bh.ratio(a, b)})"
+
     if need("fast", "default"):
         f = by["fast"]
         ok = f.total_s is not None and d.total_s is not None and f.total_s < d.total_s
         out.append(
             (
                 "fast: total time < default's",
-                f"{_f(f.total_s, 1)} vs {_f(d.total_s, 1)} s (x{_ratio(f.total_s, d.total_s)})",
+                versus(f.total_s, d.total_s),
                 ok,
             )
         )
@@ -288,7 +270,7 @@ def verdicts(by: dict[str, Result]) -> list[tuple[str, str, bool]]:
         out.append(
             (
                 f"high: total time < {HIGH_MAX_RATIO:g} x default's",
-                f"{_f(h.total_s, 1)} vs {_f(d.total_s, 1)} s (x{_ratio(h.total_s, d.total_s)})",
+                versus(h.total_s, d.total_s),
                 ok,
             )
         )
@@ -297,25 +279,11 @@ def verdicts(by: dict[str, Result]) -> list[tuple[str, str, bool]]:
         out.append(
             (
                 "high: relative rotation median <= default's",
-                f"{_f(hr)} vs {_f(dr)} deg",
+                f"{bh.num(hr)} vs {bh.num(dr)} deg",
                 ok,
             )
         )
     return out
-
-
-def write_section(path: Path, section: str) -> None:
-    """``section`` into ``path``: replacing the old one, else before :data:`BEFORE_SECTION`
-    (else at the end)."""
-    text = path.read_text() if path.is_file() else ""
-    lines = text.splitlines(keepends=True)
-    titles = [ln.rstrip() for ln in lines]
-    if SECTION_TITLE not in titles and BEFORE_SECTION in titles:
-        i = titles.index(BEFORE_SECTION)
-        path.write_text("".join(lines[:i]) + section.rstrip("\n") + "\n\n" + "".join(lines[i:]))
-        log.info("wrote section %r to %s", SECTION_TITLE, path)
-    else:
-        bh.write_section(path, section, SECTION_TITLE)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -328,20 +296,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{FOUNTAIN} (images/, gt_colmap/) not found: nothing to measure", file=sys.stderr)
         return 1
     log.info("machine: %s", bh.machine_info())
-    work = args.keep or Path(tempfile.mkdtemp(prefix="bench_presets."))
-    work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = []
-    try:
+    with bh.work_folder(args.keep, "bench_presets.") as work:
         for name in presets:
             try:
                 results.append(bench_preset(name, work))
             except Exception as e:  # a bug rather than the preset's failure: keep going
                 log.exception("%s raised", name)
                 results.append(Result(name, error=f"{type(e).__name__}: {e}"))
-    finally:
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
     minutes = (time.perf_counter() - t0) / 60
     by = {r.preset: r for r in results}
     ref = by.get("default")
@@ -352,13 +315,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("Poses against gt_colmap, and dense results", quality_table(results)),
     ]
     vs = verdicts(by)
-    vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in vs]
+    vt = bh.target_rows(vs)
     for title, (header, rows) in tables:
         print(f"\n{title}:\n{bh.text_table(header, rows)}")
     if vt:
-        print("\n" + bh.text_table(["target", "measured", "verdict"], vt))
+        print("\n" + bh.text_table(bh.TARGET_HEADER, vt))
     for name, value, ok in vs:
-        print(f"{'PASS' if ok else 'FAIL'}: {name}: {value}")
+        print(f"{bh.verdict(ok)}: {name}: {value}")
     command = " ".join(["python benchmarks/bench_presets.py", *(argv or sys.argv[1:])])
     sections = [
         SECTION_TITLE,
@@ -384,8 +347,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
     ]
     if vt:
-        sections += ["Targets:", "", bh.md_table(["target", "measured", "verdict"], vt), ""]
-    write_section(args.out, "\n".join(sections))
+        sections += bh.targets_block(vt)
+    bh.write_section(args.out, "\n".join(sections), SECTION_TITLE, before=BEFORE_SECTION)
     none_failed = all(r.error is None for r in results)
     return 0 if none_failed and all(ok for _, _, ok in vs) else 1
 

@@ -47,7 +47,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -65,7 +64,6 @@ PAGE_MAX_MB = 20.0
 RERUN_MAX_RATIO = 0.05
 KILL_FRACTION = 1 / 3
 POLL_S = 0.1
-MVS = Path(sys.executable).with_name("mvs")
 
 
 def log(msg: str) -> None:
@@ -83,15 +81,12 @@ def make_scene(out_dir: Path) -> tuple[Path, float, bool]:
     return out_dir / "images", s.wall_time_s, s.reused
 
 
-def mvs(args: list[str], log_file: Path) -> tuple[subprocess.CompletedProcess, float]:
+def mvs(args: list[str], log_file: Path) -> tuple[bh.CommandRun, float]:
     """``mvs ARGS`` as a subprocess: (result, wall seconds); stderr goes to ``log_file``."""
-    t0 = time.perf_counter()
-    with log_file.open("a") as err:
-        r = subprocess.run([str(MVS), *args], stdout=subprocess.PIPE, stderr=err, text=True)
-    wall = time.perf_counter() - t0
+    r = bh.run_mvs(args, log_file)
     if r.returncode != 0:
         raise SystemExit(f"mvs {' '.join(args)} failed ({r.returncode}); see {log_file}")
-    return r, wall
+    return r, r.wall_s
 
 
 def run_cmd(images: Path, ws: Path) -> list[str]:
@@ -146,7 +141,7 @@ def kill_during_depth(images: Path, ws: Path, views: int, log_file: Path) -> dic
     want = math.ceil(views * KILL_FRACTION)
     with log_file.open("a") as err:
         proc = subprocess.Popen(
-            [str(MVS), *run_cmd(images, ws)],
+            [str(bh.MVS), *run_cmd(images, ws)],
             stdout=subprocess.DEVNULL,
             stderr=err,
             start_new_session=True,
@@ -194,29 +189,22 @@ def info_states(ws: Path, log_file: Path) -> dict[str, str]:
     return {s["stage"]: s["state"] for s in json.loads(r.stdout)["stages"]}
 
 
-def verdict(ok: bool) -> str:
-    return "PASS" if ok else "FAIL"
-
-
 def mb(n: float) -> str:
     return f"{n / 1e6:.2f}"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=bh.BENCHMARKS_MD)
-    ap.add_argument("--keep", type=Path, help="keep the scene and workspaces in this folder")
+    bh.add_common_arguments(ap, keep_help="keep the scene and workspaces in this folder")
     args = ap.parse_args()
     t_start = time.perf_counter()
-    root = args.keep or Path(tempfile.mkdtemp(prefix="bench-report-"))
-    root.mkdir(parents=True, exist_ok=True)
-    ws1, ws2 = root / "ws", root / "ws_killed"
-    for ws in (ws1, ws2):
-        shutil.rmtree(ws, ignore_errors=True)
-    logs = root / "logs"
-    logs.mkdir(exist_ok=True)
-    log(f"machine: {bh.machine_info()}; work in {root}")
-    try:
+    with bh.work_folder(args.keep, "bench-report-") as root:
+        ws1, ws2 = root / "ws", root / "ws_killed"
+        for ws in (ws1, ws2):
+            shutil.rmtree(ws, ignore_errors=True)
+        logs = root / "logs"
+        logs.mkdir(exist_ok=True)
+        log(f"machine: {bh.machine_info()}; work in {root}")
         images, scene_s, reused = make_scene(root / "scene")
         log(f"scene: {NUM_VIEWS} views in {images} ({'reused' if reused else f'{scene_s:.0f} s'})")
 
@@ -262,9 +250,6 @@ def main() -> int:
             f"resumed {resume_s:.1f} s: computed {computed}, filtered {filtered}, "
             f"{maps} maps of {views2}, mesh {mesh_ok}, stages that ran {resumed_ran}, {states2}"
         )
-    finally:
-        if args.keep is None:
-            shutil.rmtree(root, ignore_errors=True)
     total_min = (time.perf_counter() - t_start) / 60
 
     # ---- verdicts
@@ -286,13 +271,13 @@ def main() -> int:
         [
             f"page < {PAGE_MAX_MB:.0f} MB",
             f"{page_mb:.2f} MB ({page_mb / PAGE_MAX_MB:.2f} of the limit)",
-            verdict(page_ok),
+            bh.verdict(page_ok),
         ],
         [
             f"rerun, nothing changed, < {RERUN_MAX_RATIO:.0%} of the first run",
             f"{rerun_s:.2f} / {first_s:.1f} s = {ratio:.2%} ({len(rerun_ran)} stages ran; "
             f"`mvs info`: {'all done' if all_done1 else states1})",
-            verdict(rerun_ok),
+            bh.verdict(rerun_ok),
         ],
         [
             "killed in depth, rerun: computes exactly the unfinished views; every map, "
@@ -301,7 +286,7 @@ def main() -> int:
             f"{'' if computed == expected else f' (expected {expected})'}; {maps}/{views2} "
             f"maps, mesh {'yes' if mesh_ok else 'no'}, `mvs info`: "
             f"{'all done' if all_done2 else 'not done: ' + ', '.join(not_done2)}",
-            verdict(resume_ok),
+            bh.verdict(resume_ok),
         ],
     ]
 

@@ -11,7 +11,8 @@ against the number of views.
    and ``wall_time_s`` are read from ``WS/workspace.json`` (``stages.<name>``); a stage that
    fails is named in the table with its error, and the benchmark goes on. The resident set of
    a process that has only imported the libraries (``mvs_cli.cli``, pycolmap, OpenCV, numba;
-   then open3d) is measured too, in a fresh process, as the floor under every figure. The
+   then open3d) is measured too, in a fresh process, as the floor under every figure (the peak
+   while importing them, ``mvs_cli.memory.peak_memory``). The
    stages of ``mvs run`` share one process, so fuse and mesh are also rerun alone, each in a
    fresh process (``mvs fuse WS --force``, then ``mvs mesh WS --force``).
 2. Scaling of the depth stage: on the workspace of the largest sample size (features..undistort
@@ -39,11 +40,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import shutil
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -58,8 +56,8 @@ SCENE = "still_life"
 PRESET = "fast"
 EXTRA = ["--undistort-max-image-size-px", "480"]  # depth maps at 480x360 (see the docstring)
 SIZES = (5, 10, 20)
-LUND = bh.REPO_ROOT.parent / "shared" / "datasets" / "opensfm_lund" / "images"
-STAGES = ("features", "match", "sfm", "undistort", "depth", "fuse", "mesh")
+LUND = bh.dataset("opensfm_lund/images")
+STAGES = bh.STAGES
 RUNS = (  # label, options of `mvs depth WS --force`
     ("local pool, 1 worker", ["--num-workers", "1"]),
     ("local pool, 2 workers", ["--num-workers", "2"]),
@@ -69,18 +67,15 @@ RUNS = (  # label, options of `mvs depth WS --force`
 MAPS = ("depth", "normal", "confidence")
 OWN_PROCESS = ("fuse", "mesh")  # stages rerun in a fresh process (nothing runs after them)
 GROWTH_MIN_MB = 25.0  # a stage "grows" when 5 -> largest size adds more than this and 10 %
-MVS = Path(sys.executable).with_name("mvs")
 
 BASELINE_CHILD = r"""
 import json
-def rss():
-    for line in open("/proc/self/status"):
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-import mvs_cli.cli, pycolmap, cv2, numba, numpy
-a = rss()
-import open3d
-print(json.dumps({"libs": a, "with_open3d": rss()}))
+from mvs_cli.memory import peak_memory
+with peak_memory() as libs:
+    import mvs_cli.cli, pycolmap, cv2, numba, numpy
+with peak_memory() as with_open3d:
+    import open3d
+print(json.dumps({"libs": libs.peak_mb, "with_open3d": with_open3d.peak_mb}))
 """
 
 
@@ -88,29 +83,17 @@ def log(msg: str) -> None:
     print(f"{time.strftime('%H:%M:%S')} bench_scaling: {msg}", flush=True)
 
 
-def busy_cpu_s() -> float:
-    """CPU seconds spent by every process of the machine since boot (``/proc/stat``)."""
-    with open("/proc/stat") as f:
-        v = [int(x) for x in f.readline().split()[1:]]
-    return (v[0] + v[1] + v[2] + v[5] + v[6] + v[7]) / os.sysconf("SC_CLK_TCK")
-
-
-def children_cpu_s() -> float:
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return ru.ru_utime + ru.ru_stime
-
-
 def mvs(args: list[str], log_file: Path) -> dict[str, Any]:
     """``mvs ARGS`` as a subprocess, its output into ``log_file``: exit status ``rc``, wall
     seconds, its CPU seconds (its worker processes included) and the CPU seconds the other
     processes of the machine spent meanwhile (``others_cpu_s``: the contention)."""
-    busy0, ours0, t0 = busy_cpu_s(), children_cpu_s(), time.perf_counter()
-    with log_file.open("w") as out:
-        r = subprocess.run([str(MVS), *args], stdout=out, stderr=subprocess.STDOUT, text=True)
-    wall = time.perf_counter() - t0
-    ours = children_cpu_s() - ours0
-    others = max(0.0, busy_cpu_s() - busy0 - ours)
-    return {"rc": r.returncode, "wall_s": wall, "cpu_s": ours, "others_cpu_s": others}
+    r = bh.run_mvs(args, log_file, capture=False, append=False)
+    return {
+        "rc": r.returncode,
+        "wall_s": r.wall_s,
+        "cpu_s": r.cpu_s,
+        "others_cpu_s": r.others_cpu_s,
+    }
 
 
 def last_error(log_file: Path) -> str:
@@ -155,9 +138,9 @@ def first_views(images: Path, n: int, folder: Path) -> Path:
 
 
 def baseline_mb() -> dict[str, float]:
-    r = subprocess.run(
-        [sys.executable, "-c", BASELINE_CHILD], capture_output=True, text=True, check=True
-    )
+    r = bh.run_command([sys.executable, "-c", BASELINE_CHILD])
+    if r.returncode != 0:
+        raise SystemExit(f"the baseline process failed ({r.returncode})")
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
@@ -318,8 +301,7 @@ def scaling_runs(ws: Path, log_dir: Path, repeats: int) -> list[dict[str, Any]]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=bh.BENCHMARKS_MD)
-    ap.add_argument("--keep", type=Path, help="keep the scene and workspaces in this folder")
+    bh.add_common_arguments(ap, keep_help="keep the scene and workspaces in this folder")
     ap.add_argument(
         "--sizes",
         default=",".join(map(str, SIZES)),
@@ -334,12 +316,10 @@ def main() -> int:
     sizes = sorted({int(s) for s in args.sizes.split(",") if s.strip()})
     t_start = time.perf_counter()
     load_start = os.getloadavg()
-    root = args.keep or Path(tempfile.mkdtemp(prefix="bench-scaling-"))
-    root.mkdir(parents=True, exist_ok=True)
-    logs = root / "logs"
-    logs.mkdir(exist_ok=True)
-    log(f"machine: {bh.machine_info()}; load {load_start}; work in {root}")
-    try:
+    with bh.work_folder(args.keep, "bench-scaling-") as root:
+        logs = root / "logs"
+        logs.mkdir(exist_ok=True)
+        log(f"machine: {bh.machine_info()}; load {load_start}; work in {root}")
         base = baseline_mb()
         log(f"baseline resident set: {base}")
         images, scene_note = make_scene(root / "scene", logs)
@@ -372,9 +352,6 @@ def main() -> int:
             scaling = scaling_runs(scaling_ws, logs, max(1, args.repeats))
         scaling_views = results[-1]["images"]
         und = results[-1]["stages"].get("undistort", {}).get("counts", {})
-    finally:
-        if args.keep is None:
-            shutil.rmtree(root, ignore_errors=True)
     total_min = (time.perf_counter() - t_start) / 60
     load_end = os.getloadavg()
 

@@ -45,9 +45,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -69,8 +67,7 @@ log = logging.getLogger("bench_stereo")
 
 SECTION_TITLE = "## Two-view stereo (mvs stereo)"
 NEXT_SECTION = "## Fusion and meshing"  # a new section goes before it
-REPO_ROOT = Path(__file__).resolve().parent.parent
-STEREO = REPO_ROOT.parent / "shared" / "datasets" / "middlebury_stereo_2014_trainingQ"
+STEREO = bh.dataset("middlebury_stereo_2014_trainingQ")
 
 # label -> the options of ``mvs stereo``
 METHODS: dict[str, StereoOptions] = {
@@ -108,9 +105,8 @@ def _truth(scene: Path) -> tuple[np.ndarray, np.ndarray]:
 def run_method(scene: Path, opts: StereoOptions, out: Path, cfg) -> tuple[np.ndarray, float]:
     """``mvs stereo`` on the pair: (its left disparity as written, NaN unknown; run()'s wall
     seconds)."""
-    t0 = time.perf_counter()
-    run(scene / "im0.png", scene / "im1.png", out, opts, cfg.depth, calib_path=scene / "calib.txt")
-    seconds = time.perf_counter() - t0
+    left, right, calib = scene / "im0.png", scene / "im1.png", scene / "calib.txt"
+    seconds = bh.timed(lambda: run(left, right, out, opts, cfg.depth, calib_path=calib)).median
     disp = read_pfm(out / "disparity.pfm")
     return np.where(np.isfinite(disp), disp, np.nan), seconds
 
@@ -155,10 +151,6 @@ def _mean(rows: Sequence[PairRow], key: str, what: str) -> float:
     return float(np.mean([getattr(r.scores[key], what) for r in rows])) if rows else float("nan")
 
 
-def _f(x: float, digits: int = 3) -> str:
-    return "–" if not np.isfinite(x) else f"{x:.{digits}f}"
-
-
 def _no_worse(pm: float, ev: float) -> bool:
     return round(pm, 3) <= round(ev, 3)
 
@@ -177,7 +169,7 @@ def main_table(rows: Sequence[PairRow]) -> tuple[list[str], list[list[str]]]:
                 sec = f"{s:.1f} ({np.mean([r.eval_depth_s for r in group]):.1f})"
             else:
                 sec = f"{s:.1f}" if label == "patchmatch" else f"{s:.2f}"
-            cells += [_f(a), sec]
+            cells += [bh.num(a), sec]
         if per_pair is not None:
             pm, ev = per_pair.scores["patchmatch"].all, per_pair.scores[EVAL].all
             cells.append("yes" if _no_worse(pm, ev) else "no")
@@ -201,41 +193,19 @@ def nonocc_table(rows: Sequence[PairRow]) -> tuple[list[str], list[list[str]]]:
     table = [
         [
             label,
-            _f(_mean(a, label, "nonocc")),
-            _f(_mean(b, label, "nonocc")),
-            _f(_mean(rows, label, "nonocc")),
+            bh.num(_mean(a, label, "nonocc")),
+            bh.num(_mean(b, label, "nonocc")),
+            bh.num(_mean(rows, label, "nonocc")),
         ]
         for label in ALL
     ]
     return header, table
 
 
-def write_section(path: Path, section: str) -> None:
-    """Replace the section if it is there, else insert it before ``NEXT_SECTION`` (or append)."""
-    old = path.read_text() if path.is_file() else ""
-    lines = old.splitlines(keepends=True)
-    if any(ln.rstrip() == SECTION_TITLE for ln in lines):
-        new = bh.replace_section(old, section, SECTION_TITLE)
-    else:
-        at = next((i for i, ln in enumerate(lines) if ln.rstrip() == NEXT_SECTION), None)
-        if at is None:
-            new = bh.replace_section(old, section, SECTION_TITLE)
-        else:
-            new = "".join(lines[:at]) + section.rstrip("\n") + "\n\n" + "".join(lines[at:])
-    path.write_text(new)
-    log.info("wrote section %r to %s", SECTION_TITLE, path)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenes", help="comma-separated Middlebury scenes (default: all 15)")
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=REPO_ROOT / "BENCHMARKS.md",
-        help="markdown file whose section is written (default: BENCHMARKS.md)",
-    )
-    p.add_argument("--keep", type=Path, help="keep the outputs in DIR (default: temp, removed)")
+    bh.add_common_arguments(p, keep_help="keep the outputs in DIR (default: temp, removed)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("mvs_cli").setLevel(logging.WARNING)
@@ -243,18 +213,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("%s is absent", STEREO)
         return 1
     scenes = stereo_eval.find_scenes(STEREO, args.scenes.split(",") if args.scenes else None)
-    work = args.keep or Path(tempfile.mkdtemp(prefix="bench_stereo."))
-    work.mkdir(parents=True, exist_ok=True)
     cfg = load_config()
     t_start = time.perf_counter()
-    try:
-        with bh.quiet_colmap(work / "logs"):
-            warm_s = warm_up(scenes[0], work, cfg)
-            log.info("warm-up on %s: %.1f s", scenes[0].name, warm_s)
-            rows = [bench_pair(scene, work, cfg) for scene in scenes]
-    finally:
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
+    with bh.work_folder(args.keep, "bench_stereo.") as work, bh.quiet_colmap(work / "logs"):
+        warm_s = warm_up(scenes[0], work, cfg)
+        log.info("warm-up on %s: %.1f s", scenes[0].name, warm_s)
+        rows = [bench_pair(scene, work, cfg) for scene in scenes]
     total_min = (time.perf_counter() - t_start) / 60
 
     header, table = main_table(rows)
@@ -268,8 +232,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("patchmatch mean bad-2.0 (all) < block-ncc's", f"{pm:.3f} vs {ncc:.3f}", pm < ncc),
         ("block-ncc mean bad-2.0 (all) < 0.5 (sanity)", f"{ncc:.3f}", ncc < 0.5),
     ]
-    vt = [[name, value, "PASS" if ok else "FAIL"] for name, value, ok in verdicts]
-    print(bh.text_table(["target", "measured", "verdict"], vt))
+    vt = bh.target_rows(verdicts)
+    print(bh.text_table(bh.TARGET_HEADER, vt))
 
     worse = [r for r in rows if not _no_worse(r.scores["patchmatch"].all, r.scores[EVAL].all)]
     if worse:
@@ -348,8 +312,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ]
     if failed:
         sections += ["Failures:", "", *(f"- {line}" for line in failed), ""]
-    sections += ["Targets:", "", bh.md_table(["target", "measured", "verdict"], vt), ""]
-    write_section(args.out, "\n".join(sections))
+    sections += bh.targets_block(vt)
+    bh.write_section(args.out, "\n".join(sections), SECTION_TITLE, before=NEXT_SECTION)
     return 0 if all(ok for _, _, ok in verdicts) else 1
 
 

@@ -26,10 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import shutil
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -85,9 +82,9 @@ def choose(within: np.ndarray, accuracy: np.ndarray) -> int:
 def score(ws, cfg, overrides: dict, gt_depth: Path) -> tuple[float, float, float, float]:
     """(within 1 %, accuracy at 1 %, completeness, seconds) of the depth stage with
     ``overrides``."""
-    t0 = time.perf_counter()
-    depth.run(ws, dataclasses.replace(cfg.depth, **overrides), force=True)
-    seconds = time.perf_counter() - t0
+    seconds = bh.timed(
+        lambda: depth.run(ws, dataclasses.replace(cfg.depth, **overrides), force=True)
+    ).median
     m = summarise(evaluate_workspace(ws, gt_depth))
     return m["within"]["1%"], m["accuracy"]["1%"], m["completeness"], seconds
 
@@ -99,13 +96,10 @@ def shipped() -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=bh.BENCHMARKS_MD)
-    p.add_argument("--keep", type=Path, help="keep the scenes and workspaces in this folder")
+    bh.add_common_arguments(p, keep_help="keep the scenes and workspaces in this folder")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("mvs_cli").setLevel(logging.WARNING)
-    work = args.keep or Path(tempfile.mkdtemp(prefix="cv_multi."))
-    work.mkdir(parents=True, exist_ok=True)
     cands = candidates()
     ship = shipped()
     if ship not in cands:
@@ -113,21 +107,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     scored = (*FOLDS, EXTRA)
     res = np.full((len(cands), len(scored), 4), np.nan)
-    try:
-        with bh.quiet_colmap(work / "logs"):
-            for j, name in enumerate(scored):
-                scene = write_scene(name, work / f"{name}_scene")
-                out = scene.out_dir
-                ws, cfg = bd._oriented(out / "images", out / "gt" / "sparse", work / f"{name}_ws")
-                for i, c in enumerate(cands):
-                    if name == EXTRA and c != ship:
-                        continue
-                    res[i, j] = score(ws, cfg, c, out / "gt" / "depth")
-                    log.info("%s, %s: within 1 %% %.4f, accuracy %.4f", name, label(c),
-                             res[i, j, 0], res[i, j, 1])  # fmt: skip
-    finally:
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
+    with bh.work_folder(args.keep, "cv_multi.") as work, bh.quiet_colmap(work / "logs"):
+        for j, name in enumerate(scored):
+            scene = write_scene(name, work / f"{name}_scene")
+            out = scene.out_dir
+            ws, cfg = bd._oriented(out / "images", out / "gt" / "sparse", work / f"{name}_ws")
+            for i, c in enumerate(cands):
+                if name == EXTRA and c != ship:
+                    continue
+                res[i, j] = score(ws, cfg, c, out / "gt" / "depth")
+                log.info("%s, %s: within 1 %% %.4f, accuracy %.4f", name, label(c),
+                         res[i, j, 0], res[i, j, 1])  # fmt: skip
     other = {FOLDS[0]: 1, FOLDS[1]: 0}
     chosen = {f: choose(res[:, other[f], 0], res[:, other[f], 1]) for f in FOLDS}
     in_fold = {f: choose(res[:, j, 0], res[:, j, 1]) for j, f in enumerate(FOLDS)}

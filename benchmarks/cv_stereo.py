@@ -24,9 +24,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import logging
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -73,8 +71,7 @@ def folds(names: list[str]) -> dict[str, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenes", help="comma-separated Middlebury scenes (default: all 15)")
-    p.add_argument("--out", type=Path, default=bh.BENCHMARKS_MD)
-    p.add_argument("--keep", type=Path, help="keep the workspaces in this folder")
+    bh.add_common_arguments(p, keep_help="keep the workspaces in this folder")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("mvs_cli").setLevel(logging.WARNING)
@@ -84,22 +81,17 @@ def main(argv: list[str] | None = None) -> int:
     scenes = stereo_eval.find_scenes(bd.STEREO, args.scenes.split(",") if args.scenes else None)
     names = [s.name for s in scenes]
     split = folds(names)
-    work = args.keep or Path(tempfile.mkdtemp(prefix="cv_stereo."))
     cfg = load_config()
     cands = candidates()
     bad = np.zeros((len(cands), len(scenes)))  # bad-2.0 (all pixels) per candidate and pair
-    try:
-        with bh.quiet_colmap(work / "logs"):
-            sgbm = {s.name: bd.sgbm(s)[0] for s in scenes}
-            for i, c in enumerate(cands):
-                for j, scene in enumerate(scenes):
-                    # one workspace per pair: orientation and undistortion are done once
-                    r = stereo_eval.score_scene(scene, work, cfg, two_view=c)
-                    bad[i, j] = r.bad2_all
-                log.info("%s: mean %.3f", label(c), bad[i].mean())
-    finally:
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
+    with bh.work_folder(args.keep, "cv_stereo.") as work, bh.quiet_colmap(work / "logs"):
+        sgbm = {s.name: bd.sgbm(s)[0] for s in scenes}
+        for i, c in enumerate(cands):
+            for j, scene in enumerate(scenes):
+                # one workspace per pair: orientation and undistortion are done once
+                r = stereo_eval.score_scene(scene, work, cfg, two_view=c)
+                bad[i, j] = r.bad2_all
+            log.info("%s: mean %.3f", label(c), bad[i].mean())
     col = {n: j for j, n in enumerate(names)}
     idx = {f: [col[n] for n in split[f]] for f in split}
     other = {"A": "B", "B": "A"}
