@@ -53,7 +53,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import logging
-import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -287,8 +286,7 @@ class SolveResult:
     R: np.ndarray
     t: np.ndarray
     X: np.ndarray
-    walls: list[float]
-    cpus: list[float]
+    timing: bh.Timing  # the timed runs: wall and CPU seconds
     iterations: int
     fevals: int
     jevals: int
@@ -299,11 +297,11 @@ class SolveResult:
 
     @property
     def wall_s(self) -> float:
-        return statistics.median(self.walls)
+        return self.timing.median
 
     @property
     def cpu_s(self) -> float:
-        return statistics.median(self.cpus)
+        return self.timing.cpu_median
 
 
 def solve_pycolmap(
@@ -361,8 +359,7 @@ def solve_pycolmap(
         out.R,
         out.t,
         out.X,
-        timing.seconds,
-        timing.cpu_seconds,
+        timing,
         iterations,
         cs.num_residual_evaluations,
         cs.num_jacobian_evaluations,
@@ -505,8 +502,7 @@ def solve_scipy(a: BAArrays, gauge: Gauge, analytic: bool, repeats: int) -> Solv
         R,
         t,
         X,
-        timing.seconds,
-        timing.cpu_seconds,
+        timing,
         int(res.njev or 0),
         int(res.nfev),
         int(res.njev or 0),

@@ -76,19 +76,7 @@ STEREO = bh.dataset("middlebury_stereo_2014_trainingQ")
 TEMPLE = bh.dataset("middlebury_mview_templeSparseRing")
 
 
-@dataclass(frozen=True)
-class Part:
-    key: str
-
-
-PARTS = [
-    Part("stereo"),
-    Part("small"),
-    Part("sample"),
-    Part("temple"),
-    Part("narrow"),
-    Part("speed"),
-]
+PARTS = bh.keys("stereo", "small", "sample", "temple", "narrow", "speed")
 SMALL_FACTORS = (0.5, 0.25)
 FOUNTAIN = bh.dataset("strecha_fountain-P11")
 SPEED_SIZES = (640, 1000, 2000)
@@ -331,7 +319,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                     bh.num(m["sgbm_s"], 2),
                 ]
             )
-            print(bh.text_table(header, table))
             held = [r for r in rows if r.scene not in stereo_eval.TUNED_ON]
             held_ratio = float(
                 np.mean([r.ours_all for r in held]) / np.mean([r.sgbm_all for r in held])
@@ -357,7 +344,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             sections += [
                 "### Middlebury 2014 pairs (bad-2.0, missing counted bad)",
                 "",
-                bh.md_table(header, table),
+                bh.table(header, table),
                 "",
                 '"ours s" is the whole `depth` stage for the pair (both views, PatchMatch '
                 "and filtering, worker start-up); the first pair's includes loading or "
@@ -409,11 +396,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     ),
                 ]
             verdicts += verdict_rows
-            print(bh.text_table(header, table))
             sections += [
                 "### Small pairs: Middlebury 2014 Q resized (bad-2.0, missing counted bad)",
                 "",
-                bh.md_table(header, table),
+                bh.table(header, table),
                 "",
                 "The same 15 pairs resized by "
                 + " and ".join(f"{f:g}" for f in SMALL_FACTORS)
@@ -493,11 +479,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ]
                 for r in multi
             ]
-            print(bh.text_table(header, table))
             sections += [
                 "### Multi-view, ground-truth cameras",
                 "",
-                bh.md_table(header, table),
+                bh.table(header, table),
                 "",
             ]
             if one_view is not None:
@@ -508,7 +493,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "speed" in parts and FOUNTAIN.is_dir():
             rows = bench_speed(work)
             header = ["size", "MP", "sources", "s", "s / MP", *PHASES]
-            print(bh.text_table(header, rows))
             per_mp = {int(r[0].split("x")[0]): float(r[4]) for r in rows}
             small, large = per_mp[min(per_mp)], per_mp[max(per_mp)]
             verdicts.append(
@@ -524,13 +508,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"View {SPEED_VIEW}, the default depth settings, all cores on the one "
                 "view, measured in the same run; the phases' shares of its time.",
                 "",
-                bh.md_table(header, rows),
+                bh.table(header, rows),
                 "",
             ]
         elif "speed" in parts:
             log.warning("skipping speed: %s is absent", FOUNTAIN)
     vt = bh.target_rows(verdicts)
-    print(bh.text_table(bh.TARGET_HEADER, vt))
     sections += bh.targets_block(vt)
     bh.write_section(args.out, "\n".join(sections), SECTION_TITLE)
     return 0 if all(ok for _, _, ok in verdicts) else 1

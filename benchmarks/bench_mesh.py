@@ -60,19 +60,7 @@ TEMPLE = bh.dataset("middlebury_mview_templeSparseRing")
 FOUNTAIN = bh.dataset("strecha_fountain-P11")
 
 
-@dataclass(frozen=True)
-class Part:
-    key: str
-
-
-PARTS = [
-    Part("gt"),
-    Part("ours"),
-    Part("memory"),
-    Part("temple"),
-    Part("fountain"),
-    Part("inside"),
-]
+PARTS = bh.keys("gt", "ours", "memory", "temple", "fountain", "inside")
 DINO = bh.dataset("middlebury_mview_dinoSparseRing")
 
 
@@ -276,33 +264,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
     ]
     if table:
-        print(bh.text_table(header, table))
-        sections += [bh.md_table(header, table), ""]
+        sections += [bh.table(header, table), ""]
     if inside_rows:
         ih = ["dataset (true cameras)", "faces", "area inside the box + 5 %", "pipeline s"]
         it = [[n, str(f), f"{a:.1f} %", f"{t:.0f}"] for n, f, a, t in inside_rows]
-        print(bh.text_table(ih, it))
         sections += [
             "The mesh on the true cameras against the object's bounding box (README.txt) grown "
             "by 5 % on every side: the share of its area inside.",
             "",
-            bh.md_table(ih, it),
+            bh.table(ih, it),
             "",
         ]
     if memory:
         mh = ["views", "peak RSS MB", "volume MB", "fuse s"]
         mt = [[str(n), f"{pk:.0f}", f"{vol:.0f}", f"{s:.1f}"] for n, pk, vol, s in memory]
-        print(bh.text_table(mh, mt))
         sections += [
             "Peak memory of `fuse` (fresh process; ground-truth depth, voxel 0.0075, fixed "
             "region) against the number of views:",
             "",
-            bh.md_table(mh, mt),
+            bh.table(mh, mt),
             "",
         ]
     vt = bh.target_rows(verdicts)
     if vt:
-        print(bh.text_table(bh.TARGET_HEADER, vt))
         sections += bh.targets_block(vt)
     bh.write_section(args.out, "\n".join(sections), SECTION_TITLE)
     return 0 if all(ok for _, _, ok in verdicts) else 1

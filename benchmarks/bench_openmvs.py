@@ -83,12 +83,7 @@ TIME_RATIO_TARGET = 0.6
 TOLERANCE = "1%"  # the key of mvs_cli.eval.depth's 1 % tolerance
 
 
-@dataclass(frozen=True)
-class Part:
-    key: str
-
-
-PARTS = [Part("sample"), Part("fountain")]
+PARTS = bh.keys("sample", "fountain")
 
 
 # ---- OpenMVS: presence, logs, depth maps ---------------------------------------------------
@@ -643,9 +638,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ]
     if results:
         rows = main_rows(results)
-        print(bh.text_table(MAIN_HEADER, rows))
         trows = time_rows(results)
-        print(bh.text_table(TIME_HEADER, trows))
         notes = [f"{r.dataset}: {r.openmvs.note}" for r in results if r.openmvs.note]
         sections += [
             "Both engines on the same undistorted images and cameras (`WS/dense`, ground-truth "
@@ -660,13 +653,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             "(missing counted wrong). Fused points: our `fused.ply` (TSDF surface) against "
             "`scene_dense.ply`; reported, not a target.",
             "",
-            bh.md_table(MAIN_HEADER, rows),
+            bh.table(MAIN_HEADER, rows),
             "",
             "Times (wall seconds unless said; CPU s: user + system of the engine's processes; "
             "others' CPU s: what the machine's other processes used meanwhile, the contention "
             "each side suffered):",
             "",
-            bh.md_table(TIME_HEADER, trows),
+            bh.table(TIME_HEADER, trows),
             "",
             "Niceness: " + "; ".join(f"{r.dataset}: {r.nice}" for r in results) + ".",
             "",
@@ -682,7 +675,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         if notes:
             sections += ["Notes: " + "; ".join(notes) + ".", ""]
     vt = bh.target_rows(verdicts(results))
-    print(bh.text_table(bh.TARGET_HEADER, vt))
     sections += bh.targets_block(vt)
     bh.write_section(args.out, "\n".join(sections), SECTION_TITLE)
     log.info("total %.1f min", minutes)

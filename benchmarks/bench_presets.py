@@ -69,12 +69,7 @@ STAGES = bh.STAGES
 HIGH_MAX_RATIO = 4.0
 
 
-@dataclass(frozen=True)
-class Preset:
-    key: str
-
-
-PRESETS = [Preset("fast"), Preset("default"), Preset("high")]
+PRESETS = bh.keys("fast", "default", "high")
 
 
 @dataclass
@@ -347,7 +342,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
     ]
     if vt:
-        sections += bh.targets_block(vt)
+        sections += bh.targets_block(vt, echo=False)
     bh.write_section(args.out, "\n".join(sections), SECTION_TITLE, before=BEFORE_SECTION)
     none_failed = all(r.error is None for r in results)
     return 0 if none_failed and all(ok for _, _, ok in vs) else 1

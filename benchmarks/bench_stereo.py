@@ -312,7 +312,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ]
     if failed:
         sections += ["Failures:", "", *(f"- {line}" for line in failed), ""]
-    sections += bh.targets_block(vt)
+    sections += bh.targets_block(vt, echo=False)
     bh.write_section(args.out, "\n".join(sections), SECTION_TITLE, before=NEXT_SECTION)
     return 0 if all(ok for _, _, ok in verdicts) else 1
 

@@ -278,8 +278,17 @@ def md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
-def targets_block(rows: Sequence[Sequence[str]]) -> list[str]:
-    """The lines that end most sections: ``Targets:`` and the :data:`TARGET_HEADER` table."""
+def table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """Print the table for the console (:func:`text_table`) and return it in markdown."""
+    print(text_table(header, rows))
+    return md_table(header, rows)
+
+
+def targets_block(rows: Sequence[Sequence[str]], echo: bool = True) -> list[str]:
+    """The lines that end most sections: ``Targets:`` and the :data:`TARGET_HEADER` table
+    (printed for the console too, unless ``echo`` is False)."""
+    if echo:
+        print(text_table(TARGET_HEADER, rows))
     return ["Targets:", "", md_table(TARGET_HEADER, rows), ""]
 
 
@@ -317,6 +326,18 @@ def write_section(path: Path, section: str, title: str, before: str | None = Non
 
 
 # ---- command line ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Key:
+    """A thing a script can be told to run (a part, a preset), by its name."""
+
+    key: str
+
+
+def keys(*names: str) -> list[Key]:
+    """The :class:`Key` of each name, for :func:`add_common_arguments` and :func:`chosen`."""
+    return [Key(n) for n in names]
 
 
 def add_common_arguments(
