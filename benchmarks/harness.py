@@ -138,20 +138,16 @@ def timed(
     if repeats < 1 or warmup < 0:
         raise ValueError(f"{repeats=} must be >= 1 and {warmup=} >= 0")
 
-    def call() -> R:
-        return fn() if setup is None else fn(setup())
-
-    for _ in range(warmup):
-        call()
     walls: list[float] = []
     cpus: list[float] = []
     result: Any = None
-    for _ in range(repeats):
+    for k in range(warmup + repeats):
         arg = setup() if setup is not None else None
         t0, c0 = time.perf_counter(), time.process_time()
         result = fn() if setup is None else fn(arg)
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
+        if k >= warmup:
+            walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
     return Timing(walls, cpus, result)
 
 
