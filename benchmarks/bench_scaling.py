@@ -74,7 +74,8 @@ from mvs_cli.memory import peak_memory
 with peak_memory() as libs:
     import mvs_cli.cli, pycolmap, cv2, numba, numpy
 with peak_memory() as with_open3d:
-    import open3d
+    from mvs_cli.o3d import open3d  # with the libusb its wheel needs, as mvs imports it
+    open3d()
 print(json.dumps({"libs": libs.peak_mb, "with_open3d": with_open3d.peak_mb}))
 """
 
