@@ -26,10 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import shutil
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +38,7 @@ from mvs_cli.stages import depth
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_depth as bd  # noqa: E402  (workspaces on true cameras)
-import bench_features as bf  # noqa: E402  (tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("cv_multi")
 SECTION_TITLE = "## Multi-view settings, cross-validated"
@@ -85,9 +82,9 @@ def choose(within: np.ndarray, accuracy: np.ndarray) -> int:
 def score(ws, cfg, overrides: dict, gt_depth: Path) -> tuple[float, float, float, float]:
     """(within 1 %, accuracy at 1 %, completeness, seconds) of the depth stage with
     ``overrides``."""
-    t0 = time.perf_counter()
-    depth.run(ws, dataclasses.replace(cfg.depth, **overrides), force=True)
-    seconds = time.perf_counter() - t0
+    seconds = bh.timed(
+        lambda: depth.run(ws, dataclasses.replace(cfg.depth, **overrides), force=True)
+    ).median
     m = summarise(evaluate_workspace(ws, gt_depth))
     return m["within"]["1%"], m["accuracy"]["1%"], m["completeness"], seconds
 
@@ -99,13 +96,10 @@ def shipped() -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=bf.REPO_ROOT / "BENCHMARKS.md")
-    p.add_argument("--keep", type=Path, help="keep the scenes and workspaces in this folder")
+    bh.add_common_arguments(p, keep_help="keep the scenes and workspaces in this folder")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("mvs_cli").setLevel(logging.WARNING)
-    work = args.keep or Path(tempfile.mkdtemp(prefix="cv_multi."))
-    work.mkdir(parents=True, exist_ok=True)
     cands = candidates()
     ship = shipped()
     if ship not in cands:
@@ -113,21 +107,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     scored = (*FOLDS, EXTRA)
     res = np.full((len(cands), len(scored), 4), np.nan)
-    try:
-        with bf.quiet_colmap(work / "logs"):
-            for j, name in enumerate(scored):
-                scene = write_scene(name, work / f"{name}_scene")
-                out = scene.out_dir
-                ws, cfg = bd._oriented(out / "images", out / "gt" / "sparse", work / f"{name}_ws")
-                for i, c in enumerate(cands):
-                    if name == EXTRA and c != ship:
-                        continue
-                    res[i, j] = score(ws, cfg, c, out / "gt" / "depth")
-                    log.info("%s, %s: within 1 %% %.4f, accuracy %.4f", name, label(c),
-                             res[i, j, 0], res[i, j, 1])  # fmt: skip
-    finally:
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
+    with bh.work_folder(args.keep, "cv_multi.") as work, bh.quiet_colmap(work / "logs"):
+        for j, name in enumerate(scored):
+            scene = write_scene(name, work / f"{name}_scene")
+            out = scene.out_dir
+            ws, cfg = bd._oriented(out / "images", out / "gt" / "sparse", work / f"{name}_ws")
+            for i, c in enumerate(cands):
+                if name == EXTRA and c != ship:
+                    continue
+                res[i, j] = score(ws, cfg, c, out / "gt" / "depth")
+                log.info("%s, %s: within 1 %% %.4f, accuracy %.4f", name, label(c),
+                         res[i, j, 0], res[i, j, 1])  # fmt: skip
     other = {FOLDS[0]: 1, FOLDS[1]: 0}
     chosen = {f: choose(res[:, other[f], 0], res[:, other[f], 1]) for f in FOLDS}
     in_fold = {f: choose(res[:, j, 0], res[:, j, 1]) for j, f in enumerate(FOLDS)}
@@ -152,8 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         + [f"{res[i, j, 0]:.3f} / {res[i, j, 1]:.3f}" for j in range(len(FOLDS))]
         for i, c in enumerate(cands)
     ]
-    print(bf.text_table(fig_header, figures))
-    print(bf.text_table(grid_header, grid))
+    print(bh.text_table(fig_header, figures))
+    print(bh.text_table(grid_header, grid))
     section = "\n".join(
         [
             SECTION_TITLE,
@@ -164,19 +154,19 @@ def main(argv: list[str] | None = None) -> int:
             "ground-truth depth (a missing estimate is a miss); accuracy: of those with an "
             f"estimate; a candidate must be {MIN_ACCURACY:.0%} accurate to be chosen.",
             "",
-            f"Machine: {bf.machine_info()}.",
+            f"Machine: {bh.machine_info()}.",
             "",
             f"The shipped defaults are the candidate chosen on {TUNED_ON}: {label(cands[i_ship])}.",
             "",
-            bf.md_table(fig_header, figures),
+            bh.md_table(fig_header, figures),
             "",
             "Every candidate:",
             "",
-            bf.md_table(grid_header, grid),
+            bh.md_table(grid_header, grid),
             "",
         ]
     )
-    bf.write_markdown(args.out, section, SECTION_TITLE)
+    bh.write_section(args.out, section, SECTION_TITLE)
     return 0
 
 

@@ -24,9 +24,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import logging
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +34,7 @@ from mvs_cli.eval import stereo as stereo_eval
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_depth as bd  # noqa: E402  (SGBM and the dataset's path)
-import bench_features as bf  # noqa: E402  (tables, machine info)
+import harness as bh  # noqa: E402  (the benchmarks' harness: paths, timing, tables, sections)
 
 log = logging.getLogger("cv_stereo")
 SECTION_TITLE = "## Two-view settings, cross-validated"
@@ -73,8 +71,7 @@ def folds(names: list[str]) -> dict[str, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenes", help="comma-separated Middlebury scenes (default: all 15)")
-    p.add_argument("--out", type=Path, default=bf.REPO_ROOT / "BENCHMARKS.md")
-    p.add_argument("--keep", type=Path, help="keep the workspaces in this folder")
+    bh.add_common_arguments(p, keep_help="keep the workspaces in this folder")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("mvs_cli").setLevel(logging.WARNING)
@@ -84,22 +81,17 @@ def main(argv: list[str] | None = None) -> int:
     scenes = stereo_eval.find_scenes(bd.STEREO, args.scenes.split(",") if args.scenes else None)
     names = [s.name for s in scenes]
     split = folds(names)
-    work = args.keep or Path(tempfile.mkdtemp(prefix="cv_stereo."))
     cfg = load_config()
     cands = candidates()
     bad = np.zeros((len(cands), len(scenes)))  # bad-2.0 (all pixels) per candidate and pair
-    try:
-        with bf.quiet_colmap(work / "logs"):
-            sgbm = {s.name: bd.sgbm(s)[0] for s in scenes}
-            for i, c in enumerate(cands):
-                for j, scene in enumerate(scenes):
-                    # one workspace per pair: orientation and undistortion are done once
-                    r = stereo_eval.score_scene(scene, work, cfg, two_view=c)
-                    bad[i, j] = r.bad2_all
-                log.info("%s: mean %.3f", label(c), bad[i].mean())
-    finally:
-        if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
+    with bh.work_folder(args.keep, "cv_stereo.") as work, bh.quiet_colmap(work / "logs"):
+        sgbm = {s.name: bd.sgbm(s)[0] for s in scenes}
+        for i, c in enumerate(cands):
+            for j, scene in enumerate(scenes):
+                # one workspace per pair: orientation and undistortion are done once
+                r = stereo_eval.score_scene(scene, work, cfg, two_view=c)
+                bad[i, j] = r.bad2_all
+            log.info("%s: mean %.3f", label(c), bad[i].mean())
     col = {n: j for j, n in enumerate(names)}
     idx = {f: [col[n] for n in split[f]] for f in split}
     other = {"A": "B", "B": "A"}
@@ -149,9 +141,9 @@ def main(argv: list[str] | None = None) -> int:
          f"{bad[shipped].mean() / ref.mean():.2f}"],
         ["SGBM", f"{ref.mean():.3f}", "1.00"],
     ]  # fmt: skip
-    print(bf.text_table(header, rows))
-    print(bf.text_table(per_pair_header, per_pair))
-    print(bf.text_table(["scores", "mean bad-2.0", "x SGBM"], summary))
+    print(bh.text_table(header, rows))
+    print(bh.text_table(per_pair_header, per_pair))
+    print(bh.text_table(["scores", "mean bad-2.0", "x SGBM"], summary))
     section = "\n".join(
         [
             SECTION_TITLE,
@@ -161,24 +153,24 @@ def main(argv: list[str] | None = None) -> int:
             f"name, {len(split['A'])} pairs; fold B: the other {len(split['B'])}); see the "
             "script for the protocol. bad-2.0 over all pixels, missing counted bad.",
             "",
-            f"Machine: {bf.machine_info()}.",
+            f"Machine: {bh.machine_info()}.",
             "",
             f"Chosen on fold B, scored on A: {label(cands[chosen['A']])}. Chosen on fold A, "
             f"scored on B: {label(cands[chosen['B']])}.",
             "",
-            bf.md_table(["scores", "mean bad-2.0", "x SGBM"], summary),
+            bh.md_table(["scores", "mean bad-2.0", "x SGBM"], summary),
             "",
             f"Pairs worse than SGBM with held-out settings: {', '.join(worse) or 'none'}.",
             "",
-            bf.md_table(per_pair_header, per_pair),
+            bh.md_table(per_pair_header, per_pair),
             "",
             "Every candidate:",
             "",
-            bf.md_table(header, rows),
+            bh.md_table(header, rows),
             "",
         ]
     )
-    bf.write_markdown(args.out, section, SECTION_TITLE)
+    bh.write_section(args.out, section, SECTION_TITLE)
     return 0
 
 
