@@ -394,3 +394,40 @@ def test_fusing_and_meshing_again_gives_the_same_bytes(small_finished_ws: Worksp
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert (*outputs(), int(done.stdout.split()[-1])) == runs[0]
+
+
+def test_nonmanifold_vertices_are_split_one_vertex_per_fan():
+    """Faces that meet at a vertex only (fans sharing no edge there: here a bowtie of two
+    triangles, and three closed cones tip to tip) made OpenMVS's TextureMesh abort; the split
+    leaves every vertex one fan, the same triangles, colours and edges."""
+    from mvs_cli.fusion.meshing import split_nonmanifold_vertices, vertex_fans
+
+    ring = [(np.cos(t), np.sin(t)) for t in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
+    vertices = [(0.0, 0.0, 0.0), (1, 1, 0), (1, -1, 0), (-1, 1, 0), (-1, -1, 0)]  # bowtie at 0
+    faces = [(0, 1, 2), (0, 4, 3)]
+    apex = len(vertices)
+    vertices.append((5.0, 0.0, 0.0))
+    for height in (1.0, -1.0, 2.0):  # three cones sharing their apex, each a closed fan there
+        base = len(vertices)
+        vertices += [(5.0 + x, y, height) for x, y in ring]
+        faces += [(apex, base + i, base + (i + 1) % 6) for i in range(6)]
+    colours = np.arange(4 * len(vertices), dtype=np.uint8).reshape(-1, 4)
+    m = trimesh.Trimesh(vertices, faces, vertex_colors=colours, process=False)
+
+    fans = np.bincount(vertex_fans(m.faces)[1], minlength=len(m.vertices))
+    assert fans[0] == 2 and fans[apex] == 3 and (fans > 1).sum() == 2
+
+    out, split = split_nonmanifold_vertices(m)
+    assert split == 2
+    assert len(out.vertices) == len(m.vertices) + 1 + 2 and len(out.faces) == len(m.faces)
+    fans_after = np.bincount(vertex_fans(out.faces)[1], minlength=len(out.vertices))
+    assert (fans_after == 1).all()
+    assert np.array_equal(out.vertices[out.faces], m.vertices[m.faces])  # same triangles
+    old_colours = np.asarray(m.visual.vertex_colors)[m.faces]
+    assert np.array_equal(np.asarray(out.visual.vertex_colors)[out.faces], old_colours)
+    assert len(out.edges_unique) == len(m.edges_unique)  # no edge lost or made
+    assert out.faces[0, 0] == 0 and out.faces[1, 0] != 0  # the first fan keeps the vertex
+
+    sphere = trimesh.creation.icosphere(2)
+    same, none = split_nonmanifold_vertices(sphere)
+    assert none == 0 and same is sphere

@@ -4,7 +4,11 @@ Cleanup, in order: duplicate vertices merged, holes of three or four edges (marc
 slivers at block seams) filled, connected components with fewer faces than
 ``min_component_fraction`` of the largest's dropped, optional Taubin smoothing (volume
 preserving), optional quadric decimation (open3d) to a target face count, after which
-degenerate and repeated faces and small components are dropped again.
+degenerate and repeated faces and small components are dropped again. Then, just before export
+(:func:`split_nonmanifold_vertices`), every non-manifold vertex (faces meeting there in two or
+more fans that share no edge at it: block seams, dropped slivers, decimation) is split into one
+vertex per fan, as texturing tools assume: OpenMVS's TextureMesh aborts with
+``std::out_of_range`` on such a vertex when its fans land in different texture patches.
 """
 
 from __future__ import annotations
@@ -62,6 +66,66 @@ def drop_small_components(mesh, min_fraction: float) -> int:
     mesh.update_faces(keep_label[labels])
     mesh.remove_unreferenced_vertices()
     return int((~keep_label).sum())
+
+
+def vertex_fans(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The fans of a mesh's vertices: the corners ``3 f + k`` (vertex ``faces[f, k]``) of one
+    vertex are in one fan when their faces are joined, around that vertex, by edges they
+    share; a manifold vertex has one fan. Returns (fan of every corner, vertex of every fan),
+    the fans numbered in the order of their vertices."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    corner_vertex = np.asarray(faces, dtype=np.int64).ravel()
+    n = len(corner_vertex)
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    # the three edges of every face as corner pairs (corner k to corner k + 1)
+    c0 = np.arange(n)
+    c1 = c0 - c0 % 3 + (c0 % 3 + 1) % 3
+    a, b = corner_vertex, corner_vertex[c1]
+    flip = a > b  # c_lo, c_hi: the edge's corners at its lower and its higher vertex
+    c_lo, c_hi = np.where(flip, c1, c0), np.where(flip, c0, c1)
+    key = np.minimum(a, b) * (corner_vertex.max() + 1) + np.maximum(a, b)
+    order = np.argsort(key)
+    same = key[order][1:] == key[order][:-1]
+    e0, e1 = order[:-1][same], order[1:][same]  # an edge of two faces
+    graph = coo_matrix(
+        (np.ones(2 * len(e0), np.int8), (np.r_[c_lo[e0], c_hi[e0]], np.r_[c_lo[e1], c_hi[e1]])),
+        shape=(n, n),
+    )
+    labels = connected_components(graph, directed=False)[1]
+    corner_key = corner_vertex * n + labels
+    order = np.argsort(corner_key)
+    sorted_key = corner_key[order]
+    first = np.r_[True, sorted_key[1:] != sorted_key[:-1]]
+    fan_of_corner = np.empty(n, np.int64)
+    fan_of_corner[order] = np.cumsum(first) - 1
+    return fan_of_corner, sorted_key[first] // n
+
+
+def split_nonmanifold_vertices(mesh):
+    """Give every fan of a non-manifold vertex but its first a vertex of its own (position and
+    colour copied), so that no vertex joins faces that share no edge there; returns (mesh,
+    vertices split)."""
+    import trimesh
+
+    fan_of_corner, fan_vertex = vertex_fans(mesh.faces)
+    keep = np.r_[True, fan_vertex[1:] != fan_vertex[:-1]]  # a vertex's first fan keeps it
+    if keep.all():
+        return mesh, 0
+    extra = fan_vertex[~keep]
+    new_index = fan_vertex.copy()
+    new_index[~keep] = len(mesh.vertices) + np.arange(len(extra))
+    vertices = np.asarray(mesh.vertices)
+    colours = np.asarray(mesh.visual.vertex_colors)
+    split = trimesh.Trimesh(
+        np.concatenate([vertices, vertices[extra]]),
+        new_index[fan_of_corner].reshape(-1, 3),
+        vertex_colors=np.concatenate([colours, colours[extra]]),
+        process=False,
+    )
+    return split, len(np.unique(extra))
 
 
 def decimate(mesh, target_faces: int | None):

@@ -2,7 +2,8 @@
 
 Reloads the volume ``mvs fuse`` saved (so meshing can be redone with other settings without
 fusing again), extracts the zero level set of the voxels with at least ``min_weight`` total
-confidence weight (open3d), cleans it (:mod:`mvs_cli.fusion.meshing`) and writes
+confidence weight (open3d), cleans it (:mod:`mvs_cli.fusion.meshing`; last, non-manifold
+vertices are split, one vertex per fan, so that texturing tools can take the mesh) and writes
 ``WS/mesh/mesh.ply`` (vertex colours), plus ``mesh.obj`` / ``mesh.glb`` when asked.
 """
 
@@ -14,7 +15,7 @@ from typing import Any
 
 from mvs_cli.config import MeshConfig, MeshFormat
 from mvs_cli.errors import MissingInputError
-from mvs_cli.fusion.meshing import build_mesh, clean_mesh, mesh_stats
+from mvs_cli.fusion.meshing import build_mesh, clean_mesh, mesh_stats, split_nonmanifold_vertices
 from mvs_cli.pipeline.lifecycle import Context, Needs, Outcome, Stage, StageResult, run_stage
 from mvs_cli.records import NoDetails
 from mvs_cli.workspace import Workspace
@@ -42,6 +43,8 @@ def action(ctx: Context) -> Outcome:
     mesh, dropped = clean_mesh(
         build_mesh(v, f, c), cfg.min_component_fraction, cfg.smooth_iterations, cfg.target_faces
     )
+    # last: smoothing or decimation would pull a split vertex's copies apart
+    mesh, split = split_nonmanifold_vertices(mesh)
     stats = mesh_stats(mesh, dropped)
     outputs = [ws.save_mesh(mesh, fmt.value) for fmt in formats]
     for stale in ws.remove_stale_meshes(outputs):  # of an earlier run with other formats
@@ -51,6 +54,7 @@ def action(ctx: Context) -> Outcome:
         "faces": stats.faces,
         "components": stats.components,
         "dropped_components": stats.dropped_components,
+        "split_vertices": split,
         "watertight": stats.watertight,
         "extract_s": round(t_extract, 2),
     }
