@@ -152,6 +152,9 @@ def remove_small_regions(depth: np.ndarray, min_region_px: int, max_rel_step: fl
 # the window radius of the weighted median over filled pixels (two views: `mvs stereo` and the
 # depth stage with fill_holes); chosen on Middlebury's fold A, see mvs_cli.rig.twoview
 MEDIAN_RADIUS_PX = 10
+# then the window radius of the weighted median over every pixel, measured ones too (the same
+# two views, :func:`two_view_median`); chosen on Middlebury's fold A, see mvs_cli.rig.twoview
+SMOOTH_RADIUS_PX = 7
 
 
 @dataclass(frozen=True)
@@ -305,6 +308,28 @@ def weighted_median_fill(
     )
     out[ys, xs] = med
     return out
+
+
+def two_view_median(
+    values: np.ndarray,
+    measured: np.ndarray,
+    rgb: np.ndarray,
+    sigma_color: float,
+    sigma_spatial_px: float,
+) -> np.ndarray:
+    """The two-view post-processing of ``values`` (disparity or inverse depth, NaN where
+    unknown): the filled pixels (finite, not ``measured``) given the weighted median of their
+    ``MEDIAN_RADIUS_PX`` window (:func:`weighted_median_fill`), then every finite pixel, the
+    measured ones too, the weighted median of its ``SMOOTH_RADIUS_PX`` window of that result,
+    with the same weights: a measured pixel that disagrees with the like-coloured pixels
+    around it (a mismatch the left-right check let through, the edge of a streak) takes
+    theirs. Unknown pixels stay unknown."""
+    out = weighted_median_fill(
+        values, measured, rgb, MEDIAN_RADIUS_PX, sigma_color, sigma_spatial_px
+    )
+    return weighted_median_fill(
+        out, np.zeros(values.shape, bool), rgb, SMOOTH_RADIUS_PX, sigma_color, sigma_spatial_px
+    )
 
 
 def filter_depth(

@@ -17,8 +17,9 @@ or with Middlebury's ``calib.txt`` for a pair rectified already. The left image'
 
 Every method gets the same left-right check against the right view's map, and the pixels it
 rejects are filled along their row from the farther neighbour (occlusions see the background),
-then given the colour-weighted median of their window
-(:func:`mvs_cli.dense.filtering.weighted_median_fill`, PatchMatch Stereo's post-processing).
+then given the colour-weighted median of their window (PatchMatch Stereo's post-processing),
+and then every pixel, measured or filled, the colour-weighted median of its smaller window
+(:func:`mvs_cli.dense.filtering.two_view_median`).
 Depth is ``Z = f * baseline / (d + doffs)``, in the baseline's units. Written to OUT:
 ``disparity.pfm`` (inf where unknown), ``depth.npz`` (depth, the measured mask, K, baseline),
 ``cloud.ply`` (the measured pixels, coloured, in the left rectified camera's frame),
@@ -41,7 +42,6 @@ import numpy as np
 
 from mvs_cli.atomic import atomic_path, atomic_write_text
 from mvs_cli.config import DepthConfig
-from mvs_cli.dense.filtering import MEDIAN_RADIUS_PX
 from mvs_cli.errors import GroundTruthError, StereoInputError
 from mvs_cli.io.pfm import write_pfm
 from mvs_cli.rig import block
@@ -53,7 +53,11 @@ SEED_FEATURES = 4000  # SIFT features per image for the seeds
 # the weighted median filter over the filled pixels: its window's radius
 # (filtering.MEDIAN_RADIUS_PX, 10 px), chosen on fold A (stereo.TUNED_ON; patchmatch's mean
 # bad-2.0 0.2062 unfiltered, 0.1997 / 0.1970 / 0.1961 with radius 5 / 10 / 17 px): within
-# 0.001 of 17 px at a third of its time
+# 0.001 of 17 px at a third of its time. The second weighted median, over every pixel after
+# it (filtering.SMOOTH_RADIUS_PX, 7 px), was chosen later on fold A alone, the rest as
+# shipped (stereo-eval's depth stage, mean bad-2.0 0.1938 without it; 0.1901 / 0.1890 /
+# 0.1880 / 0.1870 / 0.1856 with radius 2 / 3 / 4 / 5 / 7 px; the 10 px median over every
+# pixel in one pass instead, 0.1863, at twice the time)
 METHODS = ("patchmatch", "sgbm", "block")
 
 
@@ -102,8 +106,9 @@ class StereoOptions:
     ``min_disparity`` and ``num_disparities`` (px): the range searched, by default
     Middlebury's ``ndisp`` or a quarter of the image width from 0; ``max_diff_px``: the
     left-right check's tolerance;
-    ``fill``: fill the pixels the check rejects along their rows, then replace them by the
-    colour-weighted median of their window; ``alpha``: the rectification's
+    ``fill``: fill the pixels the check rejects along their rows, replace them by the
+    colour-weighted median of their window, then every pixel by that of its smaller window
+    (:func:`mvs_cli.dense.filtering.two_view_median`); ``alpha``: the rectification's
     crop (0 only valid pixels, 1 every pixel of the images)."""
 
     method: str = "patchmatch"
@@ -523,13 +528,11 @@ def run(
     else:
         disp, measured, figures = window_disparity(pair, opts)
     if opts.fill:
-        from mvs_cli.dense.filtering import weighted_median_fill
+        from mvs_cli.dense.filtering import two_view_median
 
         cfg = two_view_config(depth_cfg)
         t_wm = time.perf_counter()
-        disp = weighted_median_fill(
-            disp, measured, pair.left_rgb, MEDIAN_RADIUS_PX, cfg.sigma_color, cfg.sigma_spatial_px
-        )
+        disp = two_view_median(disp, measured, pair.left_rgb, cfg.sigma_color, cfg.sigma_spatial_px)
         figures["median_filter_s"] = round(time.perf_counter() - t_wm, 2)
     files = write_outputs(out_dir, pair, disp, measured)
     seconds = time.perf_counter() - t0

@@ -170,19 +170,18 @@ def _median_of_filled(
     ws: Workspace, name: str, depth: np.ndarray, measured: np.ndarray, params: PatchMatchParams
 ) -> np.ndarray:
     """The pixels filled along rows (``fill_holes``: two views) given the colour-weighted
-    median of their window's inverse depths, as ``mvs stereo`` gives its disparities
-    (:func:`mvs_cli.dense.filtering.weighted_median_fill`; for a rectified pair the disparity
-    is affine in the inverse depth, so the median is the same)."""
-    from mvs_cli.dense.filtering import MEDIAN_RADIUS_PX, weighted_median_fill
+    median of their window's inverse depths, then every pixel that of its smaller window, as
+    ``mvs stereo`` gives its disparities (:func:`mvs_cli.dense.filtering.two_view_median`; for
+    a rectified pair the disparity is affine in the inverse depth, so the median is the
+    same)."""
+    from mvs_cli.dense.filtering import two_view_median
 
     rgb = ws.load_undistorted_rgb(name, depth.shape)
     if rgb is None:
         return depth
     with np.errstate(divide="ignore"):
         inv = np.where(depth > 0, 1.0 / depth, np.nan)
-    inv = weighted_median_fill(
-        inv, measured, rgb, MEDIAN_RADIUS_PX, params.sigma_color, params.sigma_spatial_px
-    )
+    inv = two_view_median(inv, measured, rgb, params.sigma_color, params.sigma_spatial_px)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(inv > 0, 1.0 / inv, 0).astype(np.float32)
 
