@@ -39,7 +39,8 @@ class StereoOptions:
     fill: bool = _opt(
         True,
         "Fill the pixels the left-right check rejects from their farther row neighbour, "
-        "then give them the colour-weighted median of their 21x21 window.",
+        "then give them the colour-weighted median of their 21x21 window, and every pixel "
+        "that of its 15x15 window.",
     )
     alpha: float = _opt(0.0, "--rig: rectification crop, 0 only valid pixels, 1 every pixel.")
 
