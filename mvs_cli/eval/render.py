@@ -26,8 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from mvs_cli.errors import MeshReadError, MissingInputError
-from mvs_cli.fusion.meshing import GLTF_FROM_MODEL, GLTF_SUFFIXES
+from mvs_cli.errors import MissingInputError
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -77,18 +76,11 @@ def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, SurfaceColours]:
     """(vertices (V, 3), faces (F, 3), colours) of the mesh file ``path`` (PLY, OBJ with its
     MTL and textures, GLB, ...); MeshReadError naming the file where it cannot be read."""
-    import trimesh
+    from mvs_cli.fusion.meshing import load_mesh
 
-    try:
-        mesh = trimesh.load(Path(path), process=False, force="mesh")
-    except Exception as e:  # trimesh raises many kinds for a bad file
-        raise MeshReadError(f"{path}: cannot read a mesh ({e})") from None
-    vertices = np.asarray(getattr(mesh, "vertices", ()), np.float64).reshape(-1, 3)
-    if Path(path).suffix.lower() in GLTF_SUFFIXES:  # glTF is y up; the cameras are z up
-        vertices = vertices @ np.linalg.inv(GLTF_FROM_MODEL)[:3, :3].T
-    faces = np.asarray(getattr(mesh, "faces", ()), np.int64).reshape(-1, 3)
-    if len(faces) == 0:
-        raise MeshReadError(f"{path}: no faces")
+    mesh = load_mesh(Path(path))  # a glTF file comes back in the cameras' z-up frame
+    vertices = np.asarray(mesh.vertices, np.float64)
+    faces = np.asarray(mesh.faces, np.int64)
     visual = mesh.visual
     if getattr(visual, "kind", None) == "texture" and getattr(visual, "uv", None) is not None:
         image = getattr(visual.material, "image", None)
@@ -155,14 +147,25 @@ class MeshRenderer:
         return rgb.reshape(h, w, 3), covered.reshape(h, w)
 
 
+def psnr_from_sse(sse: float, values: float) -> float:
+    """PSNR (dB, peak 255) of a sum of squared errors over ``values`` samples; nan for no
+    sample, inf for no error."""
+    if values == 0:
+        return float("nan")
+    return float("inf") if sse == 0 else 10.0 * np.log10(255.0**2 * values / sse)
+
+
+def squared_error(render: np.ndarray, photo: np.ndarray, mask: np.ndarray) -> tuple[float, int]:
+    """(sum of squared errors, number of samples) of ``render`` against ``photo`` over the
+    pixels of ``mask``, all channels."""
+    diff = render[mask] - photo[mask].astype(np.float64)
+    return float(np.sum(diff**2)), int(diff.size)
+
+
 def psnr_db(render: np.ndarray, photo: np.ndarray, mask: np.ndarray) -> float:
     """PSNR (dB, peak 255) of ``render`` against ``photo`` over the pixels of ``mask``, all
     channels; nan where the mask is empty, inf where they agree exactly."""
-    n = int(mask.sum())
-    if n == 0:
-        return float("nan")
-    mse = float(np.mean((render[mask] - photo[mask].astype(np.float64)) ** 2))
-    return float("inf") if mse == 0 else 10.0 * np.log10(255.0**2 / mse)
+    return psnr_from_sse(*squared_error(render, photo, mask))
 
 
 @dataclass(frozen=True)
@@ -188,11 +191,8 @@ class RenderScores:
 
     @property
     def mean_psnr_db(self) -> float:
-        values = sum(v.covered_fraction * v.width_px * v.height_px * 3 for v in self.views)
-        sse = sum(v.sse for v in self.views)
-        if values == 0:
-            return float("nan")
-        return float("inf") if sse == 0 else 10.0 * np.log10(255.0**2 * values / sse)
+        values = sum(round(v.covered_fraction * v.width_px * v.height_px) * 3 for v in self.views)
+        return psnr_from_sse(sum(v.sse for v in self.views), values)
 
     @property
     def mean_covered_fraction(self) -> float:
@@ -265,11 +265,11 @@ def render_eval(
         if photo.shape[1::-1] != tuple(size):
             photo = _resized(photo, size)
         render, covered = renderer.render(camera, from_rigid(image.cam_from_world()), size)
-        sse = float(np.sum((render[covered] - photo[covered].astype(np.float64)) ** 2))
+        sse, values = squared_error(render, photo, covered)
         views.append(
             ViewRender(
                 image.name, size[0], size[1], float(covered.mean()),
-                psnr_db(render, photo, covered), sse,
+                psnr_from_sse(sse, values), sse,
             )
         )  # fmt: skip
         log.info(

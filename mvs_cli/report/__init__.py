@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from mvs_cli.atomic import atomic_write_text
+from mvs_cli.eval.render import file_sha256
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -66,17 +67,13 @@ def source_hash(ws: Workspace) -> str:
     return h.hexdigest()[:20]
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def is_current(ws: Workspace) -> bool:
     """Whether the report exists, is intact and was made from the workspace as it is."""
     try:
         numbers = json.loads(ws.report_json_path.read_text())
         return numbers.get("source_hash") == source_hash(ws) and numbers.get(
             "index_sha256"
-        ) == _sha256(ws.report_index_path)
+        ) == file_sha256(ws.report_index_path)
     except (OSError, ValueError, AttributeError):
         return False
 
