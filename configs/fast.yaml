@@ -9,3 +9,5 @@ undistort:
 depth:
   num_sources: 4
   coarse_iterations: 2
+texture:
+  target_faces: 20000

@@ -713,6 +713,61 @@ class MeshConfig(_Section):
 
 
 @dataclass(frozen=True, kw_only=True)
+class TextureConfig(_Section):
+    """The textured model: the mesh decimated, unwrapped into a UV atlas (xatlas), one photo
+    chosen per face, colours levelled across seams, baked from the original photos."""
+
+    SECTION: ClassVar[str] = "texture"
+
+    target_faces: int | None = _f(
+        100_000,
+        "faces of the textured mesh (quadric decimation of WS/mesh/mesh.ply, which is kept); "
+        "None = every face",
+        "count",
+        ge=4,
+    )
+    atlas_size_px: int = _f(
+        4096,
+        "largest edge of the texture atlas; smaller where the photos hold fewer pixels of "
+        "the surface (a texel per pixel of the photo that sees a face largest)",
+        "px",
+        ge=64, le=16384,
+    )  # fmt: skip
+    padding_px: int = _f(
+        4, "texels between charts, filled with the nearest chart's colour", "px", ge=0, le=64
+    )
+    photo_max_size_px: int | None = _f(
+        None, "photos read at most this size for baking; None = full resolution", "px", ge=64
+    )
+    check_max_size_px: int = _f(
+        800,
+        "photos' size for the consistency and seam colours (blurred, downscaled copies)",
+        "px",
+        ge=64,
+    )
+    max_view_angle_deg: float = _f(
+        75.0, "a view that sees a face more obliquely than this is not used for it", "deg",
+        gt=0, lt=90,
+    )  # fmt: skip
+    outlier_rgb: float = _f(
+        60.0,
+        "photo consistency: a view whose colour of a face is farther than this from the mode "
+        "of its views' colours is not used for it (when 3 or more views see it; 0: no check; "
+        "60 is a shift of 35 grey levels in each channel, more than exposure differs by)",
+        "8-bit RGB distance",
+        ge=0,
+    )
+    smoothness: float = _f(
+        0.5,
+        "view choice: cost of a face's neighbour taking another view, against the data term "
+        "in [0, 1] (larger: fewer, larger patches)",
+        "weight",
+        ge=0,
+    )
+    level_seams: bool = _f(True, "global colour levelling across seams (Waechter et al. 2014)")
+
+
+@dataclass(frozen=True, kw_only=True)
 class PipelineConfig:
     """Every stage's configuration, one section per stage."""
 
@@ -723,6 +778,7 @@ class PipelineConfig:
     depth: DepthConfig = field(default_factory=DepthConfig)
     fuse: FuseConfig = field(default_factory=FuseConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
 
 
 SECTIONS: dict[str, type] = typing.get_type_hints(PipelineConfig)

@@ -91,6 +91,7 @@ RENAMED: tuple[Renamed, ...] = (
     Renamed("depth", "seed", "--depth-seed"),
     Renamed("mesh", "smooth_iterations", "--smooth"),
     Renamed("mesh", "formats", "--format"),
+    Renamed("mesh", "target_faces", "--target-faces"),  # `mvs run`: texture has one too
 )
 """Every option renamed so far, oldest spelling first. Where a command takes several sections,
 an old spelling goes to the first section that declares it (``mvs run --max-image-size`` set

@@ -56,6 +56,7 @@ def test_run_the_pipeline(tmp_path: Path, still_life: Path):
     res = invoke("run", still_life / "images", ws, *SMALL, "--config", small_dense)
     assert res.exit_code == 0, res.output
     assert f"mesh: {ws / 'mesh' / 'mesh.ply'}" in res.output
+    assert f"textured model: {ws / 'mesh' / 'textured.obj'}" in res.output
     assert res.output.rstrip().endswith(f"report: {ws / 'report' / 'index.html'}")
     assert "registered_images 20" in res.output
     assert (ws / "database.db").is_file() and (ws / "workspace.json").is_file()
@@ -67,8 +68,8 @@ def test_run_the_pipeline(tmp_path: Path, still_life: Path):
     mesh = trimesh.load(ws / "mesh" / "mesh.ply")
     assert len(mesh.faces) > 10_000
     again = invoke("run", still_life / "images", ws, *SMALL, "--config", small_dense)
-    assert again.output.count("up to date (use --force to redo)") == 7
-    assert again.output.count("  up to date  ") == 7  # the summary table's rows
+    assert again.output.count("up to date (use --force to redo)") == 8
+    assert again.output.count("  up to date  ") == 8  # the summary table's rows
 
 
 @pytest.fixture

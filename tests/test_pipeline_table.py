@@ -69,7 +69,7 @@ def test_a_stage_added_to_the_table_is_run_recorded_and_shown(table_with_extra, 
     assert "tally" in format_info(str(ws.root), statuses)
     # `mvs run --until` offers it (the choices are read from the table when needed)
     res = CliRunner().invoke(cli, ["run", "--help"])
-    assert "|mesh|tally]" in res.output
+    assert "|texture|tally]" in res.output
     # and it has its command, made from its declaration: help, run inputs, its section's settings
     res = CliRunner().invoke(cli, ["--help"])
     assert "tally" in res.output and "Count the views asked for." in res.output

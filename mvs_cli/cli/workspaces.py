@@ -52,10 +52,14 @@ class _StepChoice(click.Choice):
         pass
 
 
-def _last_step() -> str:
+def _steps() -> tuple[str, ...]:
     from mvs_cli.pipeline.runner import STAGE_NAMES
 
-    return STAGE_NAMES[-1]
+    return STAGE_NAMES
+
+
+def _last_step() -> str:
+    return _steps()[-1]
 
 
 @cli.command(cls=SectionedCommand, short_help="Run the whole pipeline on an image folder.")
@@ -134,8 +138,11 @@ def run(
     finally:
         logger.removeHandler(collector)
     summary.warnings = collector.unassigned()
-    if until == _last_step():
+    steps = _steps()
+    if steps.index(until) >= steps.index("mesh"):
         summary.mesh = str(ws.mesh_path)
+    if until == "texture":
+        summary.textured = str(ws.textured_path("obj"))
     summary.total_s = time.perf_counter() - t0
     if as_json:
         click.echo(json.dumps(summary.to_dict(), indent=2))

@@ -22,7 +22,7 @@ from mvs_cli.pipeline.lifecycle import (
     run_stage,
     stage_status,
 )
-from mvs_cli.stages import depth, features, fuse, match, mesh, sfm, undistort
+from mvs_cli.stages import depth, features, fuse, match, mesh, sfm, texture, undistort
 from mvs_cli.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -36,6 +36,7 @@ STAGES: tuple[Stage, ...] = (
     fuse.STAGE,
     fuse.COLMAP_STAGE,
     mesh.STAGE,
+    texture.STAGE,
 )
 """The pipeline table: every stage, in the order `mvs run` runs them; each reads the files of
 stages before it. Everything else about a stage is in its declaration (:class:`Stage`); every

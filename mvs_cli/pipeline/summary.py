@@ -73,12 +73,13 @@ class WarningCollector(logging.Handler):
 @dataclass
 class RunSummary:
     """The end of ``mvs run``: per stage, whether it ran, its time, peak memory, key counts and
-    warnings; the workspace, the mesh and the report."""
+    warnings; the workspace, the mesh, the textured model and the report."""
 
     workspace: str
     stages: list[dict[str, Any]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)  # not tied to a stage
     mesh: str | None = None
+    textured: str | None = None
     report: str | None = None
     total_s: float = 0.0
 
@@ -101,6 +102,7 @@ class RunSummary:
             "stages": self.stages,
             "warnings": self.warnings,
             "mesh": self.mesh,
+            "textured": self.textured,
             "report": self.report,
         }
 
@@ -122,6 +124,8 @@ class RunSummary:
         lines.append(f"total {self.total_s:.1f} s in {self.workspace}")
         if self.mesh:
             lines.append(f"mesh: {self.mesh}")
+        if self.textured:
+            lines.append(f"textured model: {self.textured}")
         if self.report:
             lines.append(f"report: {self.report}")
         return "\n".join(lines)

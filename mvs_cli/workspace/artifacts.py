@@ -18,6 +18,7 @@ Layout (see README.md)::
     WS/depth_raw/            unfiltered PatchMatch results (same schema)
     WS/fused/                TSDF volume (volume.npz, volume.json), fused.ply, colmap_fused.ply
     WS/mesh/mesh.ply         the mesh (+ mesh.obj, mesh.glb on request)
+    WS/mesh/textured.*       `mvs texture`: .obj + .mtl + .png (the atlas), .glb (embedded)
     WS/render_eval.json      `mvs render-eval`: the mesh rendered into the photos, per view
 
 Stages never build paths or open files themselves: they ask the Workspace, which is the only
@@ -262,6 +263,39 @@ class Workspace(Manifest, WorkspaceLock):
     def mesh_export_path(self, fmt: str) -> Path:
         """``WS/mesh/mesh.<fmt>`` (ply, obj, glb)."""
         return self.mesh_dir / f"mesh.{fmt}"
+
+    def textured_path(self, suffix: str) -> Path:
+        """``WS/mesh/textured.<suffix>``: obj, mtl, png (the atlas) or glb."""
+        return self.mesh_dir / f"textured.{suffix}"
+
+    @property
+    def textured_paths(self) -> list[Path]:
+        """Every file of the textured model, the OBJ first."""
+        return [self.textured_path(s) for s in ("obj", "mtl", "png", "glb")]
+
+    def save_textured(self, mesh: Any) -> list[Path]:
+        """Write the textured model (a trimesh mesh with a texture): ``textured.obj`` naming
+        ``textured.mtl`` naming ``textured.png`` (relative paths, beside it), and
+        ``textured.glb`` with the atlas embedded, in glTF's y-up frame. Each file is written
+        whole or not at all; returns them."""
+        from trimesh.exchange.obj import export_obj
+
+        from mvs_cli.fusion.meshing import export_mesh
+
+        obj, mtl, png, glb = self.textured_paths
+        text, files = export_obj(
+            mesh, include_normals=False, include_color=False, include_texture=True,
+            return_texture=True, mtl_name=mtl.name,
+        )  # fmt: skip
+        if set(files) != {mtl.name, png.name}:
+            raise ValueError(f"the OBJ writer made {sorted(files)}, not {mtl.name}, {png.name}")
+        mtl_text = files[mtl.name].rstrip(b"\n") + b"\n"  # a last line some readers need ended
+        for path, data in ((png, files[png.name]), (mtl, mtl_text)):
+            with atomic_path(path) as tmp:
+                tmp.write_bytes(data)
+        atomic_write_text(obj, text)
+        export_mesh(mesh, glb)
+        return [obj, mtl, png, glb]
 
     @property
     def render_scores_path(self) -> Path:

@@ -1,0 +1,163 @@
+"""The UV atlas: charts unwrapped and packed by xatlas, and the atlas's texels rasterised.
+
+xatlas (the ``xatlas`` package, a binding of Jonathan Young's library) cuts the mesh into charts,
+flattens each and packs them into one atlas of about ``atlas_size_px`` on a side. It holds the
+GIL for its whole run (tens of seconds for 100k faces), so it runs in a child process that the
+parent waits on in short steps: Ctrl-C stops the stage (and kills the child) within a fraction
+of a second.
+
+Conventions: ``uv`` is in [0, 1], ``u`` to the right and ``v`` *down* the atlas image (row
+``v * height``), as the rasteriser uses them; :func:`obj_uv` turns them into OBJ's and glTF's
+v-up coordinates (trimesh's).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numba as nb
+import numpy as np
+
+POLL_S = 0.2  # how often the parent looks up from waiting for the child
+
+
+@dataclass(frozen=True)
+class Atlas:
+    """The unwrapped mesh: ``vertex_of`` (W,) the mesh vertex of every atlas vertex (a mesh
+    vertex on a chart seam has one per chart), ``faces`` (F, 3) the mesh's faces in atlas
+    vertices (same order as the mesh's faces), ``uv`` (W, 2) in [0, 1] (v down), and the
+    atlas image's size."""
+
+    vertex_of: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    width_px: int
+    height_px: int
+    charts: int
+
+
+class AtlasError(RuntimeError):
+    """xatlas failed or returned an atlas that does not fit the mesh."""
+
+
+def _unwrap_file(path: Path) -> None:  # pragma: no cover  (in the child process)
+    import xatlas
+
+    with np.load(path / "in.npz") as data:
+        vertices, faces = data["vertices"], data["faces"]
+        size_px, padding_px = int(data["size_px"]), int(data["padding_px"])
+    atlas = xatlas.Atlas()
+    atlas.add_mesh(vertices, faces)
+    chart_options = xatlas.ChartOptions()
+    chart_options.max_iterations = 1  # xatlas's default; more: better charts, slower
+    pack_options = xatlas.PackOptions()
+    pack_options.resolution = size_px
+    pack_options.padding = padding_px
+    pack_options.bilinear = True
+    atlas.generate(chart_options, pack_options)
+    if atlas.atlas_count != 1:
+        (path / "error.txt").write_text(f"xatlas made {atlas.atlas_count} atlas pages, not 1")
+        return
+    vmapping, indices, uvs = atlas[0]
+    np.savez(
+        path / "out.npz", vertex_of=vmapping, faces=indices, uv=uvs,
+        size=np.array([atlas.width, atlas.height, atlas.chart_count]),
+    )  # fmt: skip
+
+
+def unwrap(vertices: np.ndarray, faces: np.ndarray, size_px: int, padding_px: int) -> Atlas:
+    """The atlas of the mesh (``vertices`` (V, 3), ``faces`` (F, 3)) packed into about
+    ``size_px`` x ``size_px`` with ``padding_px`` texels between charts (xatlas, in a child
+    process ``python -m mvs_cli.texture.atlas DIR`` that reads and writes its arrays in a
+    temporary folder; see the module docstring)."""
+    with tempfile.TemporaryDirectory(prefix="mvs-atlas-") as tmp:
+        folder = Path(tmp)
+        np.savez(
+            folder / "in.npz",
+            vertices=np.ascontiguousarray(vertices, np.float32),
+            faces=np.ascontiguousarray(faces, np.uint32),
+            size_px=size_px, padding_px=padding_px,
+        )  # fmt: skip
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "mvs_cli.texture.atlas", str(folder)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        )  # fmt: skip
+        try:
+            while proc.poll() is None:
+                time.sleep(POLL_S)
+        finally:
+            if proc.poll() is None:  # Ctrl-C while xatlas runs
+                proc.kill()
+                proc.wait()
+        err = proc.stderr.read().decode(errors="replace").strip() if proc.stderr else ""
+        if proc.stderr:
+            proc.stderr.close()
+        if (folder / "error.txt").is_file():
+            raise AtlasError((folder / "error.txt").read_text())
+        if proc.returncode != 0 or not (folder / "out.npz").is_file():
+            last = err.splitlines()[-1] if err else "no message"
+            raise AtlasError(f"xatlas's process ended with status {proc.returncode}: {last}")
+        with np.load(folder / "out.npz") as out:
+            vmapping, indices, uvs = out["vertex_of"], out["faces"], out["uv"]
+            width, height, charts = (int(x) for x in out["size"])
+    indices = np.asarray(indices, np.int64)
+    if indices.shape != (len(faces), 3):
+        raise AtlasError(f"xatlas returned {indices.shape} faces for {len(faces)}")
+    return Atlas(
+        np.asarray(vmapping, np.int64), indices, np.asarray(uvs, np.float64),
+        width, height, charts,
+    )  # fmt: skip
+
+
+def obj_uv(uv: np.ndarray) -> np.ndarray:
+    """Texture coordinates with v up (OBJ, glTF through trimesh) from the atlas's v-down ones."""
+    return np.column_stack([uv[:, 0], 1.0 - uv[:, 1]])
+
+
+@nb.njit(cache=True)
+def _rasterise(tri_px, width, height, face_of, bary):  # fmt: skip
+    for f in range(tri_px.shape[0]):
+        x0, y0 = tri_px[f, 0, 0], tri_px[f, 0, 1]
+        x1, y1 = tri_px[f, 1, 0], tri_px[f, 1, 1]
+        x2, y2 = tri_px[f, 2, 0], tri_px[f, 2, 1]
+        det = (y1 - y2) * (x0 - x2) + (x2 - x1) * (y0 - y2)
+        if abs(det) < 1e-12:
+            continue
+        lo_x = max(0, int(np.floor(min(x0, x1, x2))))
+        hi_x = min(width - 1, int(np.ceil(max(x0, x1, x2))))
+        lo_y = max(0, int(np.floor(min(y0, y1, y2))))
+        hi_y = min(height - 1, int(np.ceil(max(y0, y1, y2))))
+        for y in range(lo_y, hi_y + 1):
+            py = y + 0.5
+            for x in range(lo_x, hi_x + 1):
+                px = x + 0.5
+                b0 = ((y1 - y2) * (px - x2) + (x2 - x1) * (py - y2)) / det
+                b1 = ((y2 - y0) * (px - x2) + (x0 - x2) * (py - y2)) / det
+                b2 = 1.0 - b0 - b1
+                if b0 < -1e-6 or b1 < -1e-6 or b2 < -1e-6:
+                    continue
+                face_of[y, x] = f
+                bary[y, x, 0] = b0
+                bary[y, x, 1] = b1
+                bary[y, x, 2] = b2
+
+
+def rasterise(atlas: Atlas) -> tuple[np.ndarray, np.ndarray]:
+    """Which face every texel of the atlas image lies in (H, W) int32, -1 for none, and its
+    barycentric coordinates there (H, W, 3) float32 (weights of the face's three corners), for
+    the texel centres."""
+    h, w = atlas.height_px, atlas.width_px
+    tri_px = atlas.uv[atlas.faces] * np.array([w, h], np.float64)  # (F, 3, 2)
+    face_of = np.full((h, w), -1, np.int32)
+    bary = np.zeros((h, w, 3), np.float32)
+    _rasterise(np.ascontiguousarray(tri_px), w, h, face_of, bary)
+    return face_of, bary
+
+
+if __name__ == "__main__":  # pragma: no cover  (the child process of :func:`unwrap`)
+    _unwrap_file(Path(sys.argv[1]))
