@@ -591,6 +591,17 @@ class DepthConfig(_Section):
         gt=0,
         le=1,
     )
+    fill_gap_step_clearance_px: float = _f(
+        8.0,
+        "filter: pixels closed by the gap filling that lie within this distance of a depth step "
+        "(measured neighbours whose log depths differ by more than fill_gap_max_rel_step) stay "
+        "empty: the depths next to an occluding edge are the least reliable (0 = off; chosen "
+        "on yard: within 1 % 0.962 -> 0.958, accuracy 0.9919 -> 0.9929, 0.9934 with no "
+        "filling)",
+        "px",
+        ge=0,
+        le=64,
+    )
     init_wide_fraction: float = _f(
         0.25,
         "random start: pixels drawing their depth from the whole search range (the frusta's "

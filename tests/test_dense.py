@@ -421,6 +421,36 @@ def test_fill_gaps_closes_short_gaps_on_a_surface_and_nothing_else(size):
     np.testing.assert_array_equal(d0, d_in)
 
 
+def test_fill_gaps_leaves_the_pixels_next_to_a_depth_step_empty():
+    """With a step clearance, a gap whose two ends lie on one surface is still closed far from
+    an occluding edge, but not within the clearance of one (where the measured depths are the
+    least reliable); without it both are closed. The depth stage's default takes it."""
+    from mvs_cli.config import load_config
+    from mvs_cli.dense.filtering import depth_steps, fill_gaps
+    from mvs_cli.stages.depth import filter_settings
+
+    h, w = 40, 60
+    depth = np.full((h, w), 2.0, np.float32)
+    depth[:, 30:] = 3.0  # a foreground at 2 next to a background at 3: a step at x = 29 | 30
+    normal = np.zeros((h, w, 3), np.float32)
+    normal[..., 2] = -1
+    conf = np.full((h, w), 0.8, np.float32)
+    holes = np.zeros((h, w), bool)
+    holes[20, 5:9] = True  # on the foreground, 21 px from the step
+    holes[10, 25:28] = True  # on the foreground too, 2 px from the step
+    d_in = np.where(holes, 0, depth)
+    steps = depth_steps(d_in, 0.025)
+    assert steps[:, 29:31].all() and steps.sum() == 2 * h
+    d, n, c = fill_gaps(d_in, normal, conf, 15, 0.025, step_clearance_px=8)
+    np.testing.assert_allclose(d[20, 5:9], 2.0, rtol=1e-6)
+    assert (d[10, 25:28] == 0).all() and (n[10, 25:28] == 0).all() and (c[10, 25:28] == 0).all()
+    np.testing.assert_array_equal(d[~holes], d_in[~holes])  # measured pixels are kept
+    d0, _, _ = fill_gaps(d_in, normal, conf, 15, 0.025, step_clearance_px=0)
+    np.testing.assert_allclose(d0[holes], 2.0, rtol=1e-6)
+    cfg = load_config().depth
+    assert filter_settings(cfg).fill_gap_step_clearance_px == cfg.fill_gap_step_clearance_px == 8
+
+
 def test_depth_range_of_a_view_without_its_own_sparse_points():
     from mvs_cli.dense.views import ViewCamera, depth_range_of
 

@@ -172,6 +172,23 @@ class FilterSettings:
     fill_from_views: bool = True
     fill_gap_px: int = 15
     fill_gap_max_rel_step: float = 0.025
+    fill_gap_step_clearance_px: float = 8.0
+
+
+def depth_steps(depth: np.ndarray, max_rel_step: float) -> np.ndarray:
+    """The pixels (bool) on either side of a depth step: a pair of 4-neighbours, both with a
+    depth, whose log depths differ by more than ``max_rel_step``."""
+    valid = depth > 0
+    logd = np.log(np.where(valid, depth, 1.0))
+    steps = np.zeros(depth.shape, bool)
+    for a, b, sa, sb in (
+        (logd[:, :-1], logd[:, 1:], np.s_[:, :-1], np.s_[:, 1:]),
+        (logd[:-1], logd[1:], np.s_[:-1], np.s_[1:]),
+    ):
+        step = valid[sa] & valid[sb] & (np.abs(b - a) > max_rel_step)
+        steps[sa] |= step
+        steps[sb] |= step
+    return steps
 
 
 def fill_gaps(
@@ -180,6 +197,7 @@ def fill_gaps(
     confidence: np.ndarray,
     max_gap_px: int,
     max_rel_step: float,
+    step_clearance_px: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Short runs of missing depth closed where both ends lie on one surface: along each row,
     then along each column of the result, a run of at most ``max_gap_px`` pixels whose two
@@ -187,12 +205,27 @@ def fill_gaps(
     inverse depth interpolated linearly between them (a plane's inverse depth is affine in
     the pixel coordinates), the normal interpolated likewise and renormalised, and the lower
     of the two confidences. A run that touches the border, or whose ends are a depth step (an
-    occluding edge), stays empty. Returns new arrays."""
+    occluding edge), stays empty.
+
+    With ``step_clearance_px`` > 0, the closed pixels within that distance (OpenCV's 3 x 3
+    chamfer approximation of the Euclidean distance) of a depth step of the input
+    (:func:`depth_steps` with ``max_rel_step``) are emptied again: next to an occluding edge
+    the measured depths are least reliable (the foreground spills over the background) and a
+    gap there often spans the two surfaces at the ends of two different runs; on ``yard`` the
+    closed pixels within 8 px of a step were 79 % within 1 % of the truth, the others 97 %.
+    Returns new arrays."""
     depth = depth.astype(np.float32, copy=True)
     normal = normal.astype(np.float32, copy=True)
     confidence = confidence.astype(np.float32, copy=True)
     if max_gap_px <= 0:
         return depth, normal, confidence
+    measured = depth > 0
+    near_step = None
+    if step_clearance_px > 0:
+        steps = depth_steps(depth, max_rel_step)
+        if steps.any():
+            dist = cv2.distanceTransform((~steps).astype(np.uint8), cv2.DIST_L2, 3)
+            near_step = dist <= step_clearance_px
     for axis in (1, 0):
         d = depth if axis == 1 else depth.T
         n = normal if axis == 1 else normal.transpose(1, 0, 2)
@@ -217,6 +250,11 @@ def fill_gaps(
         norm = np.linalg.norm(m, axis=1, keepdims=True)
         n[ys, xs] = np.where(norm > 1e-6, m / np.maximum(norm, 1e-6), 0)
         c[ys, xs] = np.minimum(c[ys, lo], c[ys, hi])
+    if near_step is not None:
+        undo = near_step & ~measured
+        depth[undo] = 0
+        normal[undo] = 0
+        confidence[undo] = 0
     return depth, normal, confidence
 
 
@@ -356,9 +394,11 @@ def filter_depth(
 
     Then short gaps between two ends on one surface are closed (:func:`fill_gaps`,
     ``fill_gap_px``, ``fill_gap_max_rel_step``; OpenMVS's depth-map gap interpolation does the
-    same, with 7 px and 2.5 %). The closed pixels are not checked against the other views: on
-    ``yard`` (the multi-view tuning scene) checking them kept 0.951 of the pixels within 1 %
-    against 0.962 without, both at least 99.2 % accurate.
+    same, with 7 px and 2.5 %), except within ``fill_gap_step_clearance_px`` of a depth step.
+    The closed pixels are not checked against the other views: on ``yard`` (the multi-view
+    tuning scene) checking them kept 0.951 of the pixels within 1 % at 0.9926 accurate; the
+    step clearance keeps 0.958 at 0.9929 (0.962 at 0.9919 without it, 0.9385 at 0.9934 with
+    no gap filling).
 
     With ``fill_holes`` the rejected pixels are filled along rows (:func:`fill_along_rows`) and
     get confidence 0, so that fusion can leave them out.
@@ -385,7 +425,12 @@ def filter_depth(
     confidence = np.where(depth > 0, agree * np.clip(1 - cost / 2, 0, 1), 0).astype(np.float32)
     normal[depth <= 0] = 0
     depth, normal, confidence = fill_gaps(
-        depth, normal, confidence, s.fill_gap_px, s.fill_gap_max_rel_step
+        depth,
+        normal,
+        confidence,
+        s.fill_gap_px,
+        s.fill_gap_max_rel_step,
+        s.fill_gap_step_clearance_px,
     )
     if s.fill_holes:
         depth = fill_along_rows(depth)  # the filled pixels keep no normal
