@@ -34,6 +34,10 @@ is written. Layouts:
 ``obj`` / ``glb`` / ``mesh-ply``: ``OUT/mesh.obj`` / ``mesh.glb`` / ``mesh.ply``, the mesh of
 `mvs mesh` with its vertex colours (OBJ: ``v x y z r g b``; glTF: ``COLOR_0``; the PLY is a
 copy).
+
+``textured``: ``OUT/textured.obj`` + ``textured.mtl`` + ``textured.png`` and ``OUT/textured.glb``,
+the model of `mvs texture` (copies; the OBJ names the MTL and the MTL the PNG by relative
+paths, so the folder can be moved or zipped whole).
 """
 
 from __future__ import annotations
@@ -69,6 +73,7 @@ class ExportFormat(enum.StrEnum):
     OBJ = "obj"
     GLB = "glb"
     MESH_PLY = "mesh-ply"
+    TEXTURED = "textured"
 
 
 FORMATS: tuple[str, ...] = tuple(f.value for f in ExportFormat)
@@ -300,6 +305,22 @@ def _mesh(ws: Workspace, kind: ExportFormat) -> Writer:
     return write
 
 
+def _textured(ws: Workspace, kind: ExportFormat) -> Writer:
+    rec = ws.require("texture", COMMAND, "textured model", f"mvs texture {ws.root}")
+    if not ws.outputs_intact(rec):
+        raise MissingInputError(
+            f"the textured model in {ws.root} changed since `mvs texture` made it: run "
+            f"`mvs texture {ws.root} --force` before `mvs export`"
+        )
+
+    def write(root: Path) -> dict[str, int]:
+        for path in ws.textured_paths:
+            shutil.copyfile(path, root / path.name)
+        return {k: int(rec.counts[k]) for k in ("faces", "charts") if k in rec.counts}
+
+    return write
+
+
 _PREPARE: dict[ExportFormat, Callable[[Workspace, ExportFormat], Writer]] = {
     ExportFormat.COLMAP_TEXT: _colmap,
     ExportFormat.COLMAP_BIN: _colmap,
@@ -308,4 +329,5 @@ _PREPARE: dict[ExportFormat, Callable[[Workspace, ExportFormat], Writer]] = {
     ExportFormat.OBJ: _mesh,
     ExportFormat.GLB: _mesh,
     ExportFormat.MESH_PLY: _mesh,
+    ExportFormat.TEXTURED: _textured,
 }

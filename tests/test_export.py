@@ -215,6 +215,20 @@ def test_mesh_exports_keep_vertices_faces_and_colours(
     np.testing.assert_array_equal(got.visual.vertex_colors, ref.visual.vertex_colors)
 
 
+def test_the_textured_export_opens_where_it_is_moved(
+    exports: dict[str, ExportResult], small_finished_ws: Workspace, tmp_path: Path
+):
+    res = exports["textured"]
+    names = ["textured.glb", "textured.mtl", "textured.obj", "textured.png"]
+    assert sorted(p.name for p in res.files) == names
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(res.out, moved)  # relative paths: the folder works anywhere
+    got = trimesh.load(moved / "textured.obj", force="mesh", process=False)
+    assert got.visual.kind == "texture" and got.visual.material.image is not None
+    faces = small_finished_ws.record("texture").counts["faces"]
+    assert len(got.faces) == res.counts["faces"] == faces
+
+
 # ---- refusals ------------------------------------------------------------------------------------
 def test_an_export_before_the_mesh_names_the_command(ws_copy: Workspace, tmp_path: Path):
     ws_copy.invalidate("mesh")

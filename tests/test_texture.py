@@ -272,3 +272,51 @@ def test_bad_settings_are_refused_in_one_line(textured_ws):
     res = CliRunner().invoke(cli, ["texture", str(textured_ws.root), "--atlas-size-px", "10"])
     assert res.exit_code == 2
     assert "--atlas-size-px" in res.output and "Traceback" not in res.output
+
+
+def test_ctrl_c_stops_the_unwrapping_within_a_second():
+    """xatlas holds the GIL for its whole run: it runs in a child process, which Ctrl-C (here a
+    SIGINT to the parent alone) ends at once, instead of after the unwrapping."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    script = textwrap.dedent(
+        """
+        import time, trimesh
+        from mvs_cli.texture.atlas import unwrap
+        sphere = trimesh.creation.icosphere(subdivisions=7)  # 328k faces: xatlas takes > 10 s
+        print("started", flush=True)
+        try:
+            unwrap(sphere.vertices, sphere.faces, 4096, 2)
+            print("finished", flush=True)
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+        """
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        assert proc.stdout.readline().strip() == "started"
+        children: list[str] = []
+        for _ in range(100):  # the child starts once the blocks are written
+            children = subprocess.run(
+                ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
+            ).stdout.split()
+            if children:
+                break
+            time.sleep(0.2)
+        assert children, "no xatlas process"
+        time.sleep(2)  # inside xatlas
+        t0 = time.monotonic()
+        os.kill(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        assert "interrupted" in out and time.monotonic() - t0 < 1.5
+        assert not any(Path(f"/proc/{c}").exists() for c in children)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)

@@ -332,7 +332,8 @@ def export(workspace: Path, fmt: str, out: Path, force: bool) -> None:
     """Export WORKSPACE's results as FORMAT into the folder OUT: colmap-text / colmap-bin
     (OUT/sparse: the SfM model; OUT/dense/{images,sparse}: the undistorted images and their
     PINHOLE model), nerfstudio (OUT/transforms.json, images/, sparse_pc.ply), ply (the fused
-    points with normals and colours), obj / glb / mesh-ply (the mesh, vertex colours)."""
+    points with normals and colours), obj / glb / mesh-ply (the mesh, vertex colours),
+    textured (the textured model of `mvs texture`: OBJ + MTL + PNG, and GLB)."""
     from mvs_cli.export import export as run_export
 
     ws = open_workspace(workspace)

@@ -1,8 +1,9 @@
 """The UV atlas: charts unwrapped and packed by xatlas, and the atlas's texels rasterised.
 
-xatlas (the ``xatlas`` package, a binding of Jonathan Young's library) cuts the mesh into charts,
-flattens each and packs them into one atlas of about ``atlas_size_px`` on a side. It holds the
-GIL for its whole run (tens of seconds for 100k faces), so it runs in a child process that the
+xatlas (the ``xatlas`` package, a binding of Jonathan Young's library) cuts the mesh (in spatial
+blocks, :data:`BLOCK_FACES`) into charts, flattens each and packs them into one atlas of at most
+``atlas_size_px`` on a side. It holds the GIL for its whole run (seconds to tens of seconds), so
+it runs in a child process that the
 parent waits on in short steps: Ctrl-C stops the stage (and kills the child) within a fraction
 of a second.
 
@@ -24,6 +25,11 @@ import numba as nb
 import numpy as np
 
 POLL_S = 0.2  # how often the parent looks up from waiting for the child
+BLOCK_FACES = 5000
+"""The mesh goes to xatlas in spatial blocks of at most this many faces (:func:`blocks`), packed
+into one atlas: xatlas's chart growing is much faster on small meshes (50k faces: 25 s whole,
+a few seconds in blocks), and it crashed (SIGSEGV) on some large smooth ones whole (an
+82k-face sphere) and not in blocks. A block's edges are chart edges."""
 
 
 @dataclass(frozen=True)
@@ -45,14 +51,39 @@ class AtlasError(RuntimeError):
     """xatlas failed or returned an atlas that does not fit the mesh."""
 
 
+def blocks(centres: np.ndarray, max_faces: int) -> np.ndarray:
+    """A block number for every face (by its centre, ``centres`` (F, 3)): halved along the
+    longest side of the block's bounding box at the median until no block has more than
+    ``max_faces`` faces. Vectorised over the blocks of each level."""
+    block = np.zeros(len(centres), np.int64)
+    while True:
+        counts = np.bincount(block)
+        big = np.nonzero(counts > max_faces)[0]
+        if len(big) == 0:
+            return np.unique(block, return_inverse=True)[1]
+        n = int(block.max()) + 1
+        for b in big:  # one split per oversized block and level: at most log2(F) levels
+            at = np.nonzero(block == b)[0]
+            c = centres[at]
+            axis = int(np.argmax(c.max(axis=0) - c.min(axis=0)))
+            order = np.argsort(c[:, axis], kind="stable")
+            block[at[order[len(at) // 2 :]]] = n
+            n += 1
+
+
 def _unwrap_file(path: Path) -> None:  # pragma: no cover  (in the child process)
     import xatlas
 
     with np.load(path / "in.npz") as data:
-        vertices, faces = data["vertices"], data["faces"]
+        vertices, faces, block = data["vertices"], data["faces"], data["block"]
         size_px, padding_px = int(data["size_px"]), int(data["padding_px"])
     atlas = xatlas.Atlas()
-    atlas.add_mesh(vertices, faces)
+    parts = []
+    for b in range(int(block.max()) + 1):
+        at = np.nonzero(block == b)[0]
+        used, local = np.unique(faces[at], return_inverse=True)
+        atlas.add_mesh(vertices[used], local.reshape(-1, 3).astype(np.uint32))
+        parts.append((at, used))
     chart_options = xatlas.ChartOptions()
     chart_options.max_iterations = 1  # xatlas's default; more: better charts, slower
     pack_options = xatlas.PackOptions()
@@ -63,24 +94,46 @@ def _unwrap_file(path: Path) -> None:  # pragma: no cover  (in the child process
     if atlas.atlas_count != 1:
         (path / "error.txt").write_text(f"xatlas made {atlas.atlas_count} atlas pages, not 1")
         return
-    vmapping, indices, uvs = atlas[0]
+    vertex_of, out_faces, uv = [], np.zeros_like(faces, dtype=np.int64), []
+    offset = 0
+    for i, (at, used) in enumerate(parts):
+        vmapping, indices, uvs = atlas[i]
+        vertex_of.append(used[vmapping])
+        out_faces[at] = np.asarray(indices, np.int64) + offset
+        uv.append(uvs)
+        offset += len(vmapping)
     np.savez(
-        path / "out.npz", vertex_of=vmapping, faces=indices, uv=uvs,
-        size=np.array([atlas.width, atlas.height, atlas.chart_count]),
+        path / "out.npz", vertex_of=np.concatenate(vertex_of), faces=out_faces,
+        uv=np.concatenate(uv), size=np.array([atlas.width, atlas.height, atlas.chart_count]),
     )  # fmt: skip
 
 
 def unwrap(vertices: np.ndarray, faces: np.ndarray, size_px: int, padding_px: int) -> Atlas:
-    """The atlas of the mesh (``vertices`` (V, 3), ``faces`` (F, 3)) packed into about
-    ``size_px`` x ``size_px`` with ``padding_px`` texels between charts (xatlas, in a child
-    process ``python -m mvs_cli.texture.atlas DIR`` that reads and writes its arrays in a
-    temporary folder; see the module docstring)."""
+    """The atlas of the mesh (``vertices`` (V, 3), ``faces`` (F, 3)) packed into at most
+    ``size_px`` x ``size_px`` with ``padding_px`` texels between charts. xatlas takes the size
+    as a target and may exceed it by 10-15 %: it is asked again for a smaller one then (at
+    most twice)."""
+    asked = size_px
+    for _ in range(3):
+        atlas = _unwrap_once(vertices, faces, asked, padding_px)
+        longest = max(atlas.width_px, atlas.height_px)
+        if longest <= size_px:
+            break
+        asked = max(16, int(asked * size_px / longest) - 1)
+    return atlas
+
+
+def _unwrap_once(vertices: np.ndarray, faces: np.ndarray, size_px: int, padding_px: int) -> Atlas:
+    """One xatlas run, in a child process ``python -m mvs_cli.texture.atlas DIR`` that reads
+    and writes its arrays in a temporary folder (see the module docstring)."""
     with tempfile.TemporaryDirectory(prefix="mvs-atlas-") as tmp:
         folder = Path(tmp)
         np.savez(
             folder / "in.npz",
             vertices=np.ascontiguousarray(vertices, np.float32),
             faces=np.ascontiguousarray(faces, np.uint32),
+            block=blocks(np.asarray(vertices, np.float64)[np.asarray(faces)].mean(axis=1),
+                         BLOCK_FACES),
             size_px=size_px, padding_px=padding_px,
         )  # fmt: skip
         proc = subprocess.Popen(
