@@ -149,6 +149,10 @@ class VolumeFileError(MvsError):
     """A saved volume cannot be read (the stage turns it into a DamagedFileError)."""
 
 
+class AtlasError(MvsError):
+    """xatlas failed (its process ended badly) or returned an atlas that does not fit the mesh."""
+
+
 class ColmapArrayError(MvsError, ValueError):
     """A file is not a COLMAP dense array."""
 

@@ -173,7 +173,7 @@ def test_damage_its_size_and_time_do_not_show_is_remade_once(finished, scene, tm
     os.utime(volume, ns=(st.st_atime_ns, st.st_mtime_ns))
     ws.invalidate("mesh")
     ran, _ = _rerun(ws, scene)
-    assert ran == ["fuse", "mesh"], ran
+    assert ran == ["fuse", "mesh", "texture"], ran  # the texture reads the remade mesh
     assert _outputs(ws) == finished[1]
 
 

@@ -186,7 +186,16 @@ def test_report_json_holds_the_manifests_numbers(reported: Workspace):
 
     numbers = json.loads(reported.report_json_path.read_text())
     stages = {s["stage"]: s for s in numbers["stages"]}
-    assert list(stages) == ["features", "match", "sfm", "undistort", "depth", "fuse", "mesh"]
+    assert list(stages) == [
+        "features",
+        "match",
+        "sfm",
+        "undistort",
+        "depth",
+        "fuse",
+        "mesh",
+        "texture",
+    ]
     for name, s in stages.items():
         rec = reported.record(name)
         assert s["state"] == "done" and s["counts"] == rec.counts
@@ -340,7 +349,7 @@ def test_run_ends_with_the_summary_json_the_report_and_the_log(small_finished_ws
     res = runner.invoke(cli, ["run", images, str(root), "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)  # stdout is the JSON alone
-    assert [s["stage"] for s in summary["stages"]][-1] == "mesh"
+    assert [s["stage"] for s in summary["stages"]][-1] == "texture"
     assert not any(s["ran"] for s in summary["stages"])  # all up to date
     assert Path(summary["report"]).is_file() and summary["report"].endswith("index.html")
     assert summary["stages"][2]["counts"]["registered_images"] == 8

@@ -153,11 +153,14 @@ def clean_mesh(
     min_component_fraction: float,
     smooth_iterations: int = 0,
     target_faces: int | None = None,
+    fill_holes: bool = True,
 ):
-    """The cleanup of the module docstring; returns (mesh, components dropped)."""
+    """The cleanup of the module docstring; returns (mesh, components dropped). ``fill_holes``
+    False: a mesh already cleaned once (the texture stage's decimation) skips that step."""
     import trimesh
 
-    trimesh.repair.fill_holes(mesh)
+    if fill_holes:
+        trimesh.repair.fill_holes(mesh)
     dropped = drop_small_components(mesh, min_component_fraction)
     if smooth_iterations > 0 and len(mesh.faces):
         trimesh.smoothing.filter_taubin(mesh, iterations=int(smooth_iterations))

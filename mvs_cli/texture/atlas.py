@@ -24,6 +24,8 @@ from pathlib import Path
 import numba as nb
 import numpy as np
 
+from mvs_cli.errors import AtlasError
+
 POLL_S = 0.2  # how often the parent looks up from waiting for the child
 BLOCK_FACES = 5000
 """The mesh goes to xatlas in spatial blocks of at most this many faces (:func:`blocks`), packed
@@ -45,10 +47,6 @@ class Atlas:
     width_px: int
     height_px: int
     charts: int
-
-
-class AtlasError(RuntimeError):
-    """xatlas failed or returned an atlas that does not fit the mesh."""
 
 
 def blocks(centres: np.ndarray, max_faces: int) -> np.ndarray:

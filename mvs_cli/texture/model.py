@@ -60,7 +60,7 @@ def decimated(mesh: Any, target_faces: int | None) -> Any:
     from mvs_cli.fusion.meshing import clean_mesh, split_nonmanifold_vertices
 
     if target_faces is not None and len(mesh.faces) > target_faces:
-        mesh, _ = clean_mesh(mesh, 0.0, 0, target_faces)
+        mesh, _ = clean_mesh(mesh, 0.0, 0, target_faces, fill_holes=False)  # mvs mesh filled them
     mesh, _ = split_nonmanifold_vertices(mesh)
     return mesh
 
