@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs
+.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs bench-texture
 
 setup: $(STAMP)
 
@@ -31,7 +31,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) work *.egg-info
 
-bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs
+bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs bench-texture
 
 bench-features: setup
 	$(BIN)/python benchmarks/bench_features.py
@@ -71,3 +71,6 @@ bench-presets: setup
 
 bench-openmvs: setup
 	$(BIN)/python benchmarks/bench_openmvs.py
+
+bench-texture: setup
+	$(BIN)/python benchmarks/bench_texture.py
