@@ -615,7 +615,7 @@ def omvs_rows(results: Sequence[Result]) -> list[list[str]]:
 
 
 SWEEP_HEADER = ["target_faces", "faces", "atlas px", "full PSNR dB (both)",
-                "textured PSNR dB (both)", "gain dB", "both covered / textured covered",
+                "textured PSNR dB (both)", "gain dB", "both covered / full covered",
                 "textured covered", "textured PSNR dB (own)", "texture s", "peak MiB",
                 "unwrap s", "bake s"]  # fmt: skip
 
