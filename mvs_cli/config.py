@@ -740,7 +740,7 @@ class TextureConfig(_Section):
     atlas_size_px: int = _f(
         4096,
         "largest edge of the texture atlas; smaller where the photos hold fewer pixels of "
-        "the surface (a texel per pixel of the photo that sees a face largest)",
+        "the surface (a texel per pixel of the photos that see the faces largest)",
         "px",
         ge=64, le=16384,
     )  # fmt: skip

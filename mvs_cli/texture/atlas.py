@@ -14,6 +14,7 @@ v-up coordinates (trimesh's).
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tempfile
@@ -75,6 +76,7 @@ def _unwrap_file(path: Path) -> None:  # pragma: no cover  (in the child process
     with np.load(path / "in.npz") as data:
         vertices, faces, block = data["vertices"], data["faces"], data["block"]
         size_px, padding_px = int(data["size_px"]), int(data["padding_px"])
+        texels_per_unit = float(data["texels_per_unit"])
     atlas = xatlas.Atlas()
     parts = []
     for b in range(int(block.max()) + 1):
@@ -85,7 +87,8 @@ def _unwrap_file(path: Path) -> None:  # pragma: no cover  (in the child process
     chart_options = xatlas.ChartOptions()
     chart_options.max_iterations = 1  # xatlas's default; more: better charts, slower
     pack_options = xatlas.PackOptions()
-    pack_options.resolution = size_px
+    pack_options.resolution = size_px  # 0: as large as texels_per_unit makes it
+    pack_options.texels_per_unit = texels_per_unit  # 0: as many as fill size_px
     pack_options.padding = padding_px
     pack_options.bilinear = True
     atlas.generate(chart_options, pack_options)
@@ -106,22 +109,31 @@ def _unwrap_file(path: Path) -> None:  # pragma: no cover  (in the child process
     )  # fmt: skip
 
 
-def unwrap(vertices: np.ndarray, faces: np.ndarray, size_px: int, padding_px: int) -> Atlas:
-    """The atlas of the mesh (``vertices`` (V, 3), ``faces`` (F, 3)) packed into at most
-    ``size_px`` x ``size_px`` with ``padding_px`` texels between charts. xatlas takes the size
-    as a target and may exceed it by 10-15 %: it is asked again for a smaller one then (at
-    most twice)."""
-    asked = size_px
-    for _ in range(3):
-        atlas = _unwrap_once(vertices, faces, asked, padding_px)
+def unwrap(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    size_px: int,
+    padding_px: int,
+    texels_per_unit: float = 0.0,
+) -> Atlas:
+    """The atlas of the mesh (``vertices`` (V, 3), ``faces`` (F, 3)) at ``texels_per_unit``
+    texels per model unit (0: as many as fill ``size_px``), at most ``size_px`` on a side, with
+    ``padding_px`` texels between charts. An atlas that comes out larger is made again at the
+    density that fits (xatlas's packing is not exactly predictable: at most twice), and last
+    packed into ``size_px`` whatever the density."""
+    density = float(texels_per_unit)
+    for _ in range(3 if density > 0 else 0):
+        atlas = _unwrap_once(vertices, faces, 0, padding_px, density)
         longest = max(atlas.width_px, atlas.height_px)
         if longest <= size_px:
-            break
-        asked = max(16, int(asked * size_px / longest) - 1)
-    return atlas
+            return atlas
+        density *= 0.98 * size_px / longest
+    return _unwrap_once(vertices, faces, size_px, padding_px, 0.0)
 
 
-def _unwrap_once(vertices: np.ndarray, faces: np.ndarray, size_px: int, padding_px: int) -> Atlas:
+def _unwrap_once(
+    vertices: np.ndarray, faces: np.ndarray, size_px: int, padding_px: int, texels_per_unit: float
+) -> Atlas:
     """One xatlas run, in a child process ``python -m mvs_cli.texture.atlas DIR`` that reads
     and writes its arrays in a temporary folder (see the module docstring)."""
     with tempfile.TemporaryDirectory(prefix="mvs-atlas-") as tmp:
@@ -132,10 +144,10 @@ def _unwrap_once(vertices: np.ndarray, faces: np.ndarray, size_px: int, padding_
             faces=np.ascontiguousarray(faces, np.uint32),
             block=blocks(np.asarray(vertices, np.float64)[np.asarray(faces)].mean(axis=1),
                          BLOCK_FACES),
-            size_px=size_px, padding_px=padding_px,
+            size_px=size_px, padding_px=padding_px, texels_per_unit=texels_per_unit,
         )  # fmt: skip
         proc = subprocess.Popen(
-            [sys.executable, "-m", "mvs_cli.texture.atlas", str(folder)],
+            [sys.executable, "-m", "mvs_cli.texture.atlas", str(folder), str(os.getpid())],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         )  # fmt: skip
         try:
@@ -211,4 +223,7 @@ def rasterise(atlas: Atlas) -> tuple[np.ndarray, np.ndarray]:
 
 
 if __name__ == "__main__":  # pragma: no cover  (the child process of :func:`unwrap`)
+    from mvs_cli.procs import die_with_parent
+
+    die_with_parent(int(sys.argv[2]))  # a killed `mvs` leaves no xatlas running
     _unwrap_file(Path(sys.argv[1]))

@@ -95,8 +95,8 @@ def texture(
     labels = choose_views(cands, faces, cfg.smoothness)
     times["views_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    size_px = atlas_size(cands, len(faces), cfg.atlas_size_px)
-    atlas = unwrap(vertices, faces, size_px, cfg.padding_px)
+    density = texel_density(vertices, faces, cands)
+    atlas = unwrap(vertices, faces, cfg.atlas_size_px, cfg.padding_px, density)
     times["unwrap_s"] = time.perf_counter() - t
     log.info(
         "texture: %d faces unwrapped into %d charts, atlas %d x %d px (%.1f s)",
@@ -140,19 +140,18 @@ def texture(
     return TexturedMesh(vertices[atlas.vertex_of], atlas.faces, obj_uv(atlas.uv), baked.rgb, counts)
 
 
-PACKING_EFFICIENCY = 0.6  # share of an xatlas atlas its charts cover (measured 0.6-0.7)
-MIN_ATLAS_PX = 256
-
-
-def atlas_size(cands: Any, n_faces: int, max_size_px: int) -> int:
-    """The atlas edge (px) that holds the surface at the resolution of its best photos: every
-    face as many texels as it has pixels in the photo that sees it largest, over
-    :data:`PACKING_EFFICIENCY`; at least :data:`MIN_ATLAS_PX`, at most ``max_size_px``
-    (``texture.atlas_size_px``)."""
-    best = np.zeros(n_faces)
+def texel_density(vertices: np.ndarray, faces: np.ndarray, cands: Any) -> float:
+    """Texels per model unit that hold the surface at the resolution of its best photos: the
+    square root of the pixels the faces have in the photos that see them largest over their
+    area (0 when no photo sees any)."""
+    best = np.zeros(len(faces))
     np.maximum.at(best, cands.face, cands.score)
-    side = int(np.ceil(np.sqrt(best.sum() / PACKING_EFFICIENCY)))
-    return int(min(max_size_px, max(MIN_ATLAS_PX, side)))
+    tri = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    seen = best > 0
+    if not seen.any() or area[seen].sum() <= 0:
+        return 0.0
+    return float(np.sqrt(best[seen].sum() / area[seen].sum()))
 
 
 def _patches(faces: np.ndarray, labels: np.ndarray) -> int:
