@@ -42,13 +42,16 @@ def _photos(ws: Workspace) -> tuple[Any, dict[str, Any]]:
 
 def prepare(ctx: Context) -> list[Any]:
     rec, infos = _photos(ctx.ws)
+    ctx.state = rec, infos  # for the action: the model is read once
+    registered = {rec.images[i].name for i in rec.reg_image_ids()}
     # the photos as features read them: a photo replaced in place is a new input
-    return sorted(
-        (info.name, info.width_px, info.height_px, info.orientation, info.path.stat().st_size,
-         info.path.stat().st_mtime_ns)
-        for name, info in infos.items()
-        if name in {rec.images[i].name for i in rec.reg_image_ids()}
-    )  # fmt: skip
+    out = []
+    for name, info in infos.items():
+        if name in registered:
+            st = info.path.stat()
+            out.append((name, info.width_px, info.height_px, info.orientation, st.st_size,
+                        st.st_mtime_ns))  # fmt: skip
+    return sorted(out)
 
 
 def _views(rec: Any, infos: dict[str, Any], cfg: TextureConfig) -> list[Any]:
@@ -78,7 +81,7 @@ def action(ctx: Context) -> Outcome:
     from mvs_cli.texture.model import decimated, texture
 
     ws, cfg = ctx.ws, ctx.cfg
-    rec, infos = _photos(ws)
+    rec, infos = ctx.state
     full = ws.load_mesh("texture")
     mesh = decimated(full, cfg.target_faces)
     log.info("texture: %d faces (of the mesh's %d)", len(mesh.faces), len(full.faces))
