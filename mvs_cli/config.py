@@ -739,10 +739,17 @@ class TextureConfig(_Section):
     )
     atlas_size_px: int = _f(
         4096,
-        "largest edge of the texture atlas; smaller where the photos hold fewer pixels of "
-        "the surface (a texel per pixel of the photos that see the faces largest)",
+        "largest edge of an atlas page (a PNG); the texels are one per pixel of the photos "
+        "that see the faces largest, on as many pages as that needs",
         "px",
         ge=64, le=16384,
+    )  # fmt: skip
+    atlas_max_pages: int = _f(
+        4,
+        "most atlas pages; a surface that needs more at the photos' resolution is given fewer "
+        "texels (4 pages of 4096 px hold as many as OpenMVS's one 8192 px texture)",
+        "count",
+        ge=1, le=64,
     )  # fmt: skip
     padding_px: int = _f(
         4, "texels between charts, filled with the nearest chart's colour", "px", ge=0, le=64

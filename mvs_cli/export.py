@@ -35,9 +35,10 @@ is written. Layouts:
 `mvs mesh` with its vertex colours (OBJ: ``v x y z r g b``; glTF: ``COLOR_0``; the PLY is a
 copy).
 
-``textured``: ``OUT/textured.obj`` + ``textured.mtl`` + ``textured.png`` and ``OUT/textured.glb``,
-the model of `mvs texture` (copies; the OBJ names the MTL and the MTL the PNG by relative
-paths, so the folder can be moved or zipped whole).
+``textured``: ``OUT/textured.obj`` + ``textured.mtl`` + the atlas pages ``textured.png``
+(``textured_1.png``, ... where the atlas has several) and ``OUT/textured.glb``, the model of
+`mvs texture` (copies; the OBJ names the MTL and the MTL the PNGs by relative paths, so the
+folder can be moved or zipped whole).
 """
 
 from __future__ import annotations
@@ -314,8 +315,8 @@ def _textured(ws: Workspace, kind: ExportFormat) -> Writer:
         )
 
     def write(root: Path) -> dict[str, int]:
-        for path in ws.textured_paths:
-            shutil.copyfile(path, root / path.name)
+        for name in rec.outputs:  # the OBJ, MTL, every atlas page, the GLB
+            shutil.copyfile(ws.root / name, root / Path(name).name)
         return {k: int(rec.counts[k]) for k in ("faces", "charts") if k in rec.counts}
 
     return write

@@ -112,13 +112,14 @@ def _views(occluder: bool) -> tuple[list[PhotoView], list[np.ndarray], list[np.n
 def _textured(occluder: bool, **settings):
     vertices, faces = _plane()
     views, photos, clean = _views(occluder)
-    cfg = TextureConfig(target_faces=None, atlas_size_px=512, **settings)
+    cfg = TextureConfig(**{"target_faces": None, "atlas_size_px": 512, **settings})
     result = texture(vertices, faces, None, views, lambda k: photos[k], cfg)
     return result, views, clean
 
 
 def _render(result, view: PhotoView) -> tuple[np.ndarray, np.ndarray]:
-    colours = SurfaceColours(uv=result.uv, texture=result.atlas_rgb.astype(np.float64))
+    pages = tuple(p.astype(np.float64) for p in result.pages)
+    colours = SurfaceColours(uv=result.uv, textures=pages, face_texture=result.face_page)
     renderer = MeshRenderer(result.vertices, result.faces, colours)
     return renderer.render(view.camera, view.cam_from_world, SIZE)
 
@@ -201,6 +202,62 @@ def test_edge_neighbours_of_two_triangles():
     assert nbr.tolist() == [[-1, 1, -1], [0, -1, -1]]  # edge 1-2: slot 1 of face 0, 0 of face 1
 
 
+def test_unwrapping_makes_pages_of_the_atlas_size_at_the_density_asked():
+    from mvs_cli.texture.atlas import rasterise, unwrap
+
+    vertices, faces = _plane(16)  # area 4: at 150 texels per unit, about 11 pages of 128 px
+    atlas = unwrap(vertices, faces, 128, 2, 150.0, max_pages=32)
+    assert 6 <= atlas.pages <= 24
+    assert abs(atlas.texels_per_unit - 150.0) < 1.0  # the density asked: nothing was lowered
+    assert all(w <= 128 and h <= 128 for w, h in atlas.page_sizes)
+    assert np.bincount(atlas.page, minlength=atlas.pages).min() > 0
+    texels = 0
+    for k in range(atlas.pages):
+        face_of, _ = rasterise(atlas, k)
+        assert set(np.unique(face_of[face_of >= 0])) <= set(atlas.faces_on(k))
+        texels += int((face_of >= 0).sum())
+    assert abs(texels / (4 * 150.0**2) - 1) < 0.05  # the surface, once, at that density
+    few = unwrap(vertices, faces, 128, 2, 150.0, max_pages=3)  # too few pages: lower density
+    assert few.pages <= 3 and all(max(s) <= 128 for s in few.page_sizes)
+    assert few.texels_per_unit < 150.0 * np.sqrt(3 / 6)
+    one = unwrap(vertices, faces, 128, 2, 150.0, max_pages=1)
+    assert one.pages == 1 and max(one.width_px, one.height_px) <= 128
+
+
+def test_a_model_of_several_pages_renders_back_and_is_written_whole(tmp_path: Path):
+    from mvs_cli.eval.render import read_mesh
+    from mvs_cli.o3d import open3d
+    from mvs_cli.workspace import Workspace
+
+    result, views, clean = _textured(occluder=False, atlas_size_px=64, atlas_max_pages=12)
+    assert result.counts["atlas_pages"] == len(result.pages) >= 2
+    assert all(max(p.shape[:2]) <= 64 for p in result.pages)
+    ws = Workspace(tmp_path / "ws")
+    ws.mesh_dir.mkdir(parents=True)
+    files = ws.save_textured(result)
+    pngs = [p.name for p in files if p.suffix == ".png"]
+    assert pngs[:2] == ["textured.png", "textured_1.png"] and len(pngs) == len(result.pages)
+    mtl = ws.textured_path("mtl").read_text()
+    assert all(f"map_Kd {name}" in mtl for name in pngs)
+    o3d_mesh = open3d().io.read_triangle_mesh(str(ws.textured_path("obj")), True)
+    assert len(o3d_mesh.triangles) == len(result.faces)
+    assert len(o3d_mesh.textures) >= len(pngs)
+    for path in (ws.textured_path("obj"), ws.textured_path("glb")):
+        v, f, colours = read_mesh(path)
+        assert len(colours.textures) == len(pngs) and len(f) == len(result.faces)
+        renderer = MeshRenderer(v, f, colours)
+        for view, photo in zip(views[:2], clean[:2], strict=True):
+            rgb, covered = renderer.render(view.camera, view.cam_from_world, SIZE)
+            inside = _interior(covered)
+            err = np.abs(rgb[inside] - photo[inside].astype(np.float64))
+            assert inside.mean() > 0.3 and err.mean() < 3.0, (path.name, err.mean())
+    single, _, _ = _textured(occluder=False, atlas_size_px=1024)
+    assert len(single.pages) == 1
+    ws.save_textured(single)  # the earlier atlas's other pages go
+    assert sorted(p.name for p in ws.mesh_dir.glob("*.png")) == ["textured.png"]
+    assert "textured_1" not in ws.textured_path("mtl").read_text()
+
+
 # ---- the stage on the small finished workspace --------------------------------------------
 @pytest.fixture
 def textured_ws(small_finished_ws, tmp_path: Path):
@@ -216,7 +273,7 @@ def test_the_stage_writes_a_model_other_readers_open(small_finished_ws):
     from mvs_cli.o3d import open3d
 
     ws = small_finished_ws
-    obj, mtl, png, glb = ws.textured_paths
+    obj, mtl, png, glb = ws.textured_paths()
     assert all(p.is_file() for p in (obj, mtl, png, glb))
     assert "mtllib textured.mtl" in obj.read_text()[:200]
     assert "map_Kd textured.png" in mtl.read_text()  # relative, beside the OBJ

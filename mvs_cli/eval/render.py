@@ -39,17 +39,28 @@ FORMAT = 1  # of render.json
 class SurfaceColours:
     """What colour a mesh has at a point of a face: per-vertex colours ``vertex_rgb`` (V, 3),
     or per-vertex texture coordinates ``uv`` (V, 2; v up, as in OBJ and glTF through trimesh)
-    into ``texture`` (H, W, 3); all float, 0-255. Neither: a neutral grey."""
+    into ``texture`` (H, W, 3), or into one of ``textures`` (a textured model of several atlas
+    pages) by ``face_texture`` (F,); all float, 0-255. None of them: a neutral grey."""
 
     vertex_rgb: np.ndarray | None = None
     uv: np.ndarray | None = None
     texture: np.ndarray | None = None
+    textures: tuple[np.ndarray, ...] = ()
+    face_texture: np.ndarray | None = None
 
     def at(self, faces: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """(n, 3) colours at the points ``bary`` (n, 2; Embree's (u, v): p = (1 - u - v) p0 +
         u p1 + v p2) of the faces ``tri`` (n,)."""
         w = np.column_stack([1.0 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]])
         corners = faces[tri]  # (n, 3) vertex indices
+        if self.uv is not None and self.textures and self.face_texture is not None:
+            uv = np.einsum("nk,nkc->nc", w, self.uv[corners])
+            out = np.empty((len(tri), 3))
+            page = self.face_texture[tri]
+            for k, texture in enumerate(self.textures):
+                on = page == k
+                out[on] = sample_bilinear(texture, uv[on])
+            return out
         if self.uv is not None and self.texture is not None:
             uv = np.einsum("nk,nkc->nc", w, self.uv[corners])
             return sample_bilinear(self.texture, uv)
@@ -76,24 +87,51 @@ def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, SurfaceColours]:
     """(vertices (V, 3), faces (F, 3), colours) of the mesh file ``path`` (PLY, OBJ with its
     MTL and textures, GLB, ...); MeshReadError naming the file where it cannot be read."""
-    from mvs_cli.fusion.meshing import load_mesh
+    from mvs_cli.fusion.meshing import load_mesh, load_mesh_parts
 
+    parts = load_mesh_parts(Path(path))
+    if len(parts) > 1 and all(_image_of(p.visual) is not None for p in parts):
+        return _pages(parts)  # a textured model of several atlas pages: each its own texture
     mesh = load_mesh(Path(path))  # a glTF file comes back in the cameras' z-up frame
     vertices = np.asarray(mesh.vertices, np.float64)
     faces = np.asarray(mesh.faces, np.int64)
     visual = mesh.visual
-    if getattr(visual, "kind", None) == "texture" and getattr(visual, "uv", None) is not None:
-        image = getattr(visual.material, "image", None)
-        if image is None:  # a PBR material (glTF) keeps it as its base colour texture
-            image = getattr(visual.material, "baseColorTexture", None)
-        if image is not None:
-            texture = np.asarray(image.convert("RGB"), np.float64)
-            return vertices, faces, SurfaceColours(uv=np.asarray(visual.uv), texture=texture)
+    image = _image_of(visual)
+    if image is not None:
+        texture = np.asarray(image.convert("RGB"), np.float64)
+        return vertices, faces, SurfaceColours(uv=np.asarray(visual.uv), texture=texture)
     if getattr(visual, "kind", None) == "vertex":
         rgb = np.asarray(visual.vertex_colors, np.float64)[:, :3]
         return vertices, faces, SurfaceColours(vertex_rgb=rgb)
     log.warning("%s has no colours: it is rendered grey", path)
     return vertices, faces, SurfaceColours()
+
+
+def _image_of(visual: Any) -> Any:
+    """The texture image (PIL) of a trimesh visual with texture coordinates, else None."""
+    if getattr(visual, "kind", None) != "texture" or getattr(visual, "uv", None) is None:
+        return None
+    image = getattr(visual.material, "image", None)
+    if image is None:  # a PBR material (glTF) keeps it as its base colour texture
+        image = getattr(visual.material, "baseColorTexture", None)
+    return image
+
+
+def _pages(parts: list[Any]) -> tuple[np.ndarray, np.ndarray, SurfaceColours]:
+    """One mesh of the textured parts (one per atlas page), each face keeping its page."""
+    vertices, faces, uv, page, textures = [], [], [], [], []
+    offset = 0
+    for k, part in enumerate(parts):
+        vertices.append(np.asarray(part.vertices, np.float64))
+        faces.append(np.asarray(part.faces, np.int64) + offset)
+        uv.append(np.asarray(part.visual.uv, np.float64))
+        page.append(np.full(len(part.faces), k))
+        textures.append(np.asarray(_image_of(part.visual).convert("RGB"), np.float64))
+        offset += len(part.vertices)
+    colours = SurfaceColours(
+        uv=np.concatenate(uv), textures=tuple(textures), face_texture=np.concatenate(page)
+    )
+    return np.concatenate(vertices), np.concatenate(faces), colours
 
 
 class MeshRenderer:

@@ -205,6 +205,30 @@ def export_mesh(mesh, path: Path) -> None:
             mesh.export(tmp, file_type=fmt)
 
 
+def load_mesh_parts(path: Path, what: str = "mesh") -> list:
+    """The meshes of a file trimesh reads, each as it is placed in the file's scene (one for
+    most files; one per material of a multi-material OBJ or glTF), in the models' z-up frame;
+    MeshReadError naming the file where it cannot be read."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise MeshReadError(f"{what} {path} does not exist")
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception as e:  # trimesh raises many types on bad files
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise MeshReadError(f"cannot read {what} {path}: {first}") from None
+    parts = loaded.dump() if isinstance(loaded, trimesh.Scene) else [loaded]
+    parts = [p for p in parts if isinstance(p, trimesh.Trimesh) and len(p.faces)]
+    if not parts:
+        raise MeshReadError(f"{what} {path} holds no triangles")
+    if path.suffix.lower() in GLTF_SUFFIXES:  # back to the models' z-up frame
+        for p in parts:
+            p.apply_transform(np.linalg.inv(GLTF_FROM_MODEL))
+    return parts
+
+
 def load_mesh(path: Path, what: str = "mesh"):
     """A triangle mesh from a file trimesh reads (scenes are concatenated); MeshReadError
     naming the file otherwise."""

@@ -94,7 +94,7 @@ def action(ctx: Context) -> Outcome:
         return load_image(infos[views[k].name], cfg.photo_max_size_px, gray=False)
 
     result = texture(mesh.vertices, mesh.faces, vertex_rgb, views, load_photo, cfg)
-    outputs = ws.save_textured(result.trimesh())
+    outputs = ws.save_textured(result)
     return Outcome(result.counts, outputs, NoDetails())
 
 

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mvs_cli.texture.atlas import Atlas
 from mvs_cli.texture.views import Corrections, PhotoView, sample
 
 log = logging.getLogger(__name__)
@@ -35,7 +34,6 @@ class Baked:
 
 
 def bake(
-    atlas: Atlas,
     face_of: np.ndarray,
     bary: np.ndarray,
     vertices: np.ndarray,
@@ -47,7 +45,8 @@ def bake(
     corrections: Corrections,
     padding_px: int,
 ) -> Baked:
-    """The atlas image (see the module docstring). ``load_photo(k)``: view ``k``'s photo as
+    """The image of an atlas page whose texels lie in the faces ``face_of`` (H, W; -1: none)
+    at ``bary`` (H, W, 3) (see the module docstring). ``load_photo(k)``: view ``k``'s photo as
     uint8 RGB, of any size with the camera's aspect (its pixel positions are scaled)."""
     h, w = face_of.shape
     ys, xs = np.nonzero(face_of >= 0)
@@ -58,7 +57,7 @@ def bake(
     label = labels[face]
     order = np.argsort(label, kind="stable")
     bounds = np.searchsorted(label[order], np.arange(len(views) + 1))
-    for k in range(len(views)):
+    for k in range(len(views)):  # only the views some face of the page took are read
         at = order[bounds[k] : bounds[k + 1]]
         if len(at) == 0:
             continue

@@ -31,27 +31,87 @@ MATERIAL = "textured"  # the material's name, and so the atlas PNG's (``textured
 
 @dataclass(frozen=True)
 class TexturedMesh:
+    """The textured mesh: one atlas page or several, each face on one (``face_page``)."""
+
     vertices: np.ndarray  # (W, 3): one per atlas vertex
     faces: np.ndarray  # (F, 3)
-    uv: np.ndarray  # (W, 2), v up (OBJ, glTF)
-    atlas_rgb: np.ndarray  # (H, W, 3) uint8, row 0 at the top
+    uv: np.ndarray  # (W, 2), v up (OBJ, glTF), in the page of the vertex's faces
+    pages: list[np.ndarray]  # (H, W, 3) uint8 per page, row 0 at the top
+    face_page: np.ndarray  # (F,) int
     counts: dict[str, Any] = field(default_factory=dict)
 
-    def trimesh(self) -> Any:
+    @property
+    def atlas_rgb(self) -> np.ndarray:
+        """The first page (the only one for most meshes)."""
+        return self.pages[0]
+
+    def material_name(self, k: int) -> str:
+        return MATERIAL if k == 0 else f"{MATERIAL}_{k}"
+
+    def obj_text(self, mtl_name: str) -> str:
+        """The OBJ: ``mtllib mtl_name``, the vertices and texture coordinates (one per atlas
+        vertex, so ``f a/a b/b c/c``), and the faces grouped by page under ``usemtl``."""
+        lines = [f"# mvs textured model: {len(self.faces)} faces, {len(self.pages)} page(s)",
+                 f"mtllib {mtl_name}"]  # fmt: skip
+        body = [
+            _rows("v", self.vertices, "%.7g"),
+            _rows("vt", self.uv, "%.7g"),
+        ]
+        for k in range(len(self.pages)):
+            f = self.faces[self.face_page == k] + 1
+            body.append(f"usemtl {self.material_name(k)}\n")
+            body.append(_rows("f", np.repeat(f, 2, axis=1), "%d", "/", " "))
+        return "\n".join(lines) + "\n" + "".join(body)
+
+    def mtl_text(self, png_names: list[str]) -> str:
+        """The MTL: one material per page, its diffuse map the page's PNG (a relative name)."""
+        blocks = [
+            f"newmtl {self.material_name(k)}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\n"
+            f"map_Kd {name}\n"
+            for k, name in enumerate(png_names)
+        ]
+        return "\n".join(blocks)
+
+    def page_meshes(self) -> list[Any]:
+        """One trimesh mesh per page, with its page as the material's image (for glTF)."""
         import trimesh
         from PIL import Image
 
-        material = trimesh.visual.material.SimpleMaterial(
-            image=Image.fromarray(self.atlas_rgb),
-            diffuse=(255, 255, 255, 255),
-            ambient=(255, 255, 255, 255),
-            specular=(0, 0, 0, 255),
-            name=MATERIAL,
-        )
-        return trimesh.Trimesh(
-            self.vertices, self.faces,
-            visual=trimesh.visual.TextureVisuals(uv=self.uv, material=material), process=False,
-        )  # fmt: skip
+        out = []
+        for k, image in enumerate(self.pages):
+            on = self.faces[self.face_page == k]
+            used, local = np.unique(on, return_inverse=True)
+            material = trimesh.visual.material.SimpleMaterial(
+                image=Image.fromarray(image), diffuse=(255, 255, 255, 255),
+                ambient=(255, 255, 255, 255), specular=(0, 0, 0, 255),
+                name=self.material_name(k),
+            )  # fmt: skip
+            out.append(
+                trimesh.Trimesh(
+                    self.vertices[used],
+                    local.reshape(-1, 3),
+                    visual=trimesh.visual.TextureVisuals(uv=self.uv[used], material=material),
+                    process=False,
+                )  # fmt: skip
+            )
+        return out
+
+
+def _rows(tag: str, values: np.ndarray, fmt: str, inner: str = " ", sep: str = " ") -> str:
+    """Lines ``tag a b c`` of the rows of ``values`` (pairs joined by ``inner`` when given as
+    (n, 2k): OBJ's ``f 1/1 2/2 3/3``)."""
+    import io
+
+    if len(values) == 0:
+        return ""
+    cols = values.shape[1]
+    if inner != " ":
+        row = sep.join(inner.join([fmt, fmt]) for _ in range(cols // 2))
+    else:
+        row = " ".join([fmt] * cols)
+    buf = io.StringIO()
+    np.savetxt(buf, values, fmt=f"{tag} {row}")
+    return buf.getvalue()
 
 
 def decimated(mesh: Any, target_faces: int | None) -> Any:
@@ -96,11 +156,12 @@ def texture(
     times["views_s"] = time.perf_counter() - t
     t = time.perf_counter()
     density = texel_density(vertices, faces, cands)
-    atlas = unwrap(vertices, faces, cfg.atlas_size_px, cfg.padding_px, density)
+    atlas = unwrap(vertices, faces, cfg.atlas_size_px, cfg.padding_px, density, cfg.atlas_max_pages)
     times["unwrap_s"] = time.perf_counter() - t
+    sizes = " + ".join(f"{w} x {h}" for w, h in (atlas.size_of(k) for k in range(atlas.pages)))
     log.info(
-        "texture: %d faces unwrapped into %d charts, atlas %d x %d px (%.1f s)",
-        len(faces), atlas.charts, atlas.width_px, atlas.height_px, times["unwrap_s"],
+        "texture: %d faces unwrapped into %d charts, atlas %s px (%.1f s)",
+        len(faces), atlas.charts, sizes, times["unwrap_s"],
     )  # fmt: skip
     t = time.perf_counter()
     corrections = (
@@ -117,27 +178,39 @@ def texture(
     )
     times["level_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    face_of, bary = rasterise(atlas)
-    baked = bake(
-        atlas, face_of, bary, vertices, faces, vertex_rgb, labels, views, load_photo,
-        corrections, cfg.padding_px,
-    )  # fmt: skip
-    del face_of, bary
+    pages, texels = [], 0
+    for k in range(atlas.pages):  # a page at a time: one page's texel arrays in memory
+        face_of, bary = rasterise(atlas, k)
+        baked = bake(
+            face_of, bary, vertices, faces, vertex_rgb, labels, views, load_photo,
+            corrections, cfg.padding_px,
+        )  # fmt: skip
+        del face_of, bary
+        pages.append(baked.rgb)
+        texels += baked.texels
     times["bake_s"] = time.perf_counter() - t
     seen = labels >= 0
     patches = _patches(faces, labels)
     counts: dict[str, Any] = {
         "faces": int(len(faces)),
-        "atlas_px": f"{atlas.width_px}x{atlas.height_px}",
+        "atlas_px": " + ".join(
+            f"{w}x{h}" for w, h in (atlas.size_of(k) for k in range(atlas.pages))
+        ),
+        "atlas_pages": atlas.pages,
+        "texels_per_unit": round(atlas.texels_per_unit, 3),
+        "photo_texels_per_unit": round(density, 3),
         "charts": atlas.charts,
         "views_used": int(len(np.unique(labels[seen]))),
         "faces_unseen": int((~seen).sum()),
         "patches": patches,
         "views_rejected": dropped,
-        "texels": baked.texels,
+        "texels": texels,
         **{k: round(v, 2) for k, v in times.items()},
     }
-    return TexturedMesh(vertices[atlas.vertex_of], atlas.faces, obj_uv(atlas.uv), baked.rgb, counts)
+    page = np.zeros(len(faces), np.int64) if atlas.page is None else atlas.page
+    return TexturedMesh(
+        vertices[atlas.vertex_of], atlas.faces, obj_uv(atlas.uv), pages, page, counts
+    )
 
 
 def texel_density(vertices: np.ndarray, faces: np.ndarray, cands: Any) -> float:

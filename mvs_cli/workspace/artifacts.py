@@ -265,37 +265,53 @@ class Workspace(Manifest, WorkspaceLock):
         return self.mesh_dir / f"mesh.{fmt}"
 
     def textured_path(self, suffix: str) -> Path:
-        """``WS/mesh/textured.<suffix>``: obj, mtl, png (the atlas) or glb."""
+        """``WS/mesh/textured.<suffix>``: obj, mtl, png (the atlas's first page) or glb."""
         return self.mesh_dir / f"textured.{suffix}"
 
-    @property
-    def textured_paths(self) -> list[Path]:
-        """Every file of the textured model, the OBJ first."""
-        return [self.textured_path(s) for s in ("obj", "mtl", "png", "glb")]
+    def textured_page_path(self, k: int) -> Path:
+        """The atlas's page ``k``: ``textured.png``, then ``textured_1.png``, ..."""
+        return self.textured_path("png") if k == 0 else self.mesh_dir / f"textured_{k}.png"
+
+    def textured_paths(self, pages: int = 1) -> list[Path]:
+        """Every file of the textured model of ``pages`` atlas pages: the OBJ, MTL, the pages'
+        PNGs and the GLB."""
+        pngs = [self.textured_page_path(k) for k in range(pages)]
+        return [self.textured_path("obj"), self.textured_path("mtl"), *pngs,
+                self.textured_path("glb")]  # fmt: skip
 
     def save_textured(self, mesh: Any) -> list[Path]:
-        """Write the textured model (a trimesh mesh with a texture): ``textured.obj`` naming
-        ``textured.mtl`` naming ``textured.png`` (relative paths, beside it), and
-        ``textured.glb`` with the atlas embedded, in glTF's y-up frame. Each file is written
-        whole or not at all; returns them."""
-        from trimesh.exchange.obj import export_obj
+        """Write the textured model (:class:`mvs_cli.texture.model.TexturedMesh`):
+        ``textured.obj`` naming ``textured.mtl`` naming the atlas pages ``textured.png``,
+        ``textured_1.png``, ... (relative names, beside it), and ``textured.glb`` with the
+        pages embedded, in glTF's y-up frame. Each file is written whole or not at all; pages
+        of an earlier, larger atlas are removed. Returns the files."""
+        import io
 
-        from mvs_cli.fusion.meshing import export_mesh
+        import trimesh
+        from PIL import Image
 
-        obj, mtl, png, glb = self.textured_paths
-        text, files = export_obj(
-            mesh, include_normals=False, include_color=False, include_texture=True,
-            return_texture=True, mtl_name=mtl.name,
-        )  # fmt: skip
-        if set(files) != {mtl.name, png.name}:
-            raise ValueError(f"the OBJ writer made {sorted(files)}, not {mtl.name}, {png.name}")
-        mtl_text = files[mtl.name].rstrip(b"\n") + b"\n"  # a last line some readers need ended
-        for path, data in ((png, files[png.name]), (mtl, mtl_text)):
+        from mvs_cli.fusion.meshing import GLTF_FROM_MODEL
+
+        files = self.textured_paths(len(mesh.pages))
+        obj, mtl, pngs, glb = files[0], files[1], files[2:-1], files[-1]
+        for path, image in zip(pngs, mesh.pages, strict=True):
+            buf = io.BytesIO()
+            Image.fromarray(image).save(buf, format="PNG", compress_level=6)
             with atomic_path(path) as tmp:
-                tmp.write_bytes(data)
-        atomic_write_text(obj, text)
-        export_mesh(mesh, glb)
-        return [obj, mtl, png, glb]
+                tmp.write_bytes(buf.getvalue())
+        atomic_write_text(mtl, mesh.mtl_text([p.name for p in pngs]))
+        atomic_write_text(obj, mesh.obj_text(mtl.name))
+        scene = trimesh.Scene()
+        for k, part in enumerate(mesh.page_meshes()):
+            part.apply_transform(GLTF_FROM_MODEL)
+            scene.add_geometry(part, geom_name=mesh.material_name(k))
+        with atomic_path(glb) as tmp:
+            tmp.write_bytes(scene.export(file_type="glb"))
+        k = len(pngs)
+        while self.textured_page_path(k).exists():  # an earlier atlas had more pages
+            self.textured_page_path(k).unlink()
+            k += 1
+        return files
 
     @property
     def render_scores_path(self) -> Path:
