@@ -311,3 +311,55 @@ def test_images_are_textured(small_scene: tuple[Path, SceneSummary]) -> None:
         assert (std[fg] > 4.0).mean() > 0.85
         sky = cv2.erode((_depth(root, name) == 0).astype(np.uint8), np.ones((5, 5))) > 0
         assert np.median(std[sky]) < 1.0  # smooth background
+
+
+def test_a_scene_renders_from_any_number_of_views_at_any_size(tmp_path: Path) -> None:
+    """``--views``/``--size``: the same scene and field of view, other cameras; the ground
+    truth follows (the depth of the grid's views agrees with their poses and the mesh)."""
+    import trimesh
+
+    from mvs_cli.sample.scenes import get_scene, variant
+
+    base = get_scene(SMALL)
+    spec = variant(base, num_views=30, size_px=(160, 100))
+    assert spec.rig.num_views == 30 and spec.rig.focal_px == base.rig.focal_px / 4
+    assert variant(base) is base
+    with pytest.raises(SampleSceneError, match="--views 1"):
+        variant(base, num_views=1)
+    with pytest.raises(SampleSceneError, match="--layout"):
+        variant(base, layout="spiral")
+
+    out = tmp_path / "grid"
+    s = write_scene(SMALL, out, num_views=9, size_px=(96, 72), layout="grid")
+    assert (s.num_views, s.width_px, s.height_px) == (9, 96, 72)
+    names = sorted(p.name for p in (out / "images").iterdir())
+    assert len(names) == 9 and cv2.imread(str(out / "images" / names[0])).shape == (72, 96, 3)
+    model = pycolmap.Reconstruction(str(out / "gt" / "sparse"))
+    rig = variant(base, 9, (96, 72), "grid").rig
+    mesh = trimesh.load(out / "gt" / "mesh.ply", force="mesh")
+    ground_top = float(mesh.vertices[:, 2].max())
+    for im in model.images.values():
+        R, t = _cam_from_world(im)
+        centre = -R.T @ t
+        assert abs(centre[2] - (rig.target[2] + rig.grid_height)) < 0.1 * rig.grid_height
+        assert R[2, 2] < -np.cos(np.deg2rad(rig.grid_tilt_deg + 3))  # looking down
+        depth = _depth(out, im.name)
+        assert (depth > 0).mean() > 0.95  # the survey sees the ground, not the sky
+        # the nearest surface is no nearer than the top of the scene allows
+        assert depth[depth > 0].min() > (centre[2] - ground_top) * 0.9
+    again = write_scene(SMALL, out, num_views=9, size_px=(96, 72), layout="grid")
+    assert again.reused
+    other = write_scene(SMALL, out, num_views=4, size_px=(96, 72), layout="grid")
+    assert not other.reused and len(list((out / "images").iterdir())) == 4
+
+
+def test_the_sample_command_refuses_a_bad_size_in_one_line(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from mvs_cli.cli import cli
+
+    for args in (["--size", "800"], ["--size", "8x8"], ["--views", "1"]):
+        res = CliRunner().invoke(cli, ["sample", SMALL, str(tmp_path / "x"), *args])
+        assert res.exit_code == 2, (args, res.output)
+        assert args[0] in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "x").exists()

@@ -294,13 +294,46 @@ def report(workspace: Path, force: bool) -> None:
     click.echo(f"report: {res.index_path} ({how})")
 
 
+class _SizeType(click.ParamType):
+    name = "WxH"
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> tuple[int, int]:
+        if isinstance(value, tuple):
+            return value
+        w, sep, h = str(value).lower().partition("x")
+        if not sep or not w.isdigit() or not h.isdigit() or int(w) < 16 or int(h) < 16:
+            self.fail(f"{value!r} is not WIDTHxHEIGHT in pixels (16 or more each)", param, ctx)
+        return int(w), int(h)
+
+
 @cli.command(short_help="Write a synthetic sample scene with ground truth.")
 @click.argument("name", required=False)
 @click.argument("directory", required=False, type=click.Path(path_type=Path))
 @click.option("--list", "list_", is_flag=True, help="List the sample scenes.")
 @click.option("--force", is_flag=True, help="Write into a non-empty folder.")
-def sample(name: str | None, directory: Path | None, list_: bool, force: bool) -> None:
-    """Write a synthetic sample scene with ground truth (NAME DIR), or --list them."""
+@click.option(
+    "--views", type=click.IntRange(2, 10_000), default=None,
+    help="Render this many views (default: the scene's own).",
+)  # fmt: skip
+@click.option(
+    "--size", "size_px", type=_SizeType(), default=None,
+    help="Image size WxH in pixels, e.g. 1600x1200 (the same field of view across).",
+)  # fmt: skip
+@click.option(
+    "--layout", type=click.Choice(["ring", "grid"]), default=None,
+    help="ring: views on a walk around the scene (default); grid: a drone's survey above it.",
+)  # fmt: skip
+def sample(
+    name: str | None,
+    directory: Path | None,
+    list_: bool,
+    force: bool,
+    views: int | None,
+    size_px: tuple[int, int] | None,
+    layout: str | None,
+) -> None:
+    """Write a synthetic sample scene with ground truth (NAME DIR), or --list them. --views,
+    --size and --layout render it from any number of views at any size (scale tests)."""
     from mvs_cli.sample import DEFAULT_SCENE, list_scenes, write_scene
 
     if list_:
@@ -310,7 +343,7 @@ def sample(name: str | None, directory: Path | None, list_: bool, force: bool) -
         return
     if name is None or directory is None:
         raise click.UsageError("give NAME and DIR (see `mvs sample --list`)")
-    s = write_scene(name, directory, force=force)
+    s = write_scene(name, directory, force=force, num_views=views, size_px=size_px, layout=layout)
     how = "already there, kept" if s.reused else f"{s.wall_time_s:.1f} s"
     click.echo(
         f"sample: {s.name}: {s.num_views} views {s.width_px}x{s.height_px} in {s.out_dir} ({how})"

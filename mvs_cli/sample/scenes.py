@@ -99,6 +99,10 @@ class RigSpec:
         jitter_azimuth_deg: Random change of each view's azimuth, degrees (uniform, +-).
         azimuth_span_deg: The arc the views are spread over, ``span * i / num_views`` from the
             first (360: a whole ring).
+        layout: ``ring`` (the views above, on a walk around the scene) or ``grid`` (a drone's
+            survey: rows of views at ``grid_height`` above the target over the square of
+            ``grid_half_extent`` around it, flown as a serpentine, each view pitched
+            ``grid_tilt_deg`` from straight down towards its direction of flight).
     """
 
     num_views: int
@@ -114,6 +118,10 @@ class RigSpec:
     jitter_roll_deg: float = 2.0
     jitter_azimuth_deg: float = 2.0
     azimuth_span_deg: float = 360.0
+    layout: str = "ring"
+    grid_half_extent: float = 0.7
+    grid_height: float = 2.0
+    grid_tilt_deg: float = 10.0
 
     def intrinsics(self) -> FloatArray:
         """The 3x3 camera matrix ``K`` (pixels), COLMAP's pixel convention."""
@@ -475,10 +483,80 @@ def look_at(center: FloatArray, target: FloatArray, roll_deg: float = 0.0) -> Fl
     return roll @ R
 
 
+LAYOUTS = ("ring", "grid")
+
+
+def variant(
+    spec: SceneSpec,
+    num_views: int | None = None,
+    size_px: tuple[int, int] | None = None,
+    layout: str | None = None,
+) -> SceneSpec:
+    """``spec`` seen by ``num_views`` views of ``size_px`` (W, H) on ``layout`` (see
+    :class:`RigSpec`): the focal length scales with the width (the same horizontal field of
+    view). The scene's name stays; its description says what changed.
+    :class:`SampleSceneError` for a count, size or layout out of bounds."""
+    rig = spec.rig
+    if num_views is not None and not 2 <= num_views <= 10_000:
+        raise SampleSceneError(f"--views {num_views}: give 2 to 10000 views")
+    if size_px is not None and not (16 <= size_px[0] <= 16384 and 16 <= size_px[1] <= 16384):
+        raise SampleSceneError(f"--size {size_px[0]}x{size_px[1]}: give 16 to 16384 px a side")
+    if layout is not None and layout not in LAYOUTS:
+        raise SampleSceneError(f"--layout {layout}: one of {', '.join(LAYOUTS)}")
+    n = rig.num_views if num_views is None else num_views
+    w, h = (rig.width_px, rig.height_px) if size_px is None else size_px
+    new_rig = dataclasses.replace(
+        rig, num_views=n, width_px=w, height_px=h, focal_px=rig.focal_px * w / rig.width_px,
+        layout=rig.layout if layout is None else layout,
+    )  # fmt: skip
+    if new_rig == rig:
+        return spec
+    what = f"{n} views {w}x{h}" + (f" on a {new_rig.layout}" if new_rig.layout != "ring" else "")
+    first = spec.description.split(";")[0]
+    return dataclasses.replace(spec, rig=new_rig, description=f"{first}; {what}")
+
+
+def _grid_poses(rig: RigSpec, rng: np.random.Generator) -> list[tuple[FloatArray, FloatArray]]:
+    """A drone's survey (see :class:`RigSpec`): rows x columns about the views' count, the
+    rows along x, flown back and forth, views jittered as on the ring."""
+    n = rig.num_views
+    cols = max(1, int(np.ceil(np.sqrt(n))))
+    rows = int(np.ceil(n / cols))
+    target0 = np.asarray(rig.target, dtype=np.float64)
+    e = rig.grid_half_extent
+    xs = np.linspace(-e, e, cols) if cols > 1 else np.zeros(1)
+    ys = np.linspace(-e, e, rows) if rows > 1 else np.zeros(1)
+    poses = []
+    for i in range(n):
+        r, c = divmod(i, cols)
+        forward = 1.0 if r % 2 == 0 else -1.0
+        col = c if forward > 0 else cols - 1 - c
+        j = rng.uniform(-1.0, 1.0, size=6)
+        step = 2 * e / max(1, cols - 1)
+        center = target0 + np.array(
+            [
+                xs[col] + 0.15 * step * j[0],
+                ys[r] + 0.15 * step * j[1],
+                rig.grid_height * (1.0 + rig.jitter_distance * j[2]),
+            ]
+        )
+        tilt = np.deg2rad(rig.grid_tilt_deg)
+        look = np.array([forward * np.sin(tilt), 0.0, -np.cos(tilt)])
+        ground = center + look * (center[2] - target0[2]) / np.cos(tilt)
+        # look_at needs a forward direction off the vertical: the tilt gives it
+        R = look_at(
+            center, ground + rig.jitter_target * np.r_[j[3:5], 0.0], rig.jitter_roll_deg * j[5]
+        )
+        poses.append((R, -R @ center))
+    return poses
+
+
 def camera_poses(spec: SceneSpec) -> list[tuple[FloatArray, FloatArray]]:
     """``(R, t)`` of ``cam_from_world`` per view (``x_cam = R x_world + t``, world units)."""
     rig = spec.rig
     rng = np.random.default_rng(spec.seed + 1)
+    if rig.layout == "grid":
+        return _grid_poses(rig, rng)
     target0 = np.asarray(rig.target, dtype=np.float64)
     poses = []
     for i in range(rig.num_views):

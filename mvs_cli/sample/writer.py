@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mvs_cli.errors import SampleSceneError
-from mvs_cli.sample.scenes import SceneSpec, build_parts, camera_poses, get_scene
+from mvs_cli.sample.scenes import SceneSpec, build_parts, camera_poses, get_scene, variant
 
 logger = logging.getLogger(__name__)
 
@@ -110,8 +110,17 @@ def scene_metadata(spec: SceneSpec) -> dict[str, Any]:
     }
 
 
-def write_scene(name: str, out_dir: Path, force: bool = False) -> SceneSummary:
-    """Render the sample scene ``name`` into ``out_dir`` (layout: see module docstring).
+def write_scene(
+    name: str,
+    out_dir: Path,
+    force: bool = False,
+    num_views: int | None = None,
+    size_px: tuple[int, int] | None = None,
+    layout: str | None = None,
+) -> SceneSummary:
+    """Render the sample scene ``name`` into ``out_dir`` (layout: see module docstring), from
+    its own views or ``num_views`` of ``size_px`` (W, H) on ``layout`` ("ring" around it,
+    "grid" above it: :func:`mvs_cli.sample.scenes.variant`).
 
     ``out_dir`` may be missing, empty, or a previous output of this generator. An identical
     previous output (same scene, same parameters, all files there) is reused as it is unless
@@ -122,7 +131,7 @@ def write_scene(name: str, out_dir: Path, force: bool = False) -> SceneSummary:
         SampleSceneError: unknown scene name, unusable or foreign output folder.
     """
     t0 = time.perf_counter()
-    spec = get_scene(name)
+    spec = variant(get_scene(name), num_views, size_px, layout)
     out_dir = Path(out_dir)
     target = out_dir.absolute()
     meta = scene_metadata(spec)
