@@ -675,7 +675,20 @@ class FuseConfig(_Section):
         0.0, "depths of lower confidence are not integrated", "confidence in [0, 1]", ge=0, lt=1
     )
     max_memory_mb: float = _f(
-        4096.0, "refuse volumes whose estimated peak memory exceeds this", "MB", gt=0, le=1e9
+        4096.0,
+        "a volume whose estimated peak memory exceeds this (or 80 % of the memory available) "
+        "is fused and meshed in chunks that each fit it",
+        "MB",
+        gt=0,
+        le=1e9,
+    )
+    max_volume_mb: float = _f(
+        65536.0,
+        "refuse volumes larger than this in all (the chunks are kept on disk), with a voxel "
+        "size that fits",
+        "MB",
+        gt=0,
+        le=1e9,
     )
     chunk_voxels: int = _f(
         4_000_000, "voxels updated at once per view (bounds temporaries)", "count", ge=4096

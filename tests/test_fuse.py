@@ -1,5 +1,5 @@
 """Fusion and meshing: exact synthetic depth maps of a sphere and a box (surface error, closed
-mesh, region, memory refusal, exports), ground-truth depth of the sample scene scored by
+mesh, region, chunks, exports), ground-truth depth of the sample scene scored by
 mesh-eval, and bad input through the CLI."""
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
+from scipy.spatial import cKDTree
 
 from mvs_cli.cli import cli
 from mvs_cli.config import load_config
@@ -196,15 +197,69 @@ def test_a_replaced_volume_is_not_trusted(tmp_path: Path):
     assert ws.record("mesh") is None and not mesh.run(ws, CFG.mesh).skipped
 
 
-def test_too_big_a_volume_is_refused_with_a_voxel_size_that_fits(tmp_path: Path):
-    ws = sphere_workspace(tmp_path / "ws", n=4)
-    cfg = dataclasses.replace(CFG.fuse, voxel_size=0.002, max_memory_mb=300)
-    with pytest.raises(VolumeTooLargeError, match=r"--voxel-size [0-9.e-]+ would fit") as e:
-        fuse.run(ws, cfg)
-    suggested = float(str(e.value).split("--voxel-size ")[1].split()[0])
-    assert not (ws.fused_dir / "volume.npz").exists()
-    ok = fuse.run(ws, dataclasses.replace(cfg, voxel_size=suggested))
-    assert ok.counts["volume_mb"] * 2 < 300
+def test_split_chunks_cover_every_block_once_with_its_neighbours():
+    from mvs_cli.fusion.plan import split_chunks
+
+    grid = BlockGrid(0.1, 8, (0, 0, 0), (19, 9, 4))
+    rng = np.random.default_rng(4)
+    keys = np.unique(rng.integers(0, [20, 10, 5], (400, 3)), axis=0)
+    dims = grid.dims
+    codes = np.sort(keys[:, 0] + dims[0] * (keys[:, 1] + dims[1] * keys[:, 2]))
+    keys = grid.keys_of(codes).astype(np.int64)  # in the codes' order
+    chunks = split_chunks(grid, codes, 120)
+    assert len(chunks) >= 4 and all(len(c.codes) <= 120 for c in chunks)
+    owned = np.zeros(len(codes), int)
+    for c in chunks:
+        k = grid.keys_of(c.codes)
+        own = ((k >= c.own_lo) & (k < c.own_hi)).all(axis=1)
+        owned[np.searchsorted(codes, c.codes[own])] += 1
+        # every planned neighbour of an own block is in the chunk
+        mine = k[own].astype(np.int64)
+        near = (np.abs(keys[:, None, :] - mine[None]) <= 1).all(axis=2).any(axis=1)
+        assert set(codes[near]) <= set(c.codes)
+    assert (owned == 1).all()  # each block meshed by exactly one chunk
+    assert len(split_chunks(grid, codes, 10**6)) == 1
+    with pytest.raises(VolumeTooLargeError, match="larger --voxel-size"):
+        split_chunks(grid, codes, 5)
+
+
+def test_a_volume_larger_than_the_memory_budget_is_fused_in_chunks_to_the_same_mesh(
+    tmp_path: Path,
+):
+    """max_memory_mb below the whole volume: fused in chunks that each fit it, the mesh and
+    the fused points the same as in one piece (within a voxel: the seams' vertices are the
+    same, computed from the same voxels); a rerun in one piece drops the chunks' files."""
+    ws = sphere_workspace(tmp_path / "ws", n=4, colour=colour_at)
+    whole = fuse.run(ws, CFG.fuse)
+    mesh.run(ws, CFG.mesh)
+    assert whole.counts["chunks"] == 1
+    one = trimesh.load(ws.mesh_path)
+    one_points = trimesh.load(ws.fused_cloud_path).vertices
+    budget_mb = whole.counts["volume_mb"] * 2 / 3  # the plan counts the volume twice
+    cfg = dataclasses.replace(CFG.fuse, max_memory_mb=budget_mb)
+    parts = fuse.run(ws, cfg, force=True)
+    assert parts.counts["chunks"] >= 3
+    assert parts.counts["volume_mb"] < whole.counts["volume_mb"] / 2
+    assert len(list(ws.fused_dir.glob("volume_*.npz"))) == parts.counts["chunks"] - 1
+    mesh.run(ws, CFG.mesh)
+    chunked = trimesh.load(ws.mesh_path)
+    voxel = whole.counts["voxel_size"]
+    assert abs(len(chunked.faces) - len(one.faces)) <= 0.001 * len(one.faces)
+    for a, b in ((one, chunked), (chunked, one)):
+        d, _ = cKDTree(b.vertices).query(a.vertices)
+        assert d.max() < voxel and np.mean(d < 1e-9) > 0.999
+    assert chunked.is_watertight  # the seams are closed
+    _, at = cKDTree(one.vertices).query(chunked.vertices)
+    rgb = np.asarray(chunked.visual.vertex_colors)[:, :3].astype(int)
+    rgb_one = np.asarray(one.visual.vertex_colors)[at, :3].astype(int)
+    assert np.mean(np.abs(rgb - rgb_one).max(axis=1) <= 1) > 0.999  # the same voxels' colours
+    points = trimesh.load(ws.fused_cloud_path).vertices
+    assert abs(len(points) - len(one_points)) <= 0.001 * len(one_points)
+    # the fusion in one piece again: no chunk of this one left to be read
+    fuse.run(ws, CFG.fuse, force=True)
+    assert not list(ws.fused_dir.glob("volume_*"))
+    mesh.run(ws, CFG.mesh)
+    assert len(trimesh.load(ws.mesh_path).faces) == len(one.faces)
 
 
 def test_canonical_mesh_does_not_depend_on_the_order_it_came_in():
@@ -290,8 +345,8 @@ def test_cli_bad_input(tmp_path: Path, sphere_ws: Workspace):
     )
     assert "min<max" in err("fuse", root, "--bbox", "0,0,0,-1,1,1")
     assert "--voxel-size" in err("fuse", root, "--voxel-size", "-1")
-    line = err("fuse", root, "--voxel-size", "0.0005", "--max-memory-mb", "200", "--force")
-    assert "would fit" in line
+    line = err("fuse", root, "--voxel-size", "0.0005", "--max-volume-mb", "200", "--force")
+    assert "would fit" in line and "fuse.max_volume_mb" in line
     bad = tmp_path / "bad.ply"
     bad.write_text("not a mesh")
     assert "bad.ply" in err("mesh-eval", bad, "--gt", sphere_ws.mesh_path)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -180,9 +180,24 @@ def memory_budget_bytes(max_memory_mb: float) -> int:
 
 
 # ---- the plan -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Chunk:
+    """A part of the volume fused and meshed on its own: the blocks whose keys lie in the box
+    ``[own_lo, own_hi)`` are its own (it gives their surface); ``codes`` are those and the
+    planned blocks around them (one block all round: marching cubes and the normals read the
+    neighbouring voxels), which it integrates too, so that its own voxels hold what the whole
+    volume would."""
+
+    index: int
+    own_lo: tuple[int, int, int]
+    own_hi: tuple[int, int, int]
+    codes: np.ndarray
+
+
 @dataclass
 class VolumePlan:
-    """The region, the block grid over it, the blocks of every view and their union."""
+    """The region, the block grid over it, the blocks of every view and their union, and the
+    chunks it is fused in (one where it fits the memory budget)."""
 
     region: Region
     grid: BlockGrid
@@ -191,6 +206,48 @@ class VolumePlan:
     codes: np.ndarray
     peak_bytes: int
     chunk_voxels: int
+    chunks: list[Chunk] = field(default_factory=list)
+
+
+def _with_neighbours(keys: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The keys among ``keys`` (N, 3) inside the box ``[lo - 1, hi + 1)``."""
+    return ((keys >= lo - 1) & (keys < hi + 1)).all(axis=1)
+
+
+def split_chunks(grid: BlockGrid, codes: np.ndarray, max_blocks: int) -> list[Chunk]:
+    """The blocks ``codes`` in chunks of at most ``max_blocks`` blocks with their neighbours:
+    boxes of keys halved at the median of their blocks along their longest side, until each
+    fits. VolumeTooLargeError where a box of one block with its neighbours does not fit."""
+    keys = grid.keys_of(np.asarray(codes, np.int64)).astype(np.int64)
+    if len(keys) == 0:
+        return [Chunk(0, grid.key_lo, tuple(np.asarray(grid.key_hi) + 1), codes)]  # type: ignore[arg-type]
+    todo = [(keys.min(axis=0), keys.max(axis=0) + 1)]
+    boxes = []
+    while todo:
+        lo, hi = todo.pop()
+        near = _with_neighbours(keys, lo, hi)
+        if near.sum() <= max_blocks:
+            boxes.append((lo, hi, near))
+            continue
+        own = keys[((keys >= lo) & (keys < hi)).all(axis=1)]
+        extent = own.max(axis=0) - own.min(axis=0)
+        axis = int(np.argmax(extent))
+        if extent[axis] == 0:
+            raise VolumeTooLargeError(
+                f"one block of the volume with its neighbours needs more memory than allowed "
+                f"({int(near.sum())} blocks of {grid.block_resolution}^3 voxels, room for "
+                f"{max_blocks}): give a larger --voxel-size or fuse.max_memory_mb"
+            )
+        cut = int(np.median(own[:, axis]))
+        cut = max(cut, int(own[:, axis].min()) + 1)  # both halves hold blocks
+        left_hi, right_lo = hi.copy(), lo.copy()
+        left_hi[axis], right_lo[axis] = cut, cut
+        todo += [(right_lo, hi), (lo, left_hi)]
+    boxes.sort(key=lambda b: tuple(b[0][::-1]))  # z, then y, then x: a deterministic order
+    return [
+        Chunk(i, tuple(int(x) for x in lo), tuple(int(x) for x in hi), np.asarray(codes)[near])  # type: ignore[arg-type]
+        for i, (lo, hi, near) in enumerate(boxes)
+    ]
 
 
 ViewStream = Callable[[], Iterator[DepthMap]]  # each call streams the views once more
@@ -249,9 +306,10 @@ def plan_volume(
     cfg: FuseConfig,
     budget_bytes: int | None = None,
 ) -> VolumePlan:
-    """Region, voxel size and blocks of the volume of the depth maps ``views`` streams;
-    raises VolumeTooLargeError (with a voxel size that would fit) when its estimated peak
-    memory exceeds the budget."""
+    """Region, voxel size, blocks and chunks of the volume of the depth maps ``views``
+    streams: a volume whose estimated peak memory exceeds the budget is fused in chunks that
+    each fit it (:func:`split_chunks`), so that memory follows the densest part, not the
+    scene."""
     footprint, depth_points = _survey(views)
     region = fusion_region(cfg, sparse_points, depth_points)
     if cfg.voxel_size is not None:
@@ -266,39 +324,37 @@ def plan_volume(
     budget = memory_budget_bytes(cfg.max_memory_mb) if budget_bytes is None else budget_bytes
     # Integration chunks take at most a quarter of the budget.
     chunk = int(min(cfg.chunk_voxels, max(4096, budget // (4 * CHUNK_BYTES_PER_VOXEL))))
+    total = int(cfg.max_volume_mb * 1e6)
+    limit = max(1, total // block_bytes(cfg.block_resolution))
 
-    def fits(v: float) -> tuple[bool, BlockGrid, Any, int]:
+    def blocks_at(v: float) -> tuple[BlockGrid, dict[str, np.ndarray], np.ndarray, bool]:
         grid = BlockGrid.over(region, v, cfg.block_resolution)
-        fixed = peak_bytes(0, cfg.block_resolution, chunk)
-        limit = max(0, (budget - fixed) // (peak_bytes(1, cfg.block_resolution, 0)))
         per_view, union, stopped = _block_codes(views, cfg, grid, limit)
-        need = peak_bytes(len(union), cfg.block_resolution, chunk)
-        return (not stopped and need <= budget), grid, (per_view, union), need
+        return grid, per_view, union, stopped
 
-    try:
-        ok, grid, (per_view, union), need = fits(voxel)
-    except VolumeTooLargeError:
-        ok, need, grid = False, None, None
-    if ok:
-        return VolumePlan(region, grid, source, per_view, union, need, chunk)
-    # Find a voxel size that fits: blocks of a surface grow as 1 / voxel^2.
-    suggestion, found = voxel, False
+    grid, per_view, union, stopped = blocks_at(voxel)
+    if stopped:
+        raise VolumeTooLargeError(
+            f"the volume at voxel size {voxel:.4g} ({source}) is more than the "
+            f"{cfg.max_volume_mb:.0f} MB allowed (fuse.max_volume_mb); "
+            f"{_fitting_voxel(blocks_at, voxel)} (or give a smaller --bbox)"
+        )
+    fixed = peak_bytes(0, cfg.block_resolution, chunk)
+    room = max(0, (budget - fixed) // peak_bytes(1, cfg.block_resolution, 0))
+    chunks = split_chunks(grid, union, int(room))
+    need = max(peak_bytes(len(c.codes), cfg.block_resolution, chunk) for c in chunks)
+    return VolumePlan(region, grid, source, per_view, union, need, chunk, chunks)
+
+
+def _fitting_voxel(blocks_at: Callable[[float], tuple], voxel: float) -> str:
+    """ "--voxel-size X would fit" for the first voxel size, growing from ``voxel`` (blocks
+    of a surface go as 1 / voxel^2), whose blocks stay within the limit."""
+    suggestion = voxel
     for _ in range(12):
-        suggestion *= 2.0 if need is None else max(1.2, 1.1 * np.sqrt(need / max(budget, 1)))
+        suggestion *= 2.0
         try:
-            ok2, _, _, need = fits(suggestion)
+            if not blocks_at(suggestion)[3]:
+                return f"--voxel-size {float(f'{suggestion:.3g}') * 1.01:.3g} would fit"
         except VolumeTooLargeError:
-            ok2, need = False, None
-        if ok2:
-            found = True
-            break
-    hint = (
-        f"--voxel-size {float(f'{suggestion:.3g}') * 1.01:.3g} would fit"
-        if found
-        else f"no voxel size up to {suggestion:.3g} fits"
-    )
-    raise VolumeTooLargeError(
-        f"the volume at voxel size {voxel:.4g} ({source}) needs more than the "
-        f"{budget / 1e6:.0f} MB allowed (fuse.max_memory_mb or available memory); "
-        f"{hint} (or give a smaller --bbox)"
-    )
+            continue
+    return f"no voxel size up to {suggestion:.3g} fits"

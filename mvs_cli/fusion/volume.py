@@ -21,7 +21,7 @@ import numpy as np
 
 from mvs_cli.atomic import atomic_path, atomic_write_text, check_free_space
 from mvs_cli.errors import VolumeFileError
-from mvs_cli.fusion.plan import BlockGrid, Region
+from mvs_cli.fusion.plan import BlockGrid, Chunk, Region
 from mvs_cli.io.depthmap import DepthMap
 from mvs_cli.o3d import open3d
 
@@ -43,6 +43,10 @@ class VolumeSpec:
     key_hi: tuple[int, int, int]
     num_blocks: int
     format_version: int = FORMAT_VERSION
+    chunk: int = 0  # this volume's place among the chunks the volume was fused in
+    chunks: int = 1
+    own_lo: tuple[int, int, int] | None = None  # the block keys [own_lo, own_hi) it meshes;
+    own_hi: tuple[int, int, int] | None = None  # None: every block (one chunk)
 
     @property
     def trunc(self) -> float:
@@ -53,7 +57,18 @@ class VolumeSpec:
         return BlockGrid(self.voxel_size, self.block_resolution, self.key_lo, self.key_hi)
 
     @classmethod
-    def of(cls, grid: BlockGrid, region: Region, trunc_voxels: float, num_blocks: int):
+    def of(
+        cls,
+        grid: BlockGrid,
+        region: Region,
+        trunc_voxels: float,
+        num_blocks: int,
+        chunk: Chunk | None = None,
+        chunks: int = 1,
+    ):
+        own = (
+            {} if chunk is None or chunks == 1 else {"own_lo": chunk.own_lo, "own_hi": chunk.own_hi}
+        )
         return cls(
             grid.voxel_size,
             grid.block_resolution,
@@ -62,7 +77,20 @@ class VolumeSpec:
             grid.key_lo,
             grid.key_hi,
             num_blocks,
+            chunk=0 if chunk is None else chunk.index,
+            chunks=chunks,
+            **own,
         )
+
+    def owns(self, points: np.ndarray) -> np.ndarray:
+        """Which of ``points`` (N, 3) this chunk gives: those whose voxel cell (the voxel at
+        the floor of their position, as open3d's extraction assigns cells to blocks) lies in
+        one of its own blocks."""
+        if self.own_lo is None or self.own_hi is None:
+            return np.ones(len(points), bool)
+        voxel = np.floor(np.asarray(points, np.float64) / self.voxel_size).astype(np.int64)
+        key = np.floor_divide(voxel, self.block_resolution)
+        return ((key >= np.asarray(self.own_lo)) & (key < np.asarray(self.own_hi))).all(axis=1)
 
 
 def _local_voxels(res: int) -> tuple[np.ndarray, np.ndarray]:
@@ -200,6 +228,8 @@ class TsdfVolume:
         xyz = pcd.point.positions.numpy().astype(np.float64)
         rgb = _colours(pcd.point.colors.numpy() if "colors" in pcd.point else None, len(xyz))
         nrm = pcd.point.normals.numpy() if "normals" in pcd.point else np.zeros_like(xyz)
+        mine = self.spec.owns(xyz)  # a chunk: the points of its own blocks
+        xyz, rgb, nrm = xyz[mine], rgb[mine], nrm[mine]
         order = np.lexsort((*rgb.T[::-1], *xyz.T[::-1]))  # open3d's order follows its hash map
         return xyz[order], rgb[order], nrm.astype(np.float64)[order]
 
@@ -211,36 +241,70 @@ class TsdfVolume:
         v = mesh.vertex.positions.numpy().astype(np.float64)
         f = mesh.triangle.indices.numpy().astype(np.int64)
         c = _colours(mesh.vertex.colors.numpy() if "colors" in mesh.vertex else None, len(v))
+        if self.spec.own_lo is not None:  # a chunk: the triangles of its own blocks' cells
+            f = f[self.spec.owns(v[f].mean(axis=1))]
+            used, f = np.unique(f, return_inverse=True)
+            v, c, f = v[used], c[used], f.reshape(-1, 3)
         return canonical_mesh(v, f, c)
 
     # ---- files ------------------------------------------------------------------------------
-    def save(self, folder: Path) -> None:
-        """``folder/volume.npz`` (open3d's format) and ``folder/volume.json`` (the spec), each
-        written under a temporary name and renamed."""
-        folder = Path(folder)
+    def save(self, folder: Path) -> list[Path]:
+        """``folder/volume.npz`` (open3d's format) and ``folder/volume.json`` (the spec), or
+        ``volume_<k>.*`` for the chunk ``k`` > 0, each written under a temporary name and
+        renamed; returns the two files."""
+        data, spec = chunk_files(Path(folder), self.spec.chunk)
         # open3d aborts the process on a full disk: make sure the file fits first
-        check_free_space(folder / VOLUME_FILE, int(self.nbytes * 1.02) + (1 << 20))
-        with atomic_path(folder / VOLUME_FILE, keep_suffix=True) as tmp:
+        check_free_space(data, int(self.nbytes * 1.02) + (1 << 20))
+        with atomic_path(data, keep_suffix=True) as tmp:
             self._grid.save(str(tmp))
-        atomic_write_text(folder / SPEC_FILE, json.dumps(asdict(self.spec), indent=2))
+        atomic_write_text(spec, json.dumps(asdict(self.spec), indent=2))
+        return [data, spec]
 
     @classmethod
-    def load(cls, folder: Path) -> TsdfVolume:
-        folder = Path(folder)
+    def load(cls, folder: Path, chunk: int = 0) -> TsdfVolume:
+        data_path, spec_path = chunk_files(Path(folder), chunk)
         try:
-            data = json.loads((folder / SPEC_FILE).read_text())
-            data["key_lo"], data["key_hi"] = tuple(data["key_lo"]), tuple(data["key_hi"])
+            data = json.loads(spec_path.read_text())
+            for key in ("key_lo", "key_hi", "own_lo", "own_hi"):
+                if data.get(key) is not None:
+                    data[key] = tuple(data[key])
             spec = VolumeSpec(**data)
         except (OSError, ValueError, TypeError) as e:
-            raise VolumeFileError(f"cannot read {folder / SPEC_FILE}: {e}") from None
-        if not (folder / VOLUME_FILE).is_file():
-            raise VolumeFileError(f"{folder / VOLUME_FILE} does not exist")
+            raise VolumeFileError(f"cannot read {spec_path}: {e}") from None
+        if spec.chunk != chunk:
+            raise VolumeFileError(f"{spec_path} is the spec of chunk {spec.chunk}, not {chunk}")
+        if not data_path.is_file():
+            raise VolumeFileError(f"{data_path} does not exist")
         try:
-            grid = open3d().t.geometry.VoxelBlockGrid.load(str(folder / VOLUME_FILE))
+            grid = open3d().t.geometry.VoxelBlockGrid.load(str(data_path))
         except RuntimeError as e:
             why = " ".join(str(e).split()) or type(e).__name__  # open3d's are multi-line
-            raise VolumeFileError(f"cannot read {folder / VOLUME_FILE}: {why}") from None
+            raise VolumeFileError(f"cannot read {data_path}: {why}") from None
         return cls(grid, spec)
+
+
+def chunk_files(folder: Path, chunk: int) -> tuple[Path, Path]:
+    """(volume data, spec) of the chunk ``chunk``: ``volume.npz`` / ``volume.json`` for the
+    first (the only one of a volume that fits in memory), ``volume_<k>.*`` for the others."""
+    if chunk == 0:
+        return folder / VOLUME_FILE, folder / SPEC_FILE
+    return folder / f"volume_{chunk}.npz", folder / f"volume_{chunk}.json"
+
+
+def merge_meshes(
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The chunks' meshes as one: a vertex on a seam (the same position in two chunks, as
+    marching cubes computes it from the same voxels) is one vertex; canonical order."""
+    parts = [p for p in parts if len(p[1])]
+    if not parts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8)
+    offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
+    v = np.concatenate([p[0] for p in parts])
+    c = np.concatenate([p[2] for p in parts])
+    f = np.concatenate([p[1] + o for p, o in zip(parts, offsets, strict=True)])
+    _, first, inverse = np.unique(v, axis=0, return_index=True, return_inverse=True)
+    return canonical_mesh(v[first], inverse.reshape(-1)[f], c[first])
 
 
 def canonical_mesh(

@@ -5,7 +5,10 @@ Three streamed passes over the views (one depth map in memory at a time), planne
 ``voxel_factor_px`` footprints at the median depth) and a sample of depth points; the blocks
 each view's truncation band touches inside the region (``--bbox``, or the robust box of the
 sparse points of ``WS/dense/sparse``), whose memory is checked against ``max_memory_mb`` before
-anything is allocated; then integration (:mod:`mvs_cli.fusion.volume`), weighted by each
+anything is allocated: a larger volume is fused in chunks that each fit it
+(:func:`mvs_cli.fusion.plan.split_chunks`, one chunk in memory at a time, each saved beside the
+first as ``volume_<k>.npz``; ``mvs mesh`` meshes them one at a time and joins the seams); then
+integration (:mod:`mvs_cli.fusion.volume`), weighted by each
 depth's confidence, with colours from the undistorted images.
 
 Writes the volume (reloaded by ``mvs mesh``) and the coloured surface points with their
@@ -79,34 +82,66 @@ def action(ctx: Context) -> Outcome:
     plan = plan_volume(views, ws.dense_sparse_points() if cfg.bbox is None else None, cfg)
     t_plan = time.perf_counter() - t0
     grid = plan.grid
-    spec = VolumeSpec.of(grid, plan.region, cfg.trunc_voxels, len(plan.codes))
+    chunks = plan.chunks
     log.info(
-        "fuse: voxel %.4g (%s), region %s..%s (%s), %d blocks, about %.0f MB",
+        "fuse: voxel %.4g (%s), region %s..%s (%s), %d blocks%s, about %.0f MB",
         grid.voxel_size,
         plan.voxel_source,
         np.round(plan.region.lo, 3).tolist(),
         np.round(plan.region.hi, 3).tolist(),
         plan.region.source,
         len(plan.codes),
+        f" in {len(chunks)} chunks" if len(chunks) > 1 else "",
         plan.peak_bytes / 1e6,
     )
     t1 = time.perf_counter()
-    volume = TsdfVolume.create(spec, plan.codes)
-    updates = 0
-    for view in views(desc="fuse"):
-        colour = ws.load_undistorted_rgb(view.name, view.shape)
-        updates += volume.integrate(view, plan.view_codes[view.name], colour, plan.chunk_voxels)
-    t_integrate = time.perf_counter() - t1
+    if len(chunks) > 1:  # every chunk goes to disk: fail now rather than after hours
+        from mvs_cli.atomic import check_free_space
+        from mvs_cli.fusion.plan import block_bytes
 
-    outputs = ws.save_volume(volume)
-    xyz, rgb, normals = volume.extract_points(cfg.point_min_weight)
+        ws.fused_dir.mkdir(parents=True, exist_ok=True)
+        on_disk = sum(len(c.codes) for c in chunks) * block_bytes(grid.block_resolution)
+        check_free_space(ws.fused_dir, int(on_disk * 1.05))
+    ws.remove_volume_chunks()  # an earlier fusion's, where it had more chunks
+    outputs: list = []
+    points: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    volume_bytes = updates = 0
+    for chunk in chunks:  # one chunk's volume in memory at a time
+        spec = VolumeSpec.of(
+            grid, plan.region, cfg.trunc_voxels, len(chunk.codes), chunk, len(chunks)
+        )
+        volume = TsdfVolume.create(spec, chunk.codes)
+        for name in names:
+            codes = plan.view_codes[name]
+            if len(chunks) > 1:
+                codes = codes[np.isin(codes, chunk.codes, assume_unique=True)]
+                if len(codes) == 0:
+                    continue
+            view = ws.load_depth_map(name, maps=("confidence",)).for_fusion(cfg.min_confidence)
+            colour = ws.load_undistorted_rgb(view.name, view.shape)
+            updates += volume.integrate(view, codes, colour, plan.chunk_voxels)
+        outputs += ws.save_volume(volume)
+        points.append(volume.extract_points(cfg.point_min_weight))
+        volume_bytes = max(volume_bytes, volume.nbytes)
+        del volume
+        if len(chunks) > 1:
+            log.info(
+                "fuse: chunk %d of %d: %d blocks", chunk.index + 1, len(chunks), len(chunk.codes)
+            )
+    t_integrate = time.perf_counter() - t1
+    xyz = np.concatenate([p[0] for p in points])
+    rgb = np.concatenate([p[1] for p in points])
+    normals = np.concatenate([p[2] for p in points])
+    order = np.lexsort((*rgb.T[::-1], *xyz.T[::-1]))
+    xyz, rgb, normals = xyz[order], rgb[order], normals[order]
     outputs.append(ws.save_fused_cloud(xyz, rgb, normals))
     counts: dict[str, Any] = {
         "views": len(names),
         "voxel_size": round(grid.voxel_size, 6),
         "blocks": len(plan.codes),
         "voxels": len(plan.codes) * grid.block_resolution**3,
-        "volume_mb": round(volume.nbytes / 1e6, 1),
+        "volume_mb": round(volume_bytes / 1e6, 1),  # the largest chunk's
+        "chunks": len(chunks),
         "points": len(xyz),
         "integrate_s": round(t_integrate, 2),
         "plan_s": round(t_plan, 2),

@@ -30,10 +30,19 @@ def prepare(ctx: Context) -> list[Any]:
 def action(ctx: Context) -> Outcome:
     ws, cfg = ctx.ws, ctx.cfg
     formats = sorted({MeshFormat(x) for x in (MeshFormat.PLY, *cfg.formats)})
-    volume = ws.load_volume()
+    from mvs_cli.fusion.volume import merge_meshes
+
     t1 = time.perf_counter()
-    v, f, c = volume.extract_mesh(cfg.min_weight)
+    volume = ws.load_volume()
+    chunks = volume.spec.chunks
+    parts = [volume.extract_mesh(cfg.min_weight)]
     del volume
+    for k in range(1, chunks):  # a chunked volume: one chunk in memory at a time
+        volume = ws.load_volume(k)
+        parts.append(volume.extract_mesh(cfg.min_weight))
+        del volume
+    v, f, c = parts[0] if chunks == 1 else merge_meshes(parts)
+    del parts
     t_extract = time.perf_counter() - t1
     if len(f) == 0:
         raise MissingInputError(

@@ -623,23 +623,36 @@ class Workspace(Manifest, WorkspaceLock):
 
     # ---- fusion and mesh ---------------------------------------------------------------------
     def save_volume(self, volume: Any) -> list[Path]:
-        """The TSDF volume (``fusion.volume.TsdfVolume``); returns its files."""
+        """The TSDF volume, or one chunk of it (``fusion.volume.TsdfVolume``); returns its
+        files."""
         self.fused_dir.mkdir(parents=True, exist_ok=True)
-        volume.save(self.fused_dir)
-        from mvs_cli.fusion.volume import SPEC_FILE, VOLUME_FILE
+        return volume.save(self.fused_dir)
 
-        return [self.fused_dir / VOLUME_FILE, self.fused_dir / SPEC_FILE]
+    def remove_volume_chunks(self) -> None:
+        """Before a fusion: the chunks an earlier one left (``volume_<k>.npz`` / ``.json``)."""
+        for path in self.volume_files():
+            if path.name.startswith("volume_"):
+                path.unlink()
+
+    def volume_files(self) -> list[Path]:
+        """The files of the volume and its chunks, as they are on disk (sorted)."""
+        if not self.fused_dir.is_dir():
+            return []
+        return sorted(p for p in self.fused_dir.glob("volume*") if p.suffix in (".npz", ".json"))
 
     def volume_signature(self) -> list[Any]:
         from mvs_cli.fusion.volume import SPEC_FILE, VOLUME_FILE
 
-        return file_signature([self.fused_dir / VOLUME_FILE, self.fused_dir / SPEC_FILE], self.root)
+        files = {self.fused_dir / VOLUME_FILE, self.fused_dir / SPEC_FILE, *self.volume_files()}
+        return file_signature(sorted(files), self.root)
 
-    def load_volume(self) -> Any:
+    def load_volume(self, chunk: int = 0) -> Any:
+        """The volume, or its chunk ``chunk`` (the first says how many there are:
+        ``spec.chunks``)."""
         from mvs_cli.fusion.volume import TsdfVolume
 
         try:
-            return TsdfVolume.load(self.fused_dir)
+            return TsdfVolume.load(self.fused_dir, chunk)
         except VolumeFileError as e:
             raise DamagedFileError(
                 self.fused_dir, f"holds no usable volume ({e})", f"mvs fuse {self.root} --force"
