@@ -124,6 +124,7 @@ class CameraMode(enum.StrEnum):
 
 
 class MatchStrategy(enum.StrEnum):
+    AUTO = "auto"  # exhaustive while cheaper, then sequential (numbered photos) or retrieval
     EXHAUSTIVE = "exhaustive"
     SEQUENTIAL = "sequential"
     RETRIEVAL = "retrieval"
@@ -223,7 +224,13 @@ class MatchConfig(_Section):
 
     SECTION: ClassVar[str] = "match"
 
-    strategy: MatchStrategy = _f(MatchStrategy.EXHAUSTIVE, "exhaustive, sequential or retrieval")
+    strategy: MatchStrategy = _f(
+        MatchStrategy.AUTO,
+        "auto (exhaustive while it is cheaper, for up to 'mvs_cli.stages.match."
+        "AUTO_EXHAUSTIVE_MAX_IMAGES' photos; beyond, sequential with loop closures where the "
+        "photos' names or EXIF times form a sequence, else retrieval), exhaustive, sequential "
+        "or retrieval",
+    )
     max_ratio: float = _f(
         0.8, "Lowe's ratio test: best / second-best distance", "ratio", gt=0, le=1
     )
@@ -238,10 +245,16 @@ class MatchConfig(_Section):
     sequential_loop_detection: bool = _f(False, "sequential: add retrieval-based loop closures")
     retrieval_num_images: int = _f(30, "retrieval: nearest images matched per image", "count", ge=1)
     retrieval_num_words: int = _f(
-        4096, "retrieval: visual words of the vocabulary built", "count", ge=16
+        4096,
+        "retrieval: most visual words of the vocabulary built (10 per photo up to this)",
+        "count",
+        ge=16,
     )
     retrieval_max_train_descriptors: int = _f(
-        300_000, "retrieval: descriptors sampled to build the vocabulary", "count", ge=1000
+        300_000,
+        "retrieval: most descriptors sampled to build the vocabulary (40 per word up to this)",
+        "count",
+        ge=1000,
     )
     min_num_inliers: int = _f(15, "verified pairs need at least this many inliers", "count", ge=5)
     max_error_px: float = _f(4.0, "RANSAC inlier threshold of the two-view geometry", "px", gt=0)

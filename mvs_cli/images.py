@@ -391,3 +391,24 @@ def load_image(info: ImageInfo, max_size_px: int | None = None, gray: bool = Tru
         arr = cv2.resize(np.ascontiguousarray(arr), stored_target, interpolation=cv2.INTER_AREA)
     arr = _channels(orient(arr, info.orientation), gray, bgr)
     return np.ascontiguousarray(arr)
+
+
+def capture_time_s(path: Path) -> float | None:
+    """EXIF DateTimeOriginal (with its sub-seconds) of an image file, in seconds; None when the
+    file has none."""
+    import datetime
+
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            exif = im.getexif().get_ifd(0x8769)  # the Exif sub-IFD
+    except (OSError, ValueError, SyntaxError):
+        return None
+    stamp, sub = exif.get(36867), exif.get(37521)  # DateTimeOriginal, SubsecTimeOriginal
+    try:
+        t = datetime.datetime.strptime(str(stamp).strip(), "%Y:%m:%d %H:%M:%S")
+    except ValueError:
+        return None
+    frac = float(f"0.{str(sub).strip()}") if sub and str(sub).strip().isdigit() else 0.0
+    return t.replace(tzinfo=datetime.UTC).timestamp() + frac

@@ -182,7 +182,7 @@ def test_unknown_section(tmp_path: Path):
     [
         ("features:\n  max_num_features: many\n", "expected an integer"),
         ("features:\n  root_sift: 3\n", "expected true or false"),
-        ("match:\n  strategy: random\n", "not one of exhaustive, sequential, retrieval"),
+        ("match:\n  strategy: random\n", "not one of auto, exhaustive, sequential, retrieval"),
         ("match:\n  max_ratio: 1.5\n", r"match.max_ratio = 1.5 must be in \(0, 1\]"),
         ("features:\n  camera_model: FISH\n", "features.camera_model"),
         ("features: [1, 2]\n", "must be a mapping"),

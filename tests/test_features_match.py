@@ -212,3 +212,74 @@ def test_a_new_image_folder_is_named_in_a_warning(tmp_path: Path, caplog):
         features.run(second, ws, cfg)
     (warning,) = [r.getMessage() for r in caplog.records if "was made from" in r.getMessage()]
     assert str(first.resolve()) in warning and str(second.resolve()) in warning
+
+
+# ---- the automatic strategy ------------------------------------------------------------------
+def test_numbered_and_timed_sequences_are_recognised():
+    from mvs_cli.stages.match import numbered_sequence, timed_sequence
+
+    names = [f"walk/IMG_{i:04d}.JPG" for i in range(100, 160)]
+    assert numbered_sequence(names) and numbered_sequence(names[::-1])  # name order counts
+    assert numbered_sequence(names[::2])  # every second photo kept: steps of 2
+    assert not numbered_sequence(names[::3])
+    assert not numbered_sequence([f"a{i}.jpg" for i in range(10)] + ["b10.jpg", "b11.jpg"])
+    assert not numbered_sequence(["north.jpg", "south.jpg", "east.jpg", "west.jpg"])
+    t = [1000.0 + 2.5 * i for i in range(40)]
+    assert timed_sequence(t)
+    assert not timed_sequence(t[:20] + [None] + t[21:])
+    rng = np.random.default_rng(1)
+    assert not timed_sequence(list(rng.permutation(t)))  # photos of several cameras, shuffled
+    assert not timed_sequence([1000.0 + 3600 * i for i in range(10)])  # an hour apart
+
+
+def test_auto_matches_every_pair_of_a_small_set_and_picks_by_order_beyond(monkeypatch):
+    from mvs_cli.stages import match as m
+
+    few = [f"view_{i:03d}.png" for i in range(m.AUTO_EXHAUSTIVE_MAX_IMAGES)]
+    assert m.choose_strategy(few)[0] is MatchStrategy.EXHAUSTIVE
+    n = m.AUTO_EXHAUSTIVE_MAX_IMAGES + 1
+    numbered = [f"view_{i:03d}.png" for i in range(n)]
+    assert m.choose_strategy(numbered)[0] is MatchStrategy.SEQUENTIAL
+    names = [
+        f"{chr(97 + i % 26)}{chr(97 + i // 26 % 26)}{chr(97 + i // 676)}.jpg" for i in range(n)
+    ]
+    assert m.choose_strategy(names)[0] is MatchStrategy.RETRIEVAL
+    assert m.choose_strategy(names, [10.0 * i for i in range(n)])[0] is MatchStrategy.SEQUENTIAL
+
+
+def test_capture_times_are_read_from_exif(tmp_path: Path):
+    from PIL import Image
+
+    from mvs_cli.images import capture_time_s
+
+    image = Image.new("RGB", (8, 8))
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[36867] = "2026:12:22 10:00:01"
+    exif.get_ifd(0x8769)[37521] = "25"
+    image.save(tmp_path / "a.jpg", exif=exif)
+    image.save(tmp_path / "b.jpg")
+    assert capture_time_s(tmp_path / "a.jpg") == pytest.approx(1797933601.25)
+    assert capture_time_s(tmp_path / "b.jpg") is None
+    assert capture_time_s(tmp_path / "missing.jpg") is None
+
+
+def test_auto_beyond_the_crossover_matches_a_numbered_walk_in_sequence(tmp_path: Path, monkeypatch):
+    from mvs_cli.records import MatchRecord
+    from mvs_cli.stages import match as m
+
+    images = tmp_path / "images"
+    write_views(images, planar_views(6, (320, 240)))
+    ws = Workspace(tmp_path / "ws")
+    features.run(images, ws, CFG.features)
+    assert CFG.match.strategy is MatchStrategy.AUTO
+    match.run(ws, CFG.match)
+    assert ws.details("match").strategy == "exhaustive"  # 6 photos: every pair
+    assert len(verified_pairs(ws.database_path)) == 15
+    monkeypatch.setattr(m, "AUTO_EXHAUSTIVE_MAX_IMAGES", 4)
+    cfg = dataclasses.replace(CFG.match, sequential_overlap=1, sequential_quadratic_overlap=False,
+                              retrieval_num_images=1)  # fmt: skip
+    match.run(ws, cfg, force=True)
+    rec = ws.details("match")
+    assert isinstance(rec, MatchRecord) and rec.strategy == "sequential"
+    assert rec.vocab_words is not None  # with loop closures by retrieval
+    assert 5 <= len(verified_pairs(ws.database_path)) < 15
