@@ -226,10 +226,9 @@ class MatchConfig(_Section):
 
     strategy: MatchStrategy = _f(
         MatchStrategy.AUTO,
-        "auto (exhaustive while it is cheaper, for up to 'mvs_cli.stages.match."
-        "AUTO_EXHAUSTIVE_MAX_IMAGES' photos; beyond, sequential with loop closures where the "
-        "photos' names or EXIF times form a sequence, else retrieval), exhaustive, sequential "
-        "or retrieval",
+        "auto (every pair up to 56 photos, where it is cheaper; beyond, sequential with loop "
+        "closures where the photos' names or EXIF times form a sequence, else retrieval), "
+        "exhaustive, sequential or retrieval",
     )
     max_ratio: float = _f(
         0.8, "Lowe's ratio test: best / second-best distance", "ratio", gt=0, le=1

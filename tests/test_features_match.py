@@ -233,8 +233,11 @@ def test_numbered_and_timed_sequences_are_recognised():
 
 
 def test_auto_matches_every_pair_of_a_small_set_and_picks_by_order_beyond(monkeypatch):
+    from mvs_cli.config import MatchConfig, settings_of
     from mvs_cli.stages import match as m
 
+    doc = next(x.doc for x in settings_of(MatchConfig) if x.key == "strategy")
+    assert f"up to {m.AUTO_EXHAUSTIVE_MAX_IMAGES} photos" in doc  # the help says the number
     few = [f"view_{i:03d}.png" for i in range(m.AUTO_EXHAUSTIVE_MAX_IMAGES)]
     assert m.choose_strategy(few)[0] is MatchStrategy.EXHAUSTIVE
     n = m.AUTO_EXHAUSTIVE_MAX_IMAGES + 1
