@@ -20,7 +20,10 @@ sample scene only; Lund is reported, not used.
 Writes the section ``## Matching strategies`` of ``BENCHMARKS.md``.
 
 Usage: python benchmarks/bench_match.py [--views 24,48,96] [--size 640x480] [--no-lund]
-       [--out BENCHMARKS.md] [--keep DIR]
+       [--out BENCHMARKS.md] [--keep DIR [--reuse]]
+
+Times: the match stage's own wall time as its record keeps it; CPU seconds where measured in
+this run ("n/a" for runs read back with ``--reuse``).
 """
 
 from __future__ import annotations
@@ -55,12 +58,36 @@ class Row:
     sfm_s: float
 
 
-def _measure_strategy(base: Path, root: Path, strategy: str, name: str, n: int) -> Row:
+def _reused(root: Path, strategy: str, name: str, n: int) -> Row | None:
+    """The row of a workspace this script left (``--keep DIR --reuse``), or None."""
+    from mvs_cli.config import load_config
+    from mvs_cli.io.database import match_summary, verified_pairs
+    from mvs_cli.workspace import Workspace
+
+    ws = Workspace(root)
+    if not ws.manifest_path.is_file():
+        return None
+    m, f = ws.record("match"), ws.record("sfm")
+    if m is None or f is None or ws.details("match").strategy != strategy:
+        return None
+    min_inliers = load_config().match.min_num_inliers
+    pairs = verified_pairs(ws.database_path, min_inliers)
+    return Row(name, n, strategy, m.wall_time_s, float("nan"),
+               match_summary(ws.database_path, min_inliers).num_matched_pairs, dict(pairs),
+               int(f.counts.get("registered_images", 0)), f.wall_time_s)  # fmt: skip
+
+
+def _measure_strategy(
+    base: Path, root: Path, strategy: str, name: str, n: int, reuse: bool = False
+) -> Row:
     from mvs_cli.config import MatchStrategy, load_config
     from mvs_cli.io.database import match_summary, verified_pairs
     from mvs_cli.stages import match, sfm
     from mvs_cli.workspace import Workspace
 
+    if reuse and (row := _reused(root, strategy, name, n)) is not None:
+        log.info("%s %d views, %s: read back from %s", name, n, strategy, root)
+        return row
     if root.exists():
         shutil.rmtree(root)
     shutil.copytree(base, root)
@@ -69,9 +96,9 @@ def _measure_strategy(base: Path, root: Path, strategy: str, name: str, n: int) 
     mcfg = dataclasses.replace(cfg.match, strategy=MatchStrategy(strategy))
     if strategy == "sequential":  # as `auto` runs it: with loop closures by retrieval
         mcfg = dataclasses.replace(mcfg, sequential_loop_detection=True)
-    cpu0, t0 = bh.cpu_s(), time.perf_counter()
-    match.run(ws, mcfg, force=True)
-    wall, cpu = time.perf_counter() - t0, bh.cpu_s() - cpu0
+    cpu0 = bh.cpu_s()
+    wall = match.run(ws, mcfg, force=True).wall_time_s  # the stage's own, as --reuse reads
+    cpu = bh.cpu_s() - cpu0
     summary = match_summary(ws.database_path, mcfg.min_num_inliers)
     pairs = verified_pairs(ws.database_path, mcfg.min_num_inliers)
     t1 = time.perf_counter()
@@ -96,22 +123,22 @@ def _features(images: Path, root: Path) -> int:
     return int(res.counts.get("images", 0))
 
 
-def measure(name: str, images: Path, work: Path) -> list[Row]:
+def measure(name: str, images: Path, work: Path, reuse: bool = False) -> list[Row]:
     base = work / f"{name}_features"
     n = _features(images, base)
-    return [_measure_strategy(base, work / f"{name}_{s}", s, name, n) for s in STRATEGIES]
+    return [_measure_strategy(base, work / f"{name}_{s}", s, name, n, reuse) for s in STRATEGIES]
 
 
 def rows_of(rows: list[Row]) -> list[list[str]]:
     out = []
-    by = {(r.dataset, r.strategy): r for r in rows}
-    for (dataset, strategy), r in by.items():
+    by = {(r.dataset, r.views, r.strategy): r for r in rows}
+    for (dataset, views, strategy), r in by.items():
         if strategy != "exhaustive":
             continue
         e = r
         ex = set(e.verified)
         strong = {p for p, k in e.verified.items() if k >= STRONG_INLIERS}
-        for row in [by[(dataset, s)] for s in STRATEGIES if (dataset, s) in by]:
+        for row in [by[(dataset, views, s)] for s in STRATEGIES if (dataset, views, s) in by]:
             got = set(row.verified)
             recall = 1.0 if row is e else (len(got & ex) / len(ex) if ex else float("nan"))
             srecall = 1.0 if row is e else (len(got & strong) / len(strong) if strong else 1.0)
@@ -119,7 +146,7 @@ def rows_of(rows: list[Row]) -> list[list[str]]:
                 [
                     dataset, str(row.views), row.strategy, str(row.matched_pairs),
                     str(len(row.verified)), bh.num(recall, 3), bh.num(srecall, 3),
-                    f"{row.wall_s:.1f}", f"{row.cpu_s:.1f}",
+                    f"{row.wall_s:.1f}", bh.num(row.cpu_s, 1),
                     bh.ratio(row.wall_s, e.wall_s), f"{row.registered}/{row.views}",
                     f"{row.sfm_s:.1f}",
                 ]
@@ -141,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-lund", action="store_true")
     p.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
     p.add_argument("--keep", type=Path, default=None)
+    p.add_argument("--reuse", action="store_true", help="with --keep: read back kept runs")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     from mvs_cli.sample import write_scene
@@ -154,7 +182,9 @@ def main(argv: list[str] | None = None) -> int:
             scene = work / f"still_life_{n}"
             write_scene("still_life", scene, num_views=n, size_px=(w, h))
             try:
-                rows += measure(f"still_life ({w}x{h})", scene / "images", work / f"s{n}")
+                rows += measure(
+                    f"still_life ({w}x{h})", scene / "images", work / f"s{n}", args.reuse
+                )
             except Exception as e:  # one failure is reported; the run goes on
                 notes.append(f"still_life {n} views: failed: {type(e).__name__}: {e}")
                 log.exception("still_life %d views failed", n)
@@ -166,11 +196,18 @@ def main(argv: list[str] | None = None) -> int:
             notes.append(f"Lund: skipped: {problem}")
         else:
             try:
-                rows += measure("lund", lund, work / "lund")
+                rows += measure("lund", lund, work / "lund", args.reuse)
             except Exception as e:
                 notes.append(f"Lund: failed: {type(e).__name__}: {e}")
     table = bh.table(HEADER, rows_of(rows))
-    print(table)
+    by = {(r.dataset, r.views, r.strategy): r for r in rows}
+    verdicts = [
+        (f"{d} {n} views: retrieval registers as many as exhaustive",
+         f"{r.registered}/{n} vs {by[(d, n, 'exhaustive')].registered}/{n}",
+         r.registered >= by[(d, n, "exhaustive")].registered)
+        for (d, n, s), r in by.items()
+        if s == "retrieval" and (d, n, "exhaustive") in by
+    ]  # fmt: skip
     lines = [
         SECTION_TITLE,
         "",
@@ -180,10 +217,11 @@ def main(argv: list[str] | None = None) -> int:
         "",
         table,
         "",
+        *bh.targets_block(bh.target_rows(verdicts)),
         *[f"- {n}" for n in notes],
     ]
     bh.write_section(args.out, "\n".join(lines) + "\n", SECTION_TITLE)
-    return 0
+    return 0 if all(ok for _, _, ok in verdicts) else 1
 
 
 if __name__ == "__main__":
