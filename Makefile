@@ -7,7 +7,7 @@ SCENE ?= still_life
 DEMO_DIR ?= sample_data/$(SCENE)
 DEMO_WS ?= work/demo
 
-.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs bench-upright bench-texture
+.PHONY: setup demo test lint clean bench bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs bench-upright bench-texture bench-match bench-scale
 
 setup: $(STAMP)
 
@@ -31,7 +31,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) work *.egg-info
 
-bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs bench-upright bench-texture
+bench: bench-features bench-sfm bench-ba bench-depth bench-mesh bench-decode bench-report bench-scaling bench-cv-stereo bench-cv-multi bench-stereo bench-presets bench-openmvs bench-upright bench-texture bench-match bench-scale
 
 bench-features: setup
 	$(BIN)/python benchmarks/bench_features.py
@@ -77,3 +77,9 @@ bench-upright: setup
 
 bench-texture: setup
 	$(BIN)/python benchmarks/bench_texture.py
+
+bench-match: setup
+	$(BIN)/python benchmarks/bench_match.py
+
+bench-scale: setup
+	$(BIN)/python benchmarks/bench_scale.py
