@@ -181,8 +181,7 @@ def unwrap(
     if need > max_pages:
         log.info(
             "texture: the photos' %.1f texels per unit need about %.1f pages of %d px: %.1f "
-            "to fit %d", density, need, size_px, density * np.sqrt(max_pages / need), size_px,
-            max_pages,
+            "to fit %d", density, need, size_px, density * np.sqrt(max_pages / need), max_pages,
         )  # fmt: skip
         density *= np.sqrt(max_pages / need)
         need = float(max_pages)
