@@ -89,10 +89,11 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, SurfaceColours]:
     MTL and textures, GLB, ...); MeshReadError naming the file where it cannot be read."""
     from mvs_cli.fusion.meshing import load_mesh, load_mesh_parts
 
-    parts = load_mesh_parts(Path(path))
+    parts = load_mesh_parts(Path(path))  # a glTF file comes back in the models' z-up frame
     if len(parts) > 1 and all(_image_of(p.visual) is not None for p in parts):
         return _pages(parts)  # a textured model of several atlas pages: each its own texture
-    mesh = load_mesh(Path(path))  # a glTF file comes back in the cameras' z-up frame
+    # one part: that mesh, not read a second time; several of other kinds: concatenated
+    mesh = parts[0] if len(parts) == 1 else load_mesh(Path(path))
     vertices = np.asarray(mesh.vertices, np.float64)
     faces = np.asarray(mesh.faces, np.int64)
     visual = mesh.visual
